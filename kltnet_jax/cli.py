@@ -1,0 +1,86 @@
+"""The ``kltnet`` command.
+
+Each subcommand is a thin entry point over a library function; its options are generated from a
+frozen dataclass config by tyro (``kltnet <command> --help`` lists them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import sys
+from pathlib import Path
+from typing import Literal
+
+import tyro
+
+# Benchmark sections: name -> module exposing ``run(quick: bool) -> list[Row]``.
+BENCH_SECTIONS: dict[str, str] = {
+    "triangulation": "kltnet_jax.bench.triangulation",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchConfig:
+    """Run benchmark sections, print one table and write JSON."""
+
+    sections: tuple[str, ...] = ()
+    """Sections to run (positional); empty runs all of them."""
+    out: Path = Path("bench.json")
+    """Where the JSON report goes."""
+    quick: bool = False
+    """Smaller problem sizes (for tests and smoke runs); numbers are then not the quoted ones."""
+
+
+def bench(cfg: BenchConfig) -> str:
+    from kltnet_jax.bench._report import write_report
+
+    names = cfg.sections or tuple(BENCH_SECTIONS)
+    unknown = [n for n in names if n not in BENCH_SECTIONS]
+    if unknown:
+        raise SystemExit(f"kltnet bench: unknown section(s) {unknown}; choose from {sorted(BENCH_SECTIONS)}")
+    rows = []
+    for name in names:
+        mod = importlib.import_module(BENCH_SECTIONS[name])
+        rows.extend(mod.run(quick=cfg.quick))
+    text = write_report(rows, cfg.out)
+    print(text)
+    print(f"\nwrote {cfg.out}")
+    return text
+
+
+def _bench_main(argv: list[str]) -> None:
+    # Section names are positional for convenience: `kltnet bench triangulation --quick`.
+    positional = [a for a in argv if not a.startswith("-") and a in BENCH_SECTIONS]
+    rest = [a for a in argv if a not in positional]
+    cfg = tyro.cli(BenchConfig, args=rest, prog="kltnet bench")
+    if positional:
+        cfg = dataclasses.replace(cfg, sections=tuple(positional))
+    bench(cfg)
+
+
+# Subcommands: name -> (module, function taking argv, one-line help).
+COMMANDS: dict[str, tuple[str, str, str]] = {
+    "bench": ("kltnet_jax.cli", "_bench_main", "benchmarks: prints a table, writes JSON"),
+}
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(prog="kltnet", description="KLTNet in JAX.")
+    parser.add_argument(
+        "command",
+        choices=sorted(COMMANDS),
+        help="; ".join(f"{k}: {v[2]}" for k, v in sorted(COMMANDS.items())),
+    )
+    if not argv or argv[0] in ("-h", "--help"):
+        parser.print_help()
+        raise SystemExit(0 if argv else 2)
+    args = parser.parse_args(argv[:1])
+    module, func, _ = COMMANDS[args.command]
+    getattr(importlib.import_module(module), func)(argv[1:])
+
+
+if __name__ == "__main__":
+    main()

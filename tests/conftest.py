@@ -1,0 +1,41 @@
+"""Shared test fixtures: float64 on demand, strict rank promotion, a fresh PRNG key per test."""
+
+from __future__ import annotations
+
+import os
+
+# Keep the suite from oversubscribing the two cores when XLA and OpenCV both spawn threads.
+os.environ.setdefault("OMP_NUM_THREADS", "2")
+
+import jax
+import numpy as np
+import pytest
+
+
+@pytest.fixture
+def x64():
+    """Run the test body with float64 enabled (precision tests against outside oracles)."""
+    with jax.enable_x64(True):
+        yield
+
+
+@pytest.fixture(autouse=True)
+def _strict_rank_promotion():
+    with jax.numpy_rank_promotion("raise"):
+        yield
+
+
+@pytest.fixture
+def key(request):
+    """A PRNG key derived from the test's name: different per test, identical across runs."""
+    import zlib
+
+    return jax.random.key(zlib.crc32(request.node.nodeid.encode()))
+
+
+@pytest.fixture
+def rng(request):
+    """A NumPy generator seeded from the test's name (stable across runs: crc32, not hash())."""
+    import zlib
+
+    return np.random.default_rng(zlib.crc32(request.node.nodeid.encode()))

@@ -1,0 +1,117 @@
+"""Classical baselines with the same interface as ``Tracker.track``.
+
+- :func:`klt_track`: OpenCV pyramidal Lucas-Kanade with VINS-Mono's settings (21x21 window,
+  ``maxLevel=3``, i.e. pyramid levels 0..3 as VINS-Mono passes it), optionally with VINS-Mono's
+  forward-backward check (a track is kept when tracking it back lands within 0.5 px).
+- :func:`dense_flow_track`: a dense classical flow (OpenCV DIS, medium preset) sampled bilinearly
+  at each feature and chained frame to frame, the stand-in for the paper's "RAFT-Sparse".
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from kltnet_jax._track_result import TrackResult
+
+
+def _gray(frame: np.ndarray) -> np.ndarray:
+    if frame.dtype != np.uint8:
+        raise ValueError(f"frames must be uint8, got {frame.dtype}")
+    if frame.ndim == 3:
+        return cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY)
+    if frame.ndim == 2:
+        return frame
+    raise ValueError(f"each frame must be (H, W) or (H, W, 3), got {frame.shape}")
+
+
+def _check(frames: np.ndarray, points0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    frames = np.asarray(frames)
+    points0 = np.asarray(points0, dtype=np.float32)
+    if frames.ndim not in (3, 4) or len(frames) < 1:
+        raise ValueError(f"frames must be (T, H, W) or (T, H, W, 3), got {frames.shape}")
+    if points0.ndim != 2 or points0.shape[1] != 2:
+        raise ValueError(f"points0 must be (P, 2), got {points0.shape}")
+    H, W = frames.shape[1:3]
+    if np.any(~np.isfinite(points0)) or np.any(points0 < 0) or np.any(points0[:, 0] > W - 1) or np.any(points0[:, 1] > H - 1):
+        raise ValueError("points0 must be finite and inside the first frame")
+    return frames, points0
+
+
+def _inside(p: np.ndarray, H: int, W: int, border: float) -> np.ndarray:
+    return (p[:, 0] >= border) & (p[:, 0] <= W - 1 - border) & (p[:, 1] >= border) & (p[:, 1] <= H - 1 - border)
+
+
+def klt_track(
+    frames: np.ndarray,
+    points0: np.ndarray,
+    *,
+    win_size: int = 21,
+    max_level: int = 3,
+    forward_backward: bool = False,
+    fb_threshold: float = 0.5,
+    border: float = 1.0,
+) -> TrackResult:
+    """Track ``points0 (P, 2)`` through ``frames (T, H, W[, 3]) uint8`` with pyramidal LK.
+
+    A track is lost when LK reports failure, it leaves the image (``border`` px margin, as
+    VINS-Mono's ``inBorder``), or, with ``forward_backward``, the backward track misses by more
+    than ``fb_threshold`` px.  Lost tracks stay lost.
+    """
+    frames, points0 = _check(frames, points0)
+    T, H, W = frames.shape[:3]
+    P = len(points0)
+    tracks = np.zeros((T, P, 2), np.float32)
+    valid = np.zeros((T, P), bool)
+    tracks[0], valid[0] = points0, True
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
+    lk = dict(winSize=(win_size, win_size), maxLevel=max_level, criteria=criteria)
+    prev = _gray(frames[0])
+    for j in range(1, T):
+        cur = _gray(frames[j])
+        alive = valid[j - 1]
+        tracks[j] = tracks[j - 1]
+        if alive.any() and P:
+            p0 = tracks[j - 1][alive].reshape(-1, 1, 2)
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, None, **lk)
+            ok = st.reshape(-1).astype(bool)
+            p1 = p1.reshape(-1, 2)
+            if forward_backward:
+                pb, stb, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1.reshape(-1, 1, 2).copy(), None, **lk)
+                ok &= stb.reshape(-1).astype(bool)
+                ok &= np.linalg.norm(pb.reshape(-1, 2) - p0.reshape(-1, 2), axis=1) <= fb_threshold
+            ok &= np.all(np.isfinite(p1), axis=1) & _inside(p1, H, W, border)
+            idx = np.flatnonzero(alive)
+            tracks[j, idx] = np.where(ok[:, None], p1, tracks[j - 1, idx])
+            valid[j, idx] = ok
+        prev = cur
+    weights = np.broadcast_to(np.eye(2, dtype=np.float32), (T, P, 2, 2)).copy()
+    return TrackResult(tracks=tracks, valid=valid, weights=weights)
+
+
+def dense_flow_track(
+    frames: np.ndarray, points0: np.ndarray, *, preset: int = cv2.DISOPTICAL_FLOW_PRESET_MEDIUM, border: float = 1.0
+) -> TrackResult:
+    """Chain OpenCV DIS dense flow, sampled bilinearly at each tracked point, frame to frame."""
+    frames, points0 = _check(frames, points0)
+    T, H, W = frames.shape[:3]
+    P = len(points0)
+    dis = cv2.DISOpticalFlow_create(preset)
+    tracks = np.zeros((T, P, 2), np.float32)
+    valid = np.zeros((T, P), bool)
+    tracks[0], valid[0] = points0, True
+    prev = _gray(frames[0])
+    for j in range(1, T):
+        cur = _gray(frames[j])
+        flow = dis.calc(prev, cur, None)
+        p = tracks[j - 1]
+        # remap samples at pixel centres = integer coordinates, like the rest of the library.
+        fx = cv2.remap(flow[..., 0], p[:, 0].reshape(1, -1), p[:, 1].reshape(1, -1), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        fy = cv2.remap(flow[..., 1], p[:, 0].reshape(1, -1), p[:, 1].reshape(1, -1), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        p1 = p + np.stack([fx.reshape(-1), fy.reshape(-1)], axis=1)
+        ok = valid[j - 1] & _inside(p1, H, W, border)
+        tracks[j] = np.where(ok[:, None], p1, p)
+        valid[j] = ok
+        prev = cur
+    weights = np.broadcast_to(np.eye(2, dtype=np.float32), (T, P, 2, 2)).copy()
+    return TrackResult(tracks=tracks, valid=valid, weights=weights)

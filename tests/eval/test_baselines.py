@@ -1,0 +1,50 @@
+"""Classical baselines on a tiny sequence with known motion (a translating texture)."""
+
+import cv2
+import numpy as np
+import pytest
+import skimage.data
+
+from kltnet_jax.eval import baselines
+
+
+def _translating_sequence(T=6, shift=(1.3, -0.7), size=(120, 160)):
+    base = cv2.resize(skimage.data.camera(), (400, 300), interpolation=cv2.INTER_AREA)
+    H, W = size
+    frames, offsets = [], []
+    for j in range(T):
+        dx, dy = shift[0] * j, shift[1] * j
+        # Content moves by (+dx, +dy): frame_j(p) = base(p - d + origin).
+        M = np.array([[1, 0, dx - 100.0], [0, 1, dy - 80.0]])
+        frames.append(cv2.warpAffine(base, M, (W, H), flags=cv2.INTER_CUBIC))
+        offsets.append((dx, dy))
+    return np.stack(frames), np.array(offsets)
+
+
+@pytest.mark.parametrize("fb", [False, True])
+def test_klt_tracks_translation(fb):
+    frames, offsets = _translating_sequence()
+    p0 = cv2.goodFeaturesToTrack(frames[0], 40, 0.01, 8).reshape(-1, 2)
+    p0 = p0[(p0[:, 0] > 20) & (p0[:, 0] < 140) & (p0[:, 1] > 20) & (p0[:, 1] < 100)]
+    res = baselines.klt_track(frames, p0, forward_backward=fb)
+    assert res.tracks.shape == (6, len(p0), 2) and res.weights.shape == (6, len(p0), 2, 2)
+    gt = p0[None] + offsets[:, None, :]
+    err = np.linalg.norm(res.tracks - gt, axis=-1)[res.valid]
+    assert res.valid[-1].mean() > 0.8
+    assert np.median(err) < 0.2
+
+
+def test_dense_flow_tracks_translation():
+    frames, offsets = _translating_sequence()
+    p0 = np.array([[80.0, 60.0], [60.0, 50.0], [100.0, 70.0]], np.float32)
+    res = baselines.dense_flow_track(frames, p0)
+    gt = p0[None] + offsets[:, None, :]
+    assert np.median(np.linalg.norm(res.tracks - gt, axis=-1)) < 0.5
+
+
+def test_klt_bad_input():
+    frames, _ = _translating_sequence(T=2)
+    with pytest.raises(ValueError, match="points0"):
+        baselines.klt_track(frames, np.array([[1000.0, 5.0]]))
+    with pytest.raises(ValueError, match="uint8"):
+        baselines.klt_track(frames.astype(np.float32), np.array([[10.0, 5.0]]))

@@ -16,8 +16,9 @@ class TrackResult:
             ``tracks[0]`` is the input ``points0``.  Entries where ``valid`` is False are the last
             position the tracker reported and carry no meaning.
         valid: ``(T, P)`` bool; once a track is lost it stays lost (no redetection offline).
-        weights: ``(T, P, 2, 2)`` float32 confidence weights in pixel units (identity for trackers
-            that predict none); normalised by the training-set median scale for KLTNet.
+        weights: ``(T, P, 2, 2)`` float32 confidence weights, dimensionless, for residuals in
+            normalised image coordinates (how they are learned through triangulation); identity for
+            trackers that predict none.  KLTNet's are divided by the training-set median scale.
     """
 
     tracks: np.ndarray

@@ -18,6 +18,7 @@ import tyro
 # Benchmark sections: name -> module exposing ``run(quick: bool) -> list[Row]``.
 BENCH_SECTIONS: dict[str, str] = {
     "triangulation": "kltnet_jax.bench.triangulation",
+    "data_gen": "kltnet_jax.bench.data_gen",
 }
 
 

@@ -20,3 +20,12 @@ from ._weights import sqrtm_psd_2x2 as sqrtm_psd_2x2
 from ._weights import weight_matrix as weight_matrix
 from ._weights import weight_matrix_sqrt as weight_matrix_sqrt
 from ._weights import weight_scale as weight_scale
+from ._reference import triangulate_reference as triangulate_reference
+from ._triangulation import MIN_DEPTH as MIN_DEPTH
+from ._triangulation import FixedDampedGaussNewton as FixedDampedGaussNewton
+from ._triangulation import TriangulationResult as TriangulationResult
+from ._triangulation import dlt as dlt
+from ._triangulation import triangulate as triangulate
+from ._triangulation import triangulate_result as triangulate_result
+from ._triangulation import triangulation_loss as triangulation_loss
+from ._triangulation import whitened_residuals as whitened_residuals

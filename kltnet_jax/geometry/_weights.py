@@ -61,7 +61,8 @@ def weight_matrix_sqrt(raw: Float[Array, "... 3"]) -> Float[Array, "... 2 2"]:
 def isotropic_weight_matrix(s_raw: Float[Array, "..."]) -> Float[Array, "... 2 2"]:
     """Isotropic variant ``W = s I`` with the same scale map as :func:`weight_matrix`."""
     s = weight_scale(jnp.asarray(s_raw))
-    return s[..., None, None] * jnp.eye(2, dtype=s.dtype)
+    # Broadcast explicitly: the project runs with rank promotion set to "raise".
+    return s[..., None, None] * jnp.broadcast_to(jnp.eye(2, dtype=s.dtype), s.shape + (2, 2))
 
 
 def sqrtm_psd_2x2(W: Float[Array, "... 2 2"]) -> Float[Array, "... 2 2"]:
@@ -80,6 +81,6 @@ def sqrtm_psd_2x2(W: Float[Array, "... 2 2"]) -> Float[Array, "... 2 2"]:
     tau2 = W[..., 0, 0] + W[..., 1, 1] + 2.0 * d
     tau_pos = tau2 > tiny
     tau = jnp.where(tau_pos, jnp.sqrt(jnp.where(tau_pos, tau2, 1.0)), 1.0)
-    eye = jnp.eye(2, dtype=W.dtype)
+    eye = jnp.broadcast_to(jnp.eye(2, dtype=W.dtype), W.shape)
     out = (W + d[..., None, None] * eye) / tau[..., None, None]
     return jnp.where(tau_pos[..., None, None], out, jnp.zeros_like(out))

@@ -1,0 +1,13 @@
+from ._refiner import RefinerConfig as RefinerConfig
+from ._refiner import RefinerOutput as RefinerOutput
+from ._refiner import TriPatchRefiner as TriPatchRefiner
+from ._refiner import init_refiner as init_refiner
+from ._coarse_flow import CoarseFlowConfig as CoarseFlowConfig
+from ._coarse_flow import CoarseFlowNet as CoarseFlowNet
+from ._coarse_flow import CoarseFlowOutput as CoarseFlowOutput
+from ._coarse_flow import convex_upsample as convex_upsample
+from ._coarse_flow import count_params as count_params
+from ._coarse_flow import init_coarse_flow as init_coarse_flow
+from ._coarse_flow import sparse_flow as sparse_flow
+from ._unroll import Unrolled as Unrolled
+from ._unroll import refine_sequence as refine_sequence

@@ -2,3 +2,9 @@
 
 from ._sampling import bilinear_sample as bilinear_sample
 from ._patches import extract_patches as extract_patches
+from ._conv import depthwise_conv2d as depthwise_conv2d
+from ._correlation import all_pairs_correlation as all_pairs_correlation
+from ._correlation import avg_pool2 as avg_pool2
+from ._correlation import corr_padding as corr_padding
+from ._correlation import correlation_pyramid as correlation_pyramid
+from ._correlation import lookup_pyramid as lookup_pyramid

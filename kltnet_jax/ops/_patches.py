@@ -9,6 +9,9 @@ the image at ``(p_x - h + j, p_y - h + i)`` with ``h = (size - 1) / 2``, exactly
 
 from __future__ import annotations
 
+import functools
+
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
@@ -25,6 +28,9 @@ def patch_offsets(size: int = 31, dtype=jnp.float32) -> Float[Array, "r r 2"]:
     return jnp.stack([dx, dy], axis=-1)
 
 
+# Jitted here because eager dispatch of the gather's dozen small ops costs seconds on CPU;
+# inside a caller's jit this is inlined as usual.
+@functools.partial(jax.jit, static_argnames="size")
 def extract_patches(
     image: Float[Array, "H W"],
     centres: Float[Array, "P 2"],
@@ -39,8 +45,6 @@ def extract_patches(
 
     One gather of ``4 * P * size^2`` taps: 150 patches of 31x31 cost well under a millisecond on CPU.
     """
-    image = jnp.asarray(image)
-    centres = jnp.asarray(centres)
     if image.ndim != 2:
         raise ValueError(f"extract_patches: image must be (H, W) grayscale, got shape {image.shape}")
     if centres.ndim != 2 or centres.shape[-1] != 2:

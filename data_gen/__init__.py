@@ -1,0 +1,53 @@
+"""Synthetic RGB-D + pose sequences and ground-truth tracks / flow from depth + pose.
+
+Conventions (DESIGN.md): pixel centres at integer ``(x, y)`` = (column, row); camera x right,
+y down, z forward; ``T_world_cam`` camera-to-world; z-depth metres float32 (0 = invalid).
+
+Typical use::
+
+    import data_gen as dg
+    cfg = dg.preset("train", sequences=4)
+    seq = dg.generate_sequence(cfg.sequence, seed=0)        # Sequence: frames, depth, K, T_world_cam
+    tracks = dg.compute_tracks(seq, cfg.tracks)             # Tracks: (T, P, 2), visible, parallax
+    flow, valid = dg.sequence_flow(seq, 0)                  # frame 0 -> 1, full-resolution pixels
+    dg.write_dataset("out/", cfg)                           # or: python -m data_gen --out out/ ...
+    ds = dg.Dataset("out/"); ds.flow_pair(0); ds.tracks(0)
+"""
+
+from .camera_path import CameraPath as CameraPath
+from .camera_path import intrinsics_for as intrinsics_for
+from .camera_path import random_path as random_path
+from .config import CameraConfig as CameraConfig
+from .config import DatasetConfig as DatasetConfig
+from .config import PhotometricConfig as PhotometricConfig
+from .config import RenderConfig as RenderConfig
+from .config import SceneConfig as SceneConfig
+from .config import SequenceConfig as SequenceConfig
+from .config import TrackConfig as TrackConfig
+from .gt import Tracks as Tracks
+from .gt import compute_tracks as compute_tracks
+from .gt import detect_features as detect_features
+from .gt import gt_flow as gt_flow
+from .gt import sequence_flow as sequence_flow
+from .gt import track_points as track_points
+from .gt import visible_in as visible_in
+from .presets import PRESETS as PRESETS
+from .presets import preset as preset
+from .readers import read_replica as read_replica
+from .readers import read_tartanair as read_tartanair
+from .readers import tartanair_pose_to_T_world_cam as tartanair_pose_to_T_world_cam
+from .render import Renderer as Renderer
+from .scene import Scene as Scene
+from .scene import build_scene as build_scene
+from .scene import merge_scenes as merge_scenes
+from .scene import single_quad_scene as single_quad_scene
+from .sequence import Sequence as Sequence
+from .sequence import generate_sequence as generate_sequence
+from .sequence import render_sequence as render_sequence
+from .storage import Dataset as Dataset
+from .storage import DatasetError as DatasetError
+from .storage import FlowPair as FlowPair
+from .storage import load_sequence as load_sequence
+from .storage import load_tracks as load_tracks
+from .storage import verify_dataset as verify_dataset
+from .storage import write_dataset as write_dataset

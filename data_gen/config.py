@@ -1,0 +1,177 @@
+"""Frozen configuration dataclasses for scenes, camera paths, photometry, rendering and GT tracks.
+
+Every quantity that shapes the generated data lives here (no magic numbers in the generators), so a
+dataset is fully described by its :class:`DatasetConfig` plus a seed; the manifest stores both.
+Lengths are metres, angles degrees unless a name says otherwise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+Layout = Literal["room", "corridor"]
+Motion = Literal["smooth", "slow", "rotation_burst"]
+TextureSplit = Literal["train", "eval"]
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneConfig:
+    """A procedural scene: an enclosing room or corridor plus free-standing panels and boxes."""
+
+    layouts: tuple[Layout, ...] = ("room", "corridor")
+    """Enclosures drawn uniformly per sequence."""
+    room_size_min: tuple[float, float, float] = (4.0, 4.0, 2.5)
+    """Smallest room extent (x, y, z-up)."""
+    room_size_max: tuple[float, float, float] = (9.0, 9.0, 3.5)
+    """Largest room extent (x, y, z-up)."""
+    corridor_width: tuple[float, float] = (1.8, 3.0)
+    """Corridor width range."""
+    corridor_length: tuple[float, float] = (10.0, 20.0)
+    """Corridor length range (the corridor runs along x and is closed at both ends)."""
+    n_panels: tuple[int, int] = (2, 6)
+    """Free-standing double-sided panels (inclusive range)."""
+    panel_size: tuple[float, float] = (0.4, 1.6)
+    """Panel side length range."""
+    n_boxes: tuple[int, int] = (1, 4)
+    """Boxes (six quads each, inclusive range)."""
+    box_size: tuple[float, float] = (0.3, 1.2)
+    """Box side length range."""
+    clearance: float = 0.5
+    """Minimum distance between any object and the camera path, so the camera never enters one."""
+    texture_split: TextureSplit = "train"
+    """Which texture pool to draw from; train and eval pools are disjoint (held-out evaluation)."""
+    texture_tile: tuple[float, float] = (0.6, 2.5)
+    """Metres covered by one texture tile (textures repeat mirrored beyond it)."""
+    low_texture: bool = False
+    """Near-uniform walls with faint noise and only a few posters (the paper's corridor case)."""
+    n_posters: tuple[int, int] = (1, 3)
+    """Posters hung on the walls in the low-texture variant."""
+    low_texture_noise: float = 3.0
+    """Amplitude (grey levels) of the faint noise on low-texture walls."""
+    texture_size: int = 256
+    """Side of every texture slot in texels (power of two; mip levels halve it)."""
+    texture_slots: int = 16
+    """Textures per scene (fixed so the renderer compiles once)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraConfig:
+    """Intrinsics and smooth random trajectories."""
+
+    hfov: tuple[float, float] = (60.0, 90.0)
+    """Horizontal field of view range (degrees); fx = fy, principal point at the image centre."""
+    motions: tuple[Motion, ...] = ("smooth", "slow", "rotation_burst")
+    """Motion variants drawn uniformly per sequence."""
+    speed: tuple[float, float] = (0.02, 0.08)
+    """Translation per frame (metres) for 'smooth' and 'rotation_burst'."""
+    slow_speed: tuple[float, float] = (0.003, 0.012)
+    """Translation per frame (metres) for 'slow'."""
+    control_spacing: float = 1.0
+    """Approximate path length between spline control points (metres)."""
+    rotation_noise: float = 3.0
+    """Amplitude (degrees) of smooth pitch/yaw/roll jitter on top of look-at."""
+    burst_rate: tuple[float, float] = (3.0, 8.0)
+    """Peak yaw rate (degrees per frame) during a rapid-rotation burst."""
+    burst_frames: tuple[int, int] = (6, 16)
+    """Length of a rapid-rotation burst (frames)."""
+    wall_margin: float = 0.6
+    """Minimum distance of the camera from the enclosing walls."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PhotometricConfig:
+    """Per-frame illumination, sensor noise and motion blur (applied after rendering)."""
+
+    gain: tuple[float, float] = (0.75, 1.25)
+    """Range of the global gain (smooth random walk inside it)."""
+    gain_step: float = 0.03
+    """Standard deviation of the per-frame gain change."""
+    gamma: tuple[float, float] = (0.85, 1.15)
+    """Range of the per-frame gamma (smooth random walk inside it)."""
+    gamma_step: float = 0.02
+    """Standard deviation of the per-frame gamma change."""
+    noise_sigma: tuple[float, float] = (0.5, 3.0)
+    """Per-sequence range of Gaussian sensor-noise standard deviation (grey levels)."""
+    motion_blur_prob: float = 0.3
+    """Probability that a sequence has motion blur."""
+    blur_samples: int = 3
+    """Renders averaged per blurred frame (sub-exposure poses)."""
+    exposure: tuple[float, float] = (0.3, 0.8)
+    """Exposure as a fraction of the frame interval, for motion blur."""
+    enabled: bool = True
+    """False renders clean frames (no gain, gamma, noise or blur), e.g. for photometric tests."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderConfig:
+    """Image size and anti-aliasing."""
+
+    width: int = 640
+    """Image width in pixels."""
+    height: int = 480
+    """Image height in pixels."""
+    supersample: int = 2
+    """Sub-samples per pixel side (2 -> 2x2); depth is always exact at pixel centres."""
+    near: float = 0.05
+    """Near clipping distance (metres)."""
+    max_quads: int = 96
+    """Quads the renderer holds after culling (a static shape, so it compiles once)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SequenceConfig:
+    """One rendered RGB-D + pose sequence."""
+
+    frames: int = 24
+    """Frames per sequence."""
+    scene: SceneConfig = SceneConfig()
+    """Scene generator settings."""
+    camera: CameraConfig = CameraConfig()
+    """Intrinsics and trajectory settings."""
+    photometric: PhotometricConfig = PhotometricConfig()
+    """Illumination, noise and blur settings."""
+    render: RenderConfig = RenderConfig()
+    """Resolution and anti-aliasing."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackConfig:
+    """Ground-truth tracks from depth + pose (works for any RGB-D sequence)."""
+
+    max_corners: int = 150
+    """GFTT maximum corner count (VINS-Mono's max_cnt)."""
+    quality: float = 0.01
+    """GFTT quality level (VINS-Mono)."""
+    min_distance: float = 30.0
+    """GFTT minimum distance between corners in pixels (VINS-Mono's min_dist)."""
+    block_size: int = 3
+    """GFTT block size."""
+    margin: int = 15
+    """Border (pixels) a track must keep so a 31x31 patch centred on it fits in the image."""
+    depth_abs_tol: float = 0.01
+    """Absolute slack (metres) of the occlusion test."""
+    depth_rel_tol: float = 0.02
+    """Relative slack of the occlusion test (fraction of the point's depth)."""
+    edge_rel_tol: float = 0.05
+    """Frame-0 points whose 3x3 depth neighbourhood spans more than this fraction are rejected."""
+    min_parallax: float = 0.5
+    """Tracks whose largest parallax over visible frames is below this (degrees) are dropped."""
+    min_visible: int = 2
+    """Tracks visible in fewer frames than this (frame 0 included) are dropped."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetConfig:
+    """A dataset: N sequences generated from one base seed (sequence i uses seed (seed, salt, i))."""
+
+    sequence: SequenceConfig = SequenceConfig()
+    """How each sequence is rendered."""
+    tracks: TrackConfig = TrackConfig()
+    """How ground-truth tracks are extracted."""
+    sequences: int = 8
+    """Number of sequences."""
+    seed: int = 0
+    """Base seed."""
+    seed_salt: int = 0
+    """Separates the seed streams of presets, so train and eval never share a sequence seed."""

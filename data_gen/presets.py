@@ -1,0 +1,53 @@
+"""Named dataset presets.  Each preset has its own seed salt, so the same ``--seed`` never yields the
+same sequence in two presets; the eval presets also use the held-out texture pool."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from .config import CameraConfig, DatasetConfig, RenderConfig, SceneConfig, SequenceConfig
+
+_EVAL_SCENE = SceneConfig(texture_split="eval")
+_LOWTEX = dict(low_texture=True, layouts=("corridor",), n_panels=(0, 1), n_boxes=(0, 1))
+
+PRESETS: dict[str, DatasetConfig] = {
+    # Stage-2 training: many short sequences (the paper trains the refiner on 24-frame clips);
+    # consecutive pairs of the same sequences train the flow network.
+    "train": DatasetConfig(SequenceConfig(frames=24), sequences=1000, seed_salt=1),
+    # Held-out evaluation: long sequences (the paper reports frames 0-40 and 160-200), eval textures.
+    "eval": DatasetConfig(SequenceConfig(frames=200, scene=_EVAL_SCENE), sequences=20, seed_salt=2),
+    # Low-texture corridors (near-uniform walls, few posters), held out like "eval".
+    "lowtex": DatasetConfig(
+        SequenceConfig(frames=200, scene=SceneConfig(texture_split="eval", **_LOWTEX)), sequences=10, seed_salt=3,
+    ),
+    # Low-texture corridors for training (training textures).
+    "train_lowtex": DatasetConfig(
+        SequenceConfig(frames=24, scene=SceneConfig(**_LOWTEX)), sequences=200, seed_salt=4,
+    ),
+    # A seconds-long smoke test.
+    "debug": DatasetConfig(
+        SequenceConfig(frames=8, render=RenderConfig(width=160, height=120),
+                       camera=CameraConfig(speed=(0.03, 0.06))),
+        sequences=2, seed_salt=5,
+    ),
+}
+
+
+def preset(
+    name: str, *, sequences: int | None = None, frames: int | None = None, seed: int | None = None,
+    width: int | None = None, height: int | None = None,
+) -> DatasetConfig:
+    """A preset with optional overrides of the most common fields."""
+    if name not in PRESETS:
+        raise KeyError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
+    cfg = PRESETS[name]
+    seq = cfg.sequence
+    if frames is not None:
+        seq = dataclasses.replace(seq, frames=frames)
+    if width is not None or height is not None:
+        seq = dataclasses.replace(seq, render=dataclasses.replace(
+            seq.render, width=width or seq.render.width, height=height or seq.render.height))
+    return dataclasses.replace(
+        cfg, sequence=seq, sequences=cfg.sequences if sequences is None else sequences,
+        seed=cfg.seed if seed is None else seed,
+    )

@@ -1,0 +1,80 @@
+"""The RGB-D + pose sequence container and the synthetic sequence generator."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from jaxtyping import Float, UInt8
+
+from . import camera_path as cp
+from .config import SequenceConfig
+from .photometric import apply_photometry, draw_photometry
+from .render import Renderer
+from .scene import Scene, build_scene, enclosure
+
+
+@dataclasses.dataclass(frozen=True)
+class Sequence:
+    """An RGB-D sequence with poses; what every reader returns and every GT function takes.
+
+    Pixel centres at integer ``(x, y)``; camera x right, y down, z forward (DESIGN.md).
+    """
+
+    frames: UInt8[np.ndarray, "T H W 3"]
+    """Colour frames, uint8 RGB."""
+    depth: Float[np.ndarray, "T H W"]
+    """z-depth in metres, float32; 0 or non-finite = invalid."""
+    K: Float[np.ndarray, "3 3"]
+    """Pinhole intrinsics, float64."""
+    T_world_cam: Float[np.ndarray, "T 4 4"]
+    """Camera-to-world poses, float64."""
+
+    def __post_init__(self):
+        T, H, W = self.depth.shape
+        if self.frames.shape[:3] != (T, H, W) or self.T_world_cam.shape != (T, 4, 4) or self.K.shape != (3, 3):
+            raise ValueError(
+                f"inconsistent sequence: frames {self.frames.shape}, depth {self.depth.shape}, "
+                f"K {self.K.shape}, T_world_cam {self.T_world_cam.shape}"
+            )
+
+    def __len__(self) -> int:
+        return len(self.depth)
+
+
+def render_sequence(
+    scene: Scene, K: np.ndarray, poses: "cp.CameraPath | np.ndarray", cfg: SequenceConfig, rng: np.random.Generator,
+) -> Sequence:
+    """Render ``scene`` along ``poses`` (a CameraPath, or ``(T, 4, 4)`` T_world_cam) with photometry."""
+    T = cfg.frames if isinstance(poses, cp.CameraPath) else len(poses)
+    tau = np.arange(T, dtype=np.float64)
+    T_world_cam = poses.poses(tau) if isinstance(poses, cp.CameraPath) else np.asarray(poses, np.float64)
+    photo = draw_photometry(cfg.photometric, T, rng)
+    renderer = Renderer(scene, cfg.render)
+    H, W = cfg.render.height, cfg.render.width
+    frames = np.empty((T, H, W, 3), np.uint8)
+    depth = np.empty((T, H, W), np.float32)
+    for j in range(T):
+        rgb, d = renderer.render_device(K, T_world_cam[j])
+        depth[j] = np.asarray(d)
+        if photo.blur and isinstance(poses, cp.CameraPath) and cfg.photometric.blur_samples > 1:
+            # Average sub-exposure renders around frame time j; GT stays at the frame's own pose.
+            n = cfg.photometric.blur_samples
+            offsets = photo.exposure * (np.arange(n) / (n - 1) - 0.5)
+            rgb = sum(renderer.render_device(K, pose)[0] for pose in poses.poses(np.clip(j + offsets, 0, T - 1))) / n
+        frames[j] = apply_photometry(rgb, photo.gain[j], photo.gamma[j], photo.noise_sigma, rng)
+    return Sequence(frames, depth, K, T_world_cam)
+
+
+def generate_sequence(cfg: SequenceConfig, seed: "int | np.random.SeedSequence") -> Sequence:
+    """A random scene, camera path and photometry rendered into a Sequence; deterministic in ``seed``."""
+    rng = np.random.default_rng(seed)
+    layout = cfg.scene.layouts[int(rng.integers(len(cfg.scene.layouts)))]
+    motion = cfg.camera.motions[int(rng.integers(len(cfg.camera.motions)))]
+    extent = enclosure(cfg.scene, layout, rng)
+    m = cfg.camera.wall_margin
+    path = cp.random_path(cfg.camera, cfg.frames, motion, np.full(3, m), extent - m, rng)
+    dense_positions = path.poses(np.linspace(0, cfg.frames - 1, 4 * cfg.frames))[:, :3, 3]
+    scene = build_scene(cfg.scene, extent, dense_positions, rng)
+    K = cp.intrinsics_for(cfg.render.width, cfg.render.height, rng.uniform(*cfg.camera.hfov))
+    return render_sequence(scene, K, path, cfg, rng)

@@ -1,0 +1,301 @@
+"""TriPatchRefiner: the fine stage of KLTNet (paper, "Fine Sparse Triplet-Patch Refinement").
+
+Given the fixed reference patch ``X0`` (cut at track birth around ``p0`` in ``I0``), the previous
+patch ``X_{j-1}`` (around ``p_{j-1}`` in ``I_{j-1}``) and the current patch ``X_j`` (around
+``p_coarse = p_{j-1} + f_coarse`` in ``I_j``), it predicts the offset ``Delta f`` such that
+``p_j = p_coarse + Delta f`` and a positive-definite confidence weight ``W_j``.
+
+Data flow (every size below is the default config)::
+
+    X (31x31) --normalise--> FeatEnc (shared, 2 valid stride-2 3x3 convs) --> F (7x7x32, stride 4)
+    cost volumes C(F0, F_{j-1}), C(F0, F_j): 4D, (7x7 reference cells) x (7x7 displacements)
+    CorrEnc(volumes) --> z_corr (64);  CxtEnc(X_j) --> z_cxt (32);
+    PriorEnc(f_coarse, f_prev) --> z_prior (32);  [z_corr, z_cxt, z_prior] -->
+        FlowDec --> offset (2, full-resolution pixels);  ConfDec --> raw (s~, alpha~, beta~) --> W
+
+The two-patch ablation (``patches="two"``) drops ``X0`` and uses one volume C(F_{j-1}, F_j); the
+weight ablations replace ``W`` by ``s I`` or ``I``.  All units are full-resolution pixels.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from kltnet_jax.geometry import isotropic_weight_matrix, weight_matrix, weight_scale
+
+
+@dataclasses.dataclass(frozen=True)
+class RefinerConfig:
+    """Architecture of :class:`TriPatchRefiner`; the ablation variants are fields, not copies."""
+
+    patch_size: int = 31
+    """Side ``r`` of the square patches X0, X_{j-1}, X_j (odd; the paper uses 31)."""
+
+    patches: Literal["triplet", "two"] = "triplet"
+    """``"triplet"``: volumes (F0, F_{j-1}) and (F0, F_j) (the paper).  ``"two"``: the ablation
+    without the reference patch, one volume (F_{j-1}, F_j); X0 is accepted and ignored."""
+
+    weights: Literal["anisotropic", "isotropic", "none"] = "anisotropic"
+    """``"anisotropic"``: W = s R_alpha diag(beta, 1-beta) R_alpha^T (the paper);
+    ``"isotropic"``: W = s I from s~ alone; ``"none"``: W = I (raw is still returned)."""
+
+    feat_channels: tuple[int, ...] = (16, 16)
+    """Channels of FeatEnc's stride-2 VALID 3x3 convolutions (31 -> 15 -> 7 for two layers).
+    VALID padding keeps the patch centre exactly on a feature cell (cell 3 of 7)."""
+
+    corr_radius: int = 3
+    """Displacement radius of the cost volume, in feature cells (stride 4 px with two layers):
+    the volume is (7x7 reference cells) x ((2r+1)^2 displacements), +-12 px for r = 3."""
+
+    corr_channels: int = 32
+    """Channels of CorrEnc's convolutions over the reference-cell grid."""
+
+    cxt_channels: tuple[int, ...] = (8, 16)
+    """Channels of CxtEnc's stride-2 VALID 3x3 convolutions over X_j."""
+
+    z_corr: int = 64
+    """Size of the correlation code z_corr (paper: 64)."""
+
+    z_cxt: int = 32
+    """Size of the context code z_cxt (paper: 32)."""
+
+    z_prior: int = 32
+    """Size of the motion-prior code z_prior (paper: 32)."""
+
+    hidden: int = 128
+    """Width of the hidden layer of FlowDec and ConfDec."""
+
+    prior_scale: float = 8.0
+    """Pixels per unit of the flow priors fed to PriorEnc (keeps inputs O(1) for typical motion)."""
+
+    offset_scale: float = 4.0
+    """Pixels per unit of FlowDec's output, so the last layer works at O(1) for few-pixel offsets."""
+
+    norm_eps: float = 1e-2
+    """Contrast floor of the per-patch normalisation, in intensity units ([0, 1] images): patches
+    are divided by sqrt(var + norm_eps^2), so a flat patch maps to ~0 instead of amplified noise."""
+
+
+class RefinerOutput(NamedTuple):
+    """What :class:`TriPatchRefiner` returns; every field has the input's batch shape in front."""
+
+    offset: Float[Array, "*batch 2"]
+    """Delta f in full-resolution pixels (x, y): the refined position is p_coarse + offset."""
+    raw: Float[Array, "*batch 3"]
+    """ConfDec's raw outputs (s~, alpha~, beta~), for losses and logging."""
+    W: Float[Array, "*batch 2 2"]
+    """Symmetric positive-definite confidence weight (per ``RefinerConfig.weights``)."""
+    scale: Float[Array, "*batch"]
+    """s = (1 + |s~|)^sign(s~); 1 when ``weights="none"``.  The tracker thresholds s / median(s)."""
+
+
+def patch_contrast(x: Float[Array, "*batch r r"], eps: float) -> Float[Array, "*batch"]:
+    """``sqrt(var(x) + eps^2)``: the patch's standard deviation, floored smoothly at ``eps`` so the
+    value and its gradient stay finite on a flat patch (plain ``std`` has an infinite slope at 0)."""
+    return jnp.sqrt(jnp.var(x, axis=(-2, -1)) + eps * eps)
+
+
+def normalise_patch(x: Float[Array, "*batch r r"], eps: float) -> Float[Array, "*batch r r"]:
+    """Zero mean, unit contrast per patch: invariance to gain and bias between frames (KLT's
+    photometric model), which the correlation would otherwise have to learn.  A flat patch maps
+    to zeros rather than amplified noise."""
+    mean = jnp.mean(x, axis=(-2, -1), keepdims=True)
+    return (x - mean) / patch_contrast(x, eps)[..., None, None]
+
+
+def _displacement_index(n: int, radius: int) -> np.ndarray:
+    """Static gather map from an all-pairs (n*n, n*n) volume to (n*n, (2r+1)^2) displacements.
+
+    Entry ``[u, d]`` is the flat index of target cell ``u + d``; displacements that leave the grid
+    point at index ``n*n`` (a zero column appended before the gather), so they read as zero.
+    """
+    cells = np.stack(np.meshgrid(np.arange(n), np.arange(n), indexing="ij"), -1).reshape(-1, 2)
+    r = np.arange(-radius, radius + 1)
+    disp = np.stack(np.meshgrid(r, r, indexing="ij"), -1).reshape(-1, 2)
+    tgt = cells[:, None, :] + disp[None, :, :]
+    inside = np.all((tgt >= 0) & (tgt < n), axis=-1)
+    flat = tgt[..., 0] * n + tgt[..., 1]
+    return np.where(inside, flat, n * n).astype(np.int32)
+
+
+def cost_volume(
+    f_ref: Float[Array, "B n n C"], f_tgt: Float[Array, "B n n C"], radius: int
+) -> Float[Array, "B n n D"]:
+    """4D cost volume: for every reference cell u and displacement d in {-r..r}^2 the scaled dot
+    product <f_ref(u), f_tgt(u + d)> / sqrt(C) (zero where u + d leaves the grid).
+
+    Computed as one all-pairs batched matmul (49 x 49 cells: cheap) and a static gather into
+    displacement form, so CorrEnc sees translation-equivariant channels (channel = displacement).
+    """
+    B, n, _, C = f_ref.shape
+    a = f_ref.reshape(B, n * n, C)
+    b = f_tgt.reshape(B, n * n, C)
+    allpairs = jnp.einsum("buc,bvc->buv", a, b) / jnp.sqrt(jnp.asarray(C, a.dtype))
+    allpairs = jnp.concatenate([allpairs, jnp.zeros((B, n * n, 1), a.dtype)], axis=-1)
+    index = _displacement_index(n, radius)
+    vol = jnp.take_along_axis(allpairs, jnp.asarray(index)[None], axis=-1)
+    return vol.reshape(B, n, n, index.shape[-1])
+
+
+class _StemConv(nn.Module):
+    """3x3 stride-2 VALID convolution of a one-channel image, as nine shifted multiply-adds.
+
+    Same parameters and result as ``nn.Conv(features, (3, 3), strides=2, padding="VALID")``; XLA's
+    CPU convolution is several times slower than this when there is a single input channel.
+    """
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x: Float[Array, "N h w 1"]) -> Float[Array, "N h2 w2 C"]:
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, 1, self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        ho, wo = (x.shape[1] - 3) // 2 + 1, (x.shape[2] - 3) // 2 + 1
+        out = jnp.broadcast_to(bias, x.shape[:1] + (ho, wo, self.features))
+        for i in range(3):
+            for j in range(3):
+                tap = x[:, i : i + 2 * ho - 1 : 2, j : j + 2 * wo - 1 : 2, :]
+                out = out + tap * kernel[i, j, 0][None, None, None, :]
+        return out
+
+
+class _ConvStack(nn.Module):
+    """Stride-2 VALID 3x3 convolutions of a one-channel patch, ReLU between them (and after the
+    last one if ``final_relu``).  Each layer maps a side n to (n - 3) // 2 + 1: 31 -> 15 -> 7."""
+
+    channels: tuple[int, ...]
+    final_relu: bool = False
+
+    @nn.compact
+    def __call__(self, x):
+        for i, c in enumerate(self.channels):
+            if i == 0:
+                x = _StemConv(c, name="conv0")(x)
+            else:
+                x = nn.Conv(c, (3, 3), strides=(2, 2), padding="VALID", name=f"conv{i}")(x)
+            if i + 1 < len(self.channels) or self.final_relu:
+                x = nn.relu(x)
+        return x
+
+
+class TriPatchRefiner(nn.Module):
+    """The paper's TriPatchRefiner (see the module docstring for the data flow).
+
+    ``apply(params, x0, x_prev, x_cur, f_coarse, f_prev)`` with patches ``(*batch, r, r)`` float32
+    in [0, 1] (as cut by :func:`kltnet_jax.ops.extract_patches`) and flows ``(*batch, 2)`` in
+    full-resolution pixels: ``f_coarse`` is CoarseFlowNet's sparse flow at p_{j-1}, ``f_prev`` is
+    ``p_{j-1} - p_{j-2}``.  ``*batch`` is ``()`` for one track or ``(B,)`` for B tracks.
+    """
+
+    config: RefinerConfig = RefinerConfig()
+
+    @nn.compact
+    def __call__(
+        self,
+        x0: Float[Array, "*batch r r"],
+        x_prev: Float[Array, "*batch r r"],
+        x_cur: Float[Array, "*batch r r"],
+        f_coarse: Float[Array, "*batch 2"],
+        f_prev: Float[Array, "*batch 2"],
+    ) -> RefinerOutput:
+        cfg = self.config
+        r = cfg.patch_size
+        batch = x_cur.shape[:-2]
+        if x_cur.shape[-2:] != (r, r) or x0.shape != x_cur.shape or x_prev.shape != x_cur.shape:
+            raise ValueError(
+                f"TriPatchRefiner: patches must all be (*batch, {r}, {r}), got "
+                f"{x0.shape}, {x_prev.shape}, {x_cur.shape}"
+            )
+        if f_coarse.shape != batch + (2,) or f_prev.shape != batch + (2,):
+            raise ValueError(
+                f"TriPatchRefiner: flows must be {batch + (2,)}, got {f_coarse.shape}, {f_prev.shape}"
+            )
+        # One flat batch inside; per-example and batched calls share one code path.
+        x0, x_prev, x_cur, f_coarse, f_prev = (
+            a.reshape((-1,) + a.shape[len(batch):]) for a in (x0, x_prev, x_cur, f_coarse, f_prev)
+        )
+        B = x_cur.shape[0]
+
+        # FeatEnc is shared: one pass over the stacked patches (one conv call, better batching).
+        stack = (x0, x_prev, x_cur) if cfg.patches == "triplet" else (x_prev, x_cur)
+        xs = normalise_patch(jnp.concatenate(stack, axis=0), cfg.norm_eps)[..., None]
+        feats = _ConvStack(cfg.feat_channels, name="FeatEnc")(xs)
+        feats = jnp.split(feats, len(stack), axis=0)
+        if cfg.patches == "triplet":
+            f0, fp, fc = feats
+            pairs = ((f0, fp), (f0, fc))
+        else:
+            fp, fc = feats
+            pairs = ((fp, fc),)
+        vol = jnp.concatenate([cost_volume(a, b, cfg.corr_radius) for a, b in pairs], axis=-1)
+
+        # CorrEnc: a 1x1 conv (Dense on the last axis) mixes the displacements of each reference
+        # cell, then a stride-2 conv pools the 7x7 reference grid (where in the patch the evidence
+        # comes from still matters: the flatten keeps the 3x3 layout).
+        h = nn.relu(nn.Dense(cfg.corr_channels, name="CorrEnc_mix")(vol))
+        h = nn.relu(
+            nn.Conv(cfg.corr_channels, (3, 3), strides=(2, 2), padding="VALID", name="CorrEnc_pool")(h)
+        )
+        z_corr = nn.relu(nn.Dense(cfg.z_corr, name="CorrEnc_out")(h.reshape(B, -1)))
+
+        # CxtEnc sees X_j normalised, plus its log contrast: texture strength is what tells the
+        # confidence head whether the patch can be localised at all.
+        xc = normalise_patch(x_cur, cfg.norm_eps)[..., None]
+        c = _ConvStack(cfg.cxt_channels, final_relu=True, name="CxtEnc")(xc)
+        log_std = jnp.log(patch_contrast(x_cur, cfg.norm_eps))[:, None]
+        z_cxt = nn.relu(
+            nn.Dense(cfg.z_cxt, name="CxtEnc_out")(jnp.concatenate([c.reshape(B, -1), log_std], -1))
+        )
+
+        prior = jnp.concatenate([f_coarse, f_prev], axis=-1) / cfg.prior_scale
+        z_prior = nn.relu(nn.Dense(cfg.z_prior, name="PriorEnc_out")(
+            nn.relu(nn.Dense(cfg.z_prior, name="PriorEnc_in")(prior))
+        ))
+
+        z = jnp.concatenate([z_corr, z_cxt, z_prior], axis=-1)
+        hf = nn.relu(nn.Dense(cfg.hidden, name="FlowDec_hidden")(z))
+        # Zero-initialised heads: an untrained refiner keeps the coarse position and predicts the
+        # same W for every track (s = 1: I/2 anisotropic, I isotropic), a neutral start.
+        offset = cfg.offset_scale * nn.Dense(2, kernel_init=nn.initializers.zeros, name="FlowDec_out")(hf)
+        hc = nn.relu(nn.Dense(cfg.hidden, name="ConfDec_hidden")(z))
+        raw = nn.Dense(3, kernel_init=nn.initializers.zeros, name="ConfDec_out")(hc)
+
+        if cfg.weights == "anisotropic":
+            W = weight_matrix(raw)
+            scale = weight_scale(raw[:, 0])
+        elif cfg.weights == "isotropic":
+            W = isotropic_weight_matrix(raw[:, 0])
+            scale = weight_scale(raw[:, 0])
+        else:
+            W = jnp.broadcast_to(jnp.eye(2, dtype=raw.dtype), (B, 2, 2))
+            scale = jnp.ones((B,), raw.dtype)
+
+        out = RefinerOutput(offset, raw, W, scale)
+        return RefinerOutput(*(a.reshape(batch + a.shape[1:]) for a in out))
+
+
+def init_refiner(
+    key: jax.Array, config: RefinerConfig = RefinerConfig()
+) -> tuple[TriPatchRefiner, dict]:
+    """The module and its parameters (a deterministic function of ``key``), from one dummy track.
+
+    The initial weights are drawn with XLA's RngBitGenerator (an ``unsafe_rbg`` key seeded from
+    ``key``'s data) and ``model.init`` is jitted: with threefry keys, compiling the ~20 random draws
+    takes ~10 s on this CPU, eager ``init`` twice that; this takes about a second.
+    """
+    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    data = jnp.asarray(key).reshape(-1).astype(jnp.uint32)  # also accepts legacy uint32 keys
+    init_key = jax.random.wrap_key_data(jnp.resize(data, (4,)), impl="unsafe_rbg")
+    model = TriPatchRefiner(config)
+    r = config.patch_size
+    x = jnp.zeros((1, r, r), jnp.float32)
+    f = jnp.zeros((1, 2), jnp.float32)
+    return model, jax.jit(model.init)(init_key, x, x, x, f, f)

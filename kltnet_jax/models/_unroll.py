@@ -1,0 +1,85 @@
+"""The KLTNet recurrence over a sequence: coarse flow, three patches, refinement (paper, Fig. 2a).
+
+For ``j = 1..N-1``::
+
+    p_coarse_j = p_{j-1} + f_coarse(p_{j-1})          (CoarseFlowNet's flow, sampled bilinearly)
+    X_{j-1} = patch(I_{j-1}, p_{j-1}),  X_j = patch(I_j, p_coarse_j),  X_0 = patch(I_0, p_0) (fixed)
+    offset_j, W_j = TriPatchRefiner(X_0, X_{j-1}, X_j, f_coarse, f_prev = p_{j-1} - p_{j-2})
+    p_j = p_coarse_j + offset_j
+
+``p_{j-1}`` is detached before use (the paper's training recipe): gradients reach the refiner's
+parameters through every step, never through the temporal chain of positions.  Written as a
+``lax.scan`` so one compiled step serves every frame; the offline tracker and stage-2 training
+share it.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from kltnet_jax.ops import extract_patches
+
+from ._coarse_flow import sparse_flow
+from ._refiner import RefinerOutput
+
+RefineFn = Callable[..., RefinerOutput]
+"""``refine(x0, x_prev, x_cur, f_coarse, f_prev) -> RefinerOutput`` for a batch of tracks."""
+
+
+class Unrolled(NamedTuple):
+    """Per-frame outputs for frames ``1..N-1`` (leading axis ``N-1``), ``P`` tracks."""
+
+    positions: Float[Array, "Nm1 P 2"]
+    """Refined positions p_j (full-resolution pixels)."""
+    coarse: Float[Array, "Nm1 P 2"]
+    """p_coarse_j = p_{j-1} + f_coarse (with p_{j-1} detached)."""
+    offset: Float[Array, "Nm1 P 2"]
+    W: Float[Array, "Nm1 P 2 2"]
+    scale: Float[Array, "Nm1 P"]
+    raw: Float[Array, "Nm1 P 3"]
+    patch_valid: Bool[Array, "Nm1 P"]
+    """Both X_{j-1} and X_j lie inside their images."""
+
+
+def refine_sequence(
+    refine: RefineFn,
+    frames: Float[Array, "N H W"],
+    flows_quarter: Float[Array, "Nm1 h4 w4 2"],
+    points0: Float[Array, "P 2"],
+    *,
+    patch_size: int = 31,
+    flow_scale: int = 4,
+) -> Unrolled:
+    """Run the recurrence over ``frames`` (grayscale float32 in [0, 1], full resolution).
+
+    ``flows_quarter[j-1]`` is CoarseFlowNet's flow from frame ``j-1`` to ``j`` at 1/``flow_scale``
+    resolution, in 1/``flow_scale``-resolution pixels; ``points0`` are the features in frame 0.
+    """
+    if frames.ndim != 3:
+        raise ValueError(f"refine_sequence: frames must be (N, H, W) grayscale, got {frames.shape}")
+    if flows_quarter.shape[0] != frames.shape[0] - 1:
+        raise ValueError(
+            f"refine_sequence: need N-1 = {frames.shape[0] - 1} flows, got {flows_quarter.shape[0]}"
+        )
+    x0, _ = extract_patches(frames[0], points0, patch_size)
+
+    def step(carry, inputs):
+        p_prev, p_prevprev = carry
+        img_prev, img_cur, flow_q = inputs
+        p_prev = jax.lax.stop_gradient(p_prev)
+        f_coarse = sparse_flow(flow_q, p_prev, scale=flow_scale)
+        p_coarse = p_prev + f_coarse
+        x_prev, ok_prev = extract_patches(img_prev, p_prev, patch_size)
+        x_cur, ok_cur = extract_patches(img_cur, p_coarse, patch_size)
+        out = refine(x0, x_prev, x_cur, f_coarse, p_prev - p_prevprev)
+        p = p_coarse + out.offset
+        y = Unrolled(p, p_coarse, out.offset, out.W, out.scale, out.raw, ok_prev & ok_cur)
+        return (p, p_prev), y
+
+    # f_prev is zero at j = 1: there is no p_{-1}.
+    _, ys = jax.lax.scan(step, (points0, points0), (frames[:-1], frames[1:], flows_quarter))
+    return ys

@@ -1,0 +1,128 @@
+"""Stage 1: train CoarseFlowNet on data_gen flow pairs with the Mixture-of-Laplace loss.
+
+The network sees 1/4-resolution frames and predicts 1/4-resolution flow (in 1/4-resolution
+pixels).  Ground truth is the exact full-resolution flow from depth + pose, reduced to the 1/4 grid
+by averaging each 4x4 block; a block is valid only when all 16 of its pixels are (no occlusion
+edge or invalid depth inside it), and its flow is divided by 4 into 1/4-resolution pixels.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from kltnet_jax import losses
+from kltnet_jax.models import CoarseFlowConfig, init_coarse_flow
+from kltnet_jax.train._augment import AugmentConfig, augment_pair
+from kltnet_jax.train._config import LoopConfig, OptimConfig
+from kltnet_jax.train._loop import fit
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowTrainConfig:
+    """Stage-1 experiment: data, architecture, augmentation, optimiser."""
+
+    data: Path = Path("data/train")
+    """A data_gen dataset directory; every consecutive frame pair is a training pair."""
+    workdir: Path = Path("runs/flow")
+    """Run directory: config.json, metrics.jsonl, checkpoints/, coarse_flow.msgpack."""
+    model: CoarseFlowConfig = CoarseFlowConfig()
+    """CoarseFlowNet architecture."""
+    batch_size: int = 4
+    """Pairs per optimiser step."""
+    max_pairs: int | None = None
+    """Use only the first this many pairs of the dataset (None: all)."""
+    augment: AugmentConfig = AugmentConfig(crop_size=(256, 320), flow_stride=4)
+    """Crop (full-resolution pixels, multiples of 16), flip and photometric jitter."""
+    gamma: float = 0.85
+    """Iteration weighting of the sequence loss (SEA-RAFT: 0.85)."""
+    max_flow: float = 400.0
+    """GT flow magnitudes above this (full-resolution pixels) are masked out."""
+    seed: int = 0
+    """Data-order and initialisation seed."""
+    optim: OptimConfig = OptimConfig(total_steps=3000, lr=4e-4, warmup_steps=100, weight_decay=1e-5)
+    loop: LoopConfig = LoopConfig(checkpoint_every=200, log_every=10)
+
+
+def quarter_flow(flow: np.ndarray, valid: np.ndarray, factor: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Full-resolution GT flow ``(H, W, 2)`` + validity to the 1/``factor`` grid (block mean, in
+    1/``factor``-resolution pixels); a block is valid only when every pixel in it is."""
+    H, W = valid.shape
+    h, w = H // factor, W // factor
+    f = flow[: h * factor, : w * factor].reshape(h, factor, w, factor, 2)
+    v = valid[: h * factor, : w * factor].reshape(h, factor, w, factor)
+    ok = v.all(axis=(1, 3))
+    q = np.where(ok[..., None], f.mean(axis=(1, 3)) / factor, 0.0).astype(np.float32)
+    return q, ok
+
+
+class PairSource:
+    """Deterministic batches of flow pairs: ``batch(step)`` depends only on (seed, step)."""
+
+    def __init__(self, cfg: FlowTrainConfig):
+        import data_gen
+
+        self.cfg = cfg
+        self.ds = data_gen.Dataset(cfg.data)
+        n = self.ds.num_flow_pairs
+        self.n = n if cfg.max_pairs is None else min(n, cfg.max_pairs)
+        if self.n == 0:
+            raise ValueError(f"{cfg.data} holds no flow pairs")
+
+    def item(self, k: int) -> dict[str, np.ndarray]:
+        p = self.ds.flow_pair(k)
+        q, ok = quarter_flow(p.flow, p.valid, self.cfg.model.downsample)
+        return {
+            "img1": p.frame0.astype(np.float32) / 255.0,
+            "img2": p.frame1.astype(np.float32) / 255.0,
+            "flow_q": q,
+            "valid_q": ok,
+        }
+
+    def batch(self, step: int) -> dict[str, np.ndarray]:
+        rng = np.random.default_rng([self.cfg.seed, step])
+        ks = rng.choice(self.n, size=self.cfg.batch_size, replace=self.n < self.cfg.batch_size)
+        items = [self.item(int(k)) for k in ks]
+        return {key: np.stack([it[key] for it in items]) for key in items[0]}
+
+
+def make_loss_fn(model, cfg: FlowTrainConfig):
+    max_flow_q = cfg.max_flow / cfg.model.downsample
+
+    def loss_fn(params, batch, key):
+        keys = jax.random.split(key, batch["img1"].shape[0])
+        img1, img2, flow_q, valid_q = jax.vmap(lambda k, a, b, f, v: augment_pair(k, a, b, f, v, cfg.augment))(
+            keys, batch["img1"], batch["img2"], batch["flow_q"], batch["valid_q"]
+        )
+        out = model.apply(params, img1, img2)
+        loss = losses.mol_loss(out.flows, out.mol, flow_q, valid_q, gamma=cfg.gamma, max_flow=max_flow_q)
+        # EPE reported in full-resolution pixels, the unit users compare against.
+        epe = losses.epe(out.flows[-1], flow_q, valid_q, max_flow=max_flow_q) * cfg.model.downsample
+        return loss, {"epe": epe, "valid_share": valid_q.mean()}
+
+    return loss_fn
+
+
+def train_flow(cfg: FlowTrainConfig):
+    """Train, export ``<workdir>/coarse_flow.msgpack`` with its metadata, return the FitResult."""
+    from kltnet_jax.train._checkpoint import save_params
+
+    source = PairSource(cfg)
+    H, W = cfg.augment.crop_size or source.item(0)["img1"].shape[:2]
+    model, params = init_coarse_flow(jax.random.key(cfg.seed), cfg.model, (H, W))
+    result = fit(make_loss_fn(model, cfg), params, source.batch, cfg.workdir, optim=cfg.optim, loop=cfg.loop, config=cfg)
+    meta = {
+        "kind": "coarse_flow",
+        "model_config": dataclasses.asdict(cfg.model),
+        "steps": cfg.optim.total_steps,
+        "seed": cfg.seed,
+        "data": str(cfg.data),
+        "data_manifest_seed": source.ds.manifest.get("seed"),
+        "train_wall_time_s": result.wall_time_s,
+    }
+    save_params(Path(cfg.workdir) / "coarse_flow.msgpack", result.params, meta)
+    return result

@@ -1,0 +1,302 @@
+"""Stage 2: train TriPatchRefiner on data_gen sequences with CoarseFlowNet frozen.
+
+For each training sequence of ``seq_len`` frames the KLTNet recurrence runs from the GT features of
+frame 0 (:func:`kltnet_jax.models.refine_sequence`, a ``lax.scan`` with ``p_{j-1}`` detached).  The
+loss is ``L_offset + lambda * L_weights`` where the weight-supervision strategy (the paper's R2-R6)
+chooses the second term:
+
+==============  ===========  ================================================================
+strategy        W            second term
+==============  ===========  ================================================================
+``fixed``       I            none (offset loss only; R2)
+``nll_iso``     s I          Gaussian NLL of p_gt with precision W, pixels (R3)
+``nll_aniso``   W(s,a,b)     Gaussian NLL of p_gt with precision W, pixels (R4)
+``tri_iso``     s I          triangulation loss, normalised coordinates (R5)
+``tri_aniso``   W(s,a,b)     triangulation loss, normalised coordinates (R6, the paper's)
+==============  ===========  ================================================================
+
+The coarse flows of every training pair are computed once with the frozen CoarseFlowNet and
+cached under ``<workdir>/flow_cache`` (they do not depend on the refiner: only where they are
+sampled does).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from kltnet_jax import geometry, losses
+from kltnet_jax.models import RefinerConfig, TriPatchRefiner, init_refiner, refine_sequence
+from kltnet_jax.train._config import LoopConfig, OptimConfig
+from kltnet_jax.train._loop import fit
+
+Strategy = Literal["fixed", "nll_iso", "nll_aniso", "tri_iso", "tri_aniso"]
+WEIGHTS_OF: dict[str, str] = {
+    "fixed": "none",
+    "nll_iso": "isotropic",
+    "nll_aniso": "anisotropic",
+    "tri_iso": "isotropic",
+    "tri_aniso": "anisotropic",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class RefinerTrainConfig:
+    """Stage-2 experiment: data, frozen flow net, refiner variant, supervision and loss weights."""
+
+    data: Path = Path("data/train")
+    """A data_gen dataset directory (``python -m data_gen --preset train``)."""
+    workdir: Path = Path("runs/refiner")
+    """Run directory: config.json, metrics.jsonl, checkpoints/, flow_cache/, refiner.msgpack."""
+    flow_weights: Path | None = None
+    """CoarseFlowNet weights (``save_params`` file); None uses the weights shipped in the package."""
+    strategy: Strategy = "tri_aniso"
+    """Weight-supervision strategy (table in the module docstring); also fixes ``refiner.weights``."""
+    refiner: RefinerConfig = RefinerConfig()
+    """Refiner architecture; ``patches`` selects triplet vs two-patch, ``weights`` is overridden
+    by ``strategy``."""
+    seq_len: int = 24
+    """Frames per training sequence N (the paper's 24)."""
+    tracks_per_sequence: int = 32
+    """Tracks sampled per sequence and step (padded with masked tracks when fewer qualify)."""
+    sequences_per_step: int = 2
+    """Sequences per optimiser step."""
+    max_sequences: int | None = None
+    """Use only the first this many sequences of ``data`` (None: all)."""
+    min_parallax_deg: float = 1.0
+    """Tracks whose largest parallax to frame 0 is below this are excluded (paper: "insufficient
+    accumulated parallax"); they make triangulation ill-posed."""
+    lambda_tri: float = 320.0
+    """Weight of the triangulation loss (paper: 320)."""
+    lambda_nll: float = 0.05
+    """Weight of the reprojection-NLL loss of the NLL strategies."""
+    tri_iterations: int = 2
+    """Damped Gauss-Newton updates after the DLT (paper: 2)."""
+    damping: float = 0.1
+    """Damping lambda of the Gauss-Newton normal matrix (paper: 0.1)."""
+    adjoint: Literal["unrolled", "implicit"] = "unrolled"
+    """How gradients pass through the triangulation (see ``geometry.triangulate``)."""
+    seed: int = 0
+    """Data-order and initialisation seed."""
+    optim: OptimConfig = OptimConfig(total_steps=2000, lr=5e-4, warmup_steps=100)
+    loop: LoopConfig = LoopConfig(checkpoint_every=100, log_every=10)
+    median_sequences: int = 8
+    """Sequences used after training to measure the median predicted scale s (stored with the
+    weights for the tracker's normalisation)."""
+
+    def __post_init__(self):
+        if self.seq_len < 3:
+            raise ValueError(f"seq_len must be >= 3, got {self.seq_len}")
+        if self.tracks_per_sequence < 1 or self.sequences_per_step < 1:
+            raise ValueError("tracks_per_sequence and sequences_per_step must be >= 1")
+
+    @property
+    def model_config(self) -> RefinerConfig:
+        return dataclasses.replace(self.refiner, weights=WEIGHTS_OF[self.strategy])
+
+
+# ---------------------------------------------------------------------------------------------
+# Objective
+
+
+def sequence_loss(
+    model: TriPatchRefiner,
+    params,
+    batch: dict[str, jax.Array],
+    cfg: RefinerTrainConfig,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Loss of one sequence: ``batch`` holds ``frames (N, H, W)``, ``flows (N-1, h4, w4, 2)``,
+    ``gt (N, P, 2)``, ``track_mask (P,)``, ``K (3, 3)``, ``R (N, 3, 3)``, ``t (N, 3)``."""
+    refine = lambda *a: model.apply(params, *a)  # noqa: E731
+    u = refine_sequence(refine, batch["frames"], batch["flows"], batch["gt"][0], patch_size=cfg.refiner.patch_size)
+    gt = batch["gt"][1:]
+    m = batch["track_mask"][None, :] & u.patch_valid  # (N-1, P)
+    mf = m.astype(u.positions.dtype)
+    n_obs = jnp.maximum(mf.sum(), 1.0)
+
+    l_off = losses.offset_l1(u.offset, gt - u.coarse, m)
+    err_ref = jnp.linalg.norm(gt - u.positions, axis=-1)
+    err_coarse = jnp.linalg.norm(gt - u.coarse, axis=-1)
+    aux = {
+        "l_offset": l_off,
+        "epe_refined": (err_ref * mf).sum() / n_obs,
+        "epe_coarse": (err_coarse * mf).sum() / n_obs,
+        "scale_mean": (u.scale * mf).sum() / n_obs,
+        "obs": mf.sum(),
+    }
+    loss = l_off
+    if cfg.strategy.startswith("tri"):
+        x = geometry.pixel_to_normalized(u.positions, batch["K"])  # (N-1, P, 2)
+        R, t = batch["R"][1:], batch["t"][1:]
+        P_ = x.shape[1]
+        xs = jnp.swapaxes(x, 0, 1)
+        Ws = jnp.swapaxes(u.W, 0, 1)
+        ms = jnp.swapaxes(m, 0, 1)
+        Rb = jnp.broadcast_to(R[None], (P_,) + R.shape)
+        tb = jnp.broadcast_to(t[None], (P_,) + t.shape)
+        res = geometry.triangulate_result(
+            xs, Rb, tb, Ws, ms, iterations=cfg.tri_iterations, damping=cfg.damping, adjoint=cfg.adjoint
+        )
+        per_track = geometry.triangulation_loss(xs, res.point, Rb, tb, ms)  # (P,)
+        use = batch["track_mask"] & res.valid & (ms.sum(-1) >= 2)
+        l_tri = jnp.where(use, per_track, 0.0).sum() / jnp.maximum(use.sum(), 1)
+        loss = loss + cfg.lambda_tri * l_tri
+        aux["l_tri"] = l_tri
+        aux["tri_valid"] = use.mean()
+    elif cfg.strategy.startswith("nll"):
+        l_nll = losses.gaussian_nll(gt - u.positions, u.W, m)
+        loss = loss + cfg.lambda_nll * l_nll
+        aux["l_nll"] = l_nll
+    return loss, aux
+
+
+def make_loss_fn(model: TriPatchRefiner, cfg: RefinerTrainConfig):
+    """``(params, batch, key) -> (loss, aux)`` averaged over the batch's sequences."""
+
+    def loss_fn(params, batch, key):
+        del key
+        loss, aux = jax.vmap(lambda b: sequence_loss(model, params, b, cfg))(batch)
+        return loss.mean(), jax.tree.map(jnp.mean, aux)
+
+    return loss_fn
+
+
+# ---------------------------------------------------------------------------------------------
+# Data
+
+
+def to_gray(frames: np.ndarray) -> np.ndarray:
+    """``(..., H, W, 3) uint8`` -> ``(..., H, W)`` float32 in [0, 1] (ITU-R BT.601 luma, as OpenCV)."""
+    f = frames.astype(np.float32) / 255.0
+    if f.ndim >= 3 and f.shape[-1] == 3:
+        f = f @ np.array([0.299, 0.587, 0.114], np.float32)
+    return f
+
+
+class SequenceSource:
+    """Deterministic stage-2 batches from a data_gen dataset: ``batch(step)`` depends only on the
+    step and the seed, so a resumed run sees the same data as an uninterrupted one."""
+
+    def __init__(self, cfg: RefinerTrainConfig, flow_fn):
+        import data_gen
+
+        self.cfg = cfg
+        self.ds = data_gen.Dataset(cfg.data)
+        n = len(self.ds) if cfg.max_sequences is None else min(cfg.max_sequences, len(self.ds))
+        self.flow_fn = flow_fn
+        self.cache = Path(cfg.workdir) / "flow_cache"
+        self.cache.mkdir(parents=True, exist_ok=True)
+        self.candidates: list[np.ndarray] = []
+        self.indices: list[int] = []
+        N = cfg.seq_len
+        for i in range(n):
+            tr = self.ds.tracks(i)
+            if tr.tracks.shape[0] < N:
+                continue
+            vis = tr.visible[:N].all(axis=0)
+            par = np.where(tr.visible[:N], tr.parallax[:N], 0).max(axis=0)
+            ok = np.flatnonzero(vis & (par >= np.radians(cfg.min_parallax_deg)))
+            if len(ok):
+                self.indices.append(i)
+                self.candidates.append(ok)
+        if not self.indices:
+            raise ValueError(
+                f"no sequence in {cfg.data} has tracks visible for {N} frames with parallax >= "
+                f"{cfg.min_parallax_deg} deg"
+            )
+
+    def flows(self, i: int, frames_gray: np.ndarray) -> np.ndarray:
+        path = self.cache / f"{self.ds.names[i]}_{self.cfg.seq_len}.npy"
+        if path.exists():
+            try:
+                return np.load(path)
+            except (ValueError, OSError):
+                path.unlink()  # a torn cache file is recomputed, never trusted
+        flows = np.stack([np.asarray(self.flow_fn(frames_gray[j], frames_gray[j + 1])) for j in range(len(frames_gray) - 1)])
+        tmp = path.with_name(path.name + ".tmp.npy")
+        np.save(tmp, flows)
+        tmp.replace(path)
+        return flows
+
+    def sequence_item(self, k: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        cfg, N = self.cfg, self.cfg.seq_len
+        i = self.indices[k]
+        seq = self.ds.sequence(i)
+        tr = self.ds.tracks(i)
+        frames = to_gray(seq.frames[:N])
+        cand = self.candidates[k]
+        P = cfg.tracks_per_sequence
+        pick = rng.choice(cand, size=min(P, len(cand)), replace=False)
+        mask = np.zeros(P, bool)
+        mask[: len(pick)] = True
+        pick = np.concatenate([pick, np.full(P - len(pick), pick[0])])
+        T_cam_world = np.linalg.inv(seq.T_world_cam[:N])
+        return {
+            "frames": frames,
+            "flows": self.flows(i, frames).astype(np.float32),
+            "gt": tr.tracks[:N, pick].astype(np.float32),
+            "track_mask": mask,
+            "K": seq.K.astype(np.float32),
+            "R": T_cam_world[:, :3, :3].astype(np.float32),
+            "t": T_cam_world[:, :3, 3].astype(np.float32),
+        }
+
+    def batch(self, step: int) -> dict[str, np.ndarray]:
+        rng = np.random.default_rng([self.cfg.seed, step])
+        ks = rng.choice(len(self.indices), size=self.cfg.sequences_per_step, replace=len(self.indices) < self.cfg.sequences_per_step)
+        items = [self.sequence_item(int(k), rng) for k in ks]
+        return {key: np.stack([it[key] for it in items]) for key in items[0]}
+
+
+# ---------------------------------------------------------------------------------------------
+# Entry points
+
+
+def median_scale(model, params, source: SequenceSource, n: int) -> float:
+    """Median predicted scale ``s`` over up to ``n`` training sequences (all their tracks)."""
+    fn = jax.jit(lambda p, b: refine_sequence(lambda *a: model.apply(p, *a), b["frames"], b["flows"], b["gt"][0]))
+    scales = []
+    rng = np.random.default_rng(12345)
+    for k in range(min(n, len(source.indices))):
+        b = source.sequence_item(k, rng)
+        u = fn(params, {k_: jnp.asarray(v) for k_, v in b.items()})
+        m = b["track_mask"][None, :] & np.asarray(u.patch_valid)
+        scales.append(np.asarray(u.scale)[m])
+    return float(np.median(np.concatenate(scales))) if scales else 1.0
+
+
+def train_refiner(cfg: RefinerTrainConfig, flow_fn=None):
+    """Train, export ``<workdir>/refiner.msgpack`` (+ metadata with the median scale), return the
+    :class:`~kltnet_jax.train.FitResult`."""
+    from kltnet_jax.train._checkpoint import save_params
+
+    if flow_fn is None:
+        from kltnet_jax.flow_inference import FlowPredictor
+
+        flow_fn = FlowPredictor.load(cfg.flow_weights).pair_flow
+    source = SequenceSource(cfg, flow_fn)
+    model, params = init_refiner(jax.random.key(cfg.seed), cfg.model_config)
+    result = fit(
+        make_loss_fn(model, cfg), params, source.batch, cfg.workdir, optim=cfg.optim, loop=cfg.loop, config=cfg
+    )
+    med = median_scale(model, result.params, source, cfg.median_sequences)
+    meta = {
+        "kind": "refiner",
+        "model_config": dataclasses.asdict(cfg.model_config),
+        "strategy": cfg.strategy,
+        "median_scale": med,
+        "steps": cfg.optim.total_steps,
+        "seed": cfg.seed,
+        "data": str(cfg.data),
+        "data_manifest_seed": source.ds.manifest.get("seed"),
+        "train_wall_time_s": result.wall_time_s,
+    }
+    save_params(Path(cfg.workdir) / "refiner.msgpack", result.params, meta)
+    (Path(cfg.workdir) / "median_scale.json").write_text(json.dumps({"median_scale": med}))
+    return result

@@ -1,0 +1,58 @@
+"""Scene generation: held-out textures, presets and the low-texture variant."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from data_gen.gt import compute_tracks
+from data_gen.presets import PRESETS, preset
+from data_gen.sequence import generate_sequence
+from data_gen.textures import EVAL_PHOTOS, TRAIN_PHOTOS
+
+from dg_helpers import H, W
+
+
+def test_train_and_eval_textures_are_disjoint():
+    assert not set(TRAIN_PHOTOS) & set(EVAL_PHOTOS)
+    assert PRESETS["eval"].sequence.scene.texture_split == "eval"
+    assert PRESETS["lowtex"].sequence.scene.texture_split == "eval"
+    assert PRESETS["train"].sequence.scene.texture_split == "train"
+    assert len({p.seed_salt for p in PRESETS.values()}) == len(PRESETS)
+
+
+def test_low_texture_has_less_texture_than_default():
+    """Mean gradient energy of low-texture corridors is well below textured scenes (same seeds)."""
+    def grad_energy(name: str) -> float:
+        cfg = dataclasses.replace(preset(name, frames=2, width=W, height=H).sequence,
+                                  photometric=dataclasses.replace(PRESETS[name].sequence.photometric, enabled=False))
+        e = []
+        for seed in range(3):
+            g = generate_sequence(cfg, seed).frames[0].astype(np.float32).mean(-1)
+            e.append(np.mean(np.abs(np.diff(g, axis=1))))
+        return float(np.median(e))
+
+    assert grad_energy("lowtex") < 0.5 * grad_energy("eval")
+
+
+def test_generated_sequence_is_sane():
+    cfg = preset("train", frames=6, width=W, height=H)
+    seq = generate_sequence(cfg.sequence, 3)
+    assert seq.frames.shape == (6, H, W, 3) and seq.frames.dtype == np.uint8
+    assert (seq.depth > 0).all()  # closed rooms: every ray hits a surface
+    assert np.allclose(seq.T_world_cam[:, 3], [0, 0, 0, 1])
+    R = seq.T_world_cam[:, :3, :3]
+    assert np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-9)
+    tr = compute_tracks(seq, dataclasses.replace(cfg.tracks, min_distance=8.0, min_parallax=0.0))
+    assert tr.tracks.shape[1] > 5 and tr.visible[0].all()
+
+
+def test_motion_blur_and_photometry_change_colour_not_geometry():
+    """Blur and illumination alter frames only; depth and poses (the GT) stay those of the frame time."""
+    base = preset("train", frames=4, width=W, height=H).sequence
+    clean = dataclasses.replace(base, photometric=dataclasses.replace(base.photometric, enabled=False))
+    blurred = dataclasses.replace(base, photometric=dataclasses.replace(base.photometric, motion_blur_prob=1.0))
+    a, b = generate_sequence(clean, 11), generate_sequence(blurred, 11)
+    np.testing.assert_array_equal(a.depth, b.depth)
+    np.testing.assert_array_equal(a.T_world_cam, b.T_world_cam)
+    assert np.abs(a.frames.astype(int) - b.frames.astype(int)).mean() > 1.0

@@ -1,0 +1,210 @@
+"""TriPatchRefiner: output contract per variant, the variants' defining invariances, finite
+gradients, and a short training run that must actually learn sub-pixel offsets."""
+
+from __future__ import annotations
+
+import functools
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from kltnet_jax.geometry import weight_scale
+from kltnet_jax.models import RefinerConfig, RefinerOutput, init_refiner
+from kltnet_jax.models._refiner import cost_volume
+from kltnet_jax.ops import extract_patches
+
+R = 31
+
+
+@functools.cache
+def _model(patches: str, weights: str):
+    """Initialised once per variant for the whole module (init and compile dominate the runtime)."""
+    cfg = RefinerConfig(patches=patches, weights=weights)
+    model, params = init_refiner(jax.random.key(0), cfg)
+    # The heads start at zero (offset 0, W = I/2 for every input); randomise them so the
+    # tests below see input-dependent outputs.
+    rng = np.random.default_rng(1)
+    p = jax.tree.map(np.asarray, params)
+    for head in ("FlowDec_out", "ConfDec_out"):
+        k = p["params"][head]["kernel"]
+        p["params"][head]["kernel"] = rng.normal(0, 0.3, k.shape).astype(np.float32)
+    return model, jax.tree.map(jnp.asarray, p), jax.jit(model.apply)
+
+
+def _inputs(rng, batch=(5,)):
+    x = [jnp.asarray(rng.random(batch + (R, R)).astype(np.float32)) for _ in range(3)]
+    f = [jnp.asarray(rng.normal(0, 3, batch + (2,)).astype(np.float32)) for _ in range(2)]
+    return (*x, *f)
+
+
+def test_cost_volume_matches_direct_loop(rng):
+    """vol[b, u, d] = <f_ref[b, u], f_tgt[b, u + d]> / sqrt(C), zero where u + d leaves the grid;
+    displacements are ordered row-major over (dy, dx) in {-r..r}^2."""
+    B, n, C, r = 2, 5, 3, 2
+    a = rng.normal(size=(B, n, n, C)).astype(np.float32)
+    b = rng.normal(size=(B, n, n, C)).astype(np.float32)
+    expected = np.zeros((B, n, n, (2 * r + 1) ** 2), np.float32)
+    for i in range(n):
+        for j in range(n):
+            for k, (di, dj) in enumerate((di, dj) for di in range(-r, r + 1) for dj in range(-r, r + 1)):
+                if 0 <= i + di < n and 0 <= j + dj < n:
+                    expected[:, i, j, k] = np.sum(a[:, i, j] * b[:, i + di, j + dj], -1) / np.sqrt(C)
+    got = jax.jit(cost_volume, static_argnums=2)(jnp.asarray(a), jnp.asarray(b), r)
+    np.testing.assert_allclose(np.asarray(got), expected, rtol=1e-5, atol=1e-5)
+
+
+VARIANTS = [("triplet", "anisotropic"), ("two", "anisotropic"), ("triplet", "isotropic"), ("triplet", "none")]
+
+
+@pytest.mark.parametrize("patches,weights", VARIANTS)
+def test_shapes(rng, patches, weights):
+    model, params, apply = _model(patches, weights)
+    out = apply(params, *_inputs(rng))
+    assert isinstance(out, RefinerOutput)
+    assert out.offset.shape == (5, 2) and out.raw.shape == (5, 3)
+    assert out.W.shape == (5, 2, 2) and out.scale.shape == (5,)
+    assert all(a.dtype == jnp.float32 for a in out)
+    assert all(np.all(np.isfinite(np.asarray(a))) for a in out)
+
+
+def test_per_example_call_matches_batched(rng):
+    """One track without a batch axis gives the same numbers as its row of a batched call."""
+    _, params, apply = _model("triplet", "anisotropic")
+    args = _inputs(rng)
+    out = apply(params, *args)
+    one = apply(params, *(a[2] for a in args))
+    assert one.offset.shape == (2,) and one.W.shape == (2, 2) and one.scale.shape == ()
+    for a, b in zip(one, out):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b[2]), rtol=1e-5, atol=1e-5)
+
+
+def test_untrained_refiner_is_neutral(rng):
+    """Zero-initialised heads: offset 0 and W = s R diag(1/2, 1/2) R^T = I/2 with s = 1."""
+    model, params = init_refiner(jax.random.key(3))
+    out = jax.jit(model.apply)(params, *_inputs(rng))
+    np.testing.assert_array_equal(np.asarray(out.offset), 0.0)
+    np.testing.assert_allclose(np.asarray(out.W), np.broadcast_to(0.5 * np.eye(2), (5, 2, 2)), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(out.scale), 1.0)
+
+
+def test_anisotropic_W_is_symmetric_positive_definite(rng):
+    """Eigenvalues of s R diag(beta, 1-beta) R^T are s*beta and s*(1-beta): positive, summing to s."""
+    _, params, apply = _model("triplet", "anisotropic")
+    out = apply(params, *_inputs(rng, (64,)))
+    W = np.asarray(out.W, np.float64)
+    np.testing.assert_allclose(W, np.swapaxes(W, -1, -2), atol=1e-6)
+    eig = np.linalg.eigvalsh(W)
+    assert np.all(eig > 0)
+    np.testing.assert_allclose(eig.sum(-1), np.asarray(out.scale), rtol=1e-5)
+    # The randomised head must make W genuinely anisotropic and input dependent.
+    assert np.ptp(eig[:, 1] / eig[:, 0]) > 1e-2
+
+
+def test_two_patch_variant_ignores_x0(rng):
+    """The two-patch ablation uses only (X_{j-1}, X_j); the triplet must depend on X0."""
+    x0, xp, xc, fc, fp = _inputs(rng)
+    other_x0 = jnp.asarray(rng.random(x0.shape).astype(np.float32))
+    _, params, apply = _model("two", "anisotropic")
+    a, b = apply(params, x0, xp, xc, fc, fp), apply(params, other_x0, xp, xc, fc, fp)
+    for u, v in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+    _, params, apply = _model("triplet", "anisotropic")
+    a, b = apply(params, x0, xp, xc, fc, fp), apply(params, other_x0, xp, xc, fc, fp)
+    assert np.max(np.abs(np.asarray(a.offset) - np.asarray(b.offset))) > 1e-4
+
+
+def test_isotropic_and_none_weights(rng):
+    """isotropic: W = s I with s = weight_scale(s~); none: W = I and s = 1."""
+    args = _inputs(rng)
+    _, params, apply = _model("triplet", "isotropic")
+    out = apply(params, *args)
+    s = np.asarray(weight_scale(out.raw[:, 0]))
+    np.testing.assert_allclose(np.asarray(out.W), s[:, None, None] * np.eye(2), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(out.scale), s, rtol=1e-6)
+    assert np.ptp(s) > 1e-3
+    _, params, apply = _model("triplet", "none")
+    out = apply(params, *args)
+    np.testing.assert_array_equal(np.asarray(out.W), np.broadcast_to(np.eye(2), (5, 2, 2)))
+    np.testing.assert_array_equal(np.asarray(out.scale), 1.0)
+
+
+def test_gradients_are_finite(rng):
+    """Gradients w.r.t. parameters and patches are finite, including for a flat (textureless)
+    patch, where a plain standard deviation would have an infinite slope."""
+    model, params, _ = _model("triplet", "anisotropic")
+    x0, xp, xc, fc, fp = _inputs(rng)
+    xc = xc.at[0].set(0.5)  # flat current patch
+
+    def loss(params, xc):
+        out = model.apply(params, x0, xp, xc, fc, fp)
+        return jnp.sum(out.offset**2) + jnp.sum(out.W) + jnp.sum(out.raw)
+
+    gp, gx = jax.jit(jax.grad(loss, argnums=(0, 1)))(params, xc)
+    leaves = jax.tree.leaves(gp)
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in leaves)
+    assert np.all(np.isfinite(np.asarray(gx)))
+    # Both the shared encoder and the two heads receive signal.
+    for name in ("FeatEnc", "FlowDec_out", "ConfDec_out"):
+        assert any(np.any(np.asarray(g) != 0) for g in jax.tree.leaves(gp["params"][name])), name
+
+
+def _texture(rng, size=160, sigma=2.0):
+    """Smooth random texture in [0, 1]: blurred white noise (correlation length ~ sigma px)."""
+    img = cv2.GaussianBlur(rng.random((size, size)).astype(np.float32), (0, 0), sigma)
+    return (img - img.min()) / (img.max() - img.min())
+
+
+def _synthetic_tracks(rng, image, n, shift=3.0):
+    """A static scene: X0 at the true point p, X_{j-1} at p + (|e| <= 0.5 px), X_j at the coarse
+    guess p + e with e ~ U(-shift, shift)^2; the correct refinement offset is -e."""
+    p = rng.uniform(20, image.shape[0] - 21, (n, 2)).astype(np.float32)
+    e = rng.uniform(-shift, shift, (n, 2)).astype(np.float32)
+    e_prev = rng.uniform(-0.5, 0.5, (n, 2)).astype(np.float32)
+    img = jnp.asarray(image)
+    x0, _ = extract_patches(img, jnp.asarray(p))
+    xp, _ = extract_patches(img, jnp.asarray(p + e_prev))
+    xc, _ = extract_patches(img, jnp.asarray(p + e))
+    # Flow priors carry no information here: the offset must come from the patches.
+    fc, fp = (jnp.asarray(rng.normal(0, 3, (n, 2)).astype(np.float32)) for _ in range(2))
+    return (x0, xp, xc, fc, fp), jnp.asarray(-e)
+
+
+def test_short_training_learns_subpixel_offsets(rng):
+    """Adam on the L1 offset loss (the paper's L_offset) for 250 steps of 32 tracks drawn from two
+    textures; on a third, unseen texture the mean offset error must drop from that of the
+    coarse guess (~2.2 px for e ~ U(-3, 3)^2) to under a third of it (reached: ~0.45 px)."""
+    train = [_synthetic_tracks(rng, _texture(rng), 512) for _ in range(2)]
+    X = tuple(jnp.concatenate([t[0][i] for t in train]) for i in range(5))
+    Y = jnp.concatenate([t[1] for t in train])
+    X_test, Y_test = _synthetic_tracks(rng, _texture(rng), 256)
+
+    model, params = init_refiner(jax.random.key(0))
+    opt = optax.adam(3e-3)
+    state = opt.init(params)
+
+    def loss(params, idx):
+        out = model.apply(params, *(a[idx] for a in X))
+        return jnp.mean(jnp.abs(out.offset - Y[idx]))
+
+    @jax.jit
+    def step(params, state, idx):
+        value, grad = jax.value_and_grad(loss)(params, idx)
+        updates, state = opt.update(grad, state, params)
+        return optax.apply_updates(params, updates), state, value
+
+    @jax.jit
+    def test_error(params):
+        return jnp.mean(jnp.linalg.norm(model.apply(params, *X_test).offset - Y_test, axis=-1))
+
+    coarse_error = float(jnp.mean(jnp.linalg.norm(Y_test, axis=-1)))
+    assert float(test_error(params)) == pytest.approx(coarse_error)  # zero-initialised offset head
+    for idx in rng.integers(0, Y.shape[0], (250, 32)):
+        params, state, _ = step(params, state, jnp.asarray(idx))
+    final_error = float(test_error(params))
+    print(f"offset error on unseen texture: coarse {coarse_error:.3f} px -> refined {final_error:.3f} px")
+    assert np.isfinite(final_error)
+    assert final_error < coarse_error / 3, (coarse_error, final_error)

@@ -1,0 +1,67 @@
+"""Patch extraction against OpenCV's ``getRectSubPix`` (the oracle the convention is named after)."""
+
+from __future__ import annotations
+
+import cv2
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from kltnet_jax.ops import extract_patches
+
+
+def _cv_patches(image: np.ndarray, centres: np.ndarray, size: int) -> np.ndarray:
+    return np.stack([cv2.getRectSubPix(image, (size, size), (float(x), float(y))) for x, y in centres])
+
+
+@pytest.mark.parametrize("size", [31, 7])
+def test_matches_getrectsubpix_at_subpixel_positions(rng, size):
+    """Inside the image both are the same bilinear interpolation; outside, both replicate the
+    border, so the patches agree everywhere (float32 rounding only)."""
+    image = rng.random((60, 80)).astype(np.float32)
+    centres = np.stack([rng.uniform(-10, 90, 200), rng.uniform(-10, 70, 200)], -1).astype(np.float32)
+    patches, _ = extract_patches(jnp.asarray(image), jnp.asarray(centres), size=size)
+    assert patches.shape == (200, size, size) and patches.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(patches), _cv_patches(image, centres, size), atol=1e-4, rtol=0)
+
+
+def test_integer_centre_is_a_plain_crop(rng):
+    """At an integer centre no interpolation happens: the patch is image[y-15:y+16, x-15:x+16]."""
+    image = rng.random((50, 50)).astype(np.float32)
+    patches, valid = extract_patches(jnp.asarray(image), jnp.asarray([[20.0, 25.0]], jnp.float32))
+    np.testing.assert_array_equal(np.asarray(patches[0]), image[10:41, 5:36])
+    assert bool(valid[0])
+
+
+def test_validity_at_borders():
+    """A 31x31 patch centred at (x, y) is inside a W x H image iff 15 <= x <= W-16 and
+    15 <= y <= H-16 (pixel centres at integers); sub-pixel steps across each bound flip it."""
+    H, W = 40, 60
+    image = jnp.zeros((H, W), jnp.float32)
+    eps = 1e-3
+    cases = [
+        ((15.0, 20.0), True),
+        ((15.0 - eps, 20.0), False),
+        ((W - 16.0, 20.0), True),
+        ((W - 16.0 + eps, 20.0), False),
+        ((30.0, 15.0), True),
+        ((30.0, 15.0 - eps), False),
+        ((30.0, H - 16.0), True),
+        ((30.0, H - 16.0 + eps), False),
+        ((-100.0, 20.0), False),
+        ((30.0, 1e4), False),
+        ((float("nan"), 20.0), False),
+    ]
+    centres = jnp.asarray([c for c, _ in cases], jnp.float32)
+    _, valid = extract_patches(image, centres)
+    np.testing.assert_array_equal(np.asarray(valid), [v for _, v in cases])
+
+
+def test_rejects_bad_shapes():
+    # TypeError when the suite runs with jaxtyping's runtime checks, ValueError from the body.
+    with pytest.raises((ValueError, TypeError), match="image"):
+        extract_patches(jnp.zeros((10, 10, 3)), jnp.zeros((1, 2)))
+    with pytest.raises((ValueError, TypeError), match="centres"):
+        extract_patches(jnp.zeros((10, 10)), jnp.zeros((2,)))
+    with pytest.raises(ValueError, match="odd"):
+        extract_patches(jnp.zeros((10, 10)), jnp.zeros((1, 2)), size=4)

@@ -47,11 +47,13 @@ class Scene:
 
 @dataclasses.dataclass
 class _Builder:
+    period: float
+    """Mirrored-repeat period of the textures in texels (2 x texture size)."""
     quads: list[tuple] = dataclasses.field(default_factory=list)
 
     def add(self, o, eu, ev, two_sided, slot, tile, rng, shade=None):
         tiles = (np.linalg.norm(eu) / tile, np.linalg.norm(ev) / tile) if tile else (1.0, 1.0)
-        off = rng.uniform(0, 512, 2) if tile else np.zeros(2)
+        off = rng.uniform(0, self.period, 2) if tile else np.zeros(2)
         sh = rng.uniform(0.65, 1.1) if shade is None else shade
         self.quads.append((np.asarray(o, float), np.asarray(eu, float), np.asarray(ev, float),
                            two_sided, slot, tiles, off, sh))
@@ -118,7 +120,7 @@ def build_scene(cfg: SceneConfig, extent: np.ndarray, cam_positions: np.ndarray,
     def tile() -> float:
         return float(rng.uniform(*cfg.texture_tile))
 
-    b = _Builder()
+    b = _Builder(period=2.0 * S)
     walls = box_faces(np.zeros(3), extent, inward=True)
     for o, eu, ev in walls:
         b.add(o, eu, ev, False, slot(), tile(), rng)

@@ -33,8 +33,8 @@ VIEWS = 23
 
 # Linear solvers tried for the damped step (J^T J + damping I) d = J^T r on the whitened system.
 SOLVERS = {
+    "normal_lu": lambda: lx.Normal(lx.LU()),  # the library default
     "normal_cholesky": lambda: lx.Normal(lx.Cholesky()),
-    "normal_lu": lambda: lx.Normal(lx.LU()),
     "qr": lambda: lx.AutoLinearSolver(well_posed=None),  # optimistix's default for this descent
 }
 
@@ -55,9 +55,9 @@ def _problem(tracks: int, views: int, seed: int = 0):
     return f32(x), f32(R), f32(t), f32(W), jnp.asarray(mask)
 
 
-def _functions(linear_solver):
+def _functions(linear_solver, adjoint="unrolled"):
     def optx_point(x, R, t, W, m):
-        return triangulate(x, R, t, W, m, linear_solver=linear_solver)
+        return triangulate(x, R, t, W, m, linear_solver=linear_solver, adjoint=adjoint)
 
     return optx_point
 
@@ -99,7 +99,7 @@ def run(quick: bool = False) -> list[Row]:
     rows += measured
     rows += _measure("forward_grad.hand_loop", _loss_grad(_ref_point), grad_args, tracks, repeats, None, size)[0]
     compiled_fwd = {}
-    solvers = {"normal_cholesky": SOLVERS["normal_cholesky"]} if quick else SOLVERS
+    solvers = {"normal_lu": SOLVERS["normal_lu"]} if quick else SOLVERS
     for sname, make in solvers.items():
         fn = _functions(make())
         measured, compiled_fwd[sname] = _measure(
@@ -110,7 +110,15 @@ def run(quick: bool = False) -> list[Row]:
             f"forward_grad.optx[{sname}]", _loss_grad(fn), grad_args, tracks, repeats,
             "forward_grad.hand_loop", size,
         )[0]
+    if not quick:
+        # The same derivative through optimistix's RecursiveCheckpointAdjoint (while loop with
+        # checkpoints) instead of the written-out loop of adjoint="unrolled".
+        fn = _functions(SOLVERS["normal_lu"](), adjoint="checkpointed")
+        rows += _measure(
+            "forward_grad.optx[normal_lu,checkpointed]", _loss_grad(fn), grad_args, tracks, repeats,
+            "forward_grad.hand_loop", size,
+        )[0]
     # Agreement of the two paths on this problem (float32), so a fast wrong answer cannot pass.
-    diff = jnp.max(jnp.abs(compiled_fwd["normal_cholesky"](*fwd_args) - ref_fwd(*fwd_args)))
+    diff = jnp.max(jnp.abs(compiled_fwd["normal_lu"](*fwd_args) - ref_fwd(*fwd_args)))
     rows.append(Row(SECTION, "max_abs_diff_optx_vs_hand_loop", float(diff), "m", notes="float32"))
     return rows

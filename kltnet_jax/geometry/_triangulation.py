@@ -22,7 +22,10 @@ a fixed step, on the whitened residuals ``W_j^1/2 (x_j - Pi_j(P))``.  Two detail
   NaN < 1 is false).
 
 Adjoints.  ``"unrolled"`` (the default, the paper's solver) differentiates the finite sequence of
-updates; because the damping is fixed, a global scale of all ``W_j`` changes the result, which is
+updates (optimistix's loop written out step by step, :class:`UnrolledAdjoint`; ``"checkpointed"``
+is the same derivative through ``optx.RecursiveCheckpointAdjoint``, slower but with memory and
+compile time independent of the step count, and what ``"unrolled"`` falls back to beyond
+``UNROLL_MAX_STEPS``); because the damping is fixed, a global scale of all ``W_j`` changes the result, which is
 what makes the scale of the predicted weights learnable:
 ``sum_j <dL/dW_j, W_j> = -damping dL/d(damping)``.  ``"implicit"`` differentiates the optimality
 condition of the minimiser (optimistix's ``ImplicitAdjoint``): memory-cheap, exact only at
@@ -51,7 +54,7 @@ from ._weights import sqrtm_psd_2x2
 # Depth (same unit as t) below which a view is treated as "not in front of the camera".
 MIN_DEPTH = 1e-4
 
-Adjoint = Literal["unrolled", "implicit"]
+Adjoint = Literal["unrolled", "implicit", "checkpointed"]
 
 
 class TriangulationResult(eqx.Module):
@@ -110,7 +113,7 @@ class FixedDampedGaussNewton(optx.AbstractGaussNewton):
     def __init__(
         self,
         damping: Float[Array, ""] | float,
-        linear_solver: lx.AbstractLinearSolver = lx.Normal(lx.Cholesky()),
+        linear_solver: lx.AbstractLinearSolver = lx.Normal(lx.LU()),
     ):
         self.rtol = 0.0
         self.atol = 0.0
@@ -195,13 +198,48 @@ def dlt(
     return jnp.where(ok, P, jax.lax.stop_gradient(P_fallback)), ok
 
 
+def _unrolled_while_loop(cond_fun, body_fun, init_val, *, max_steps: int):
+    """``while_loop`` with a static trip count, written out: every step is a plain traced step.
+
+    Same semantics as optimistix's loop (a step only takes effect while ``cond_fun`` holds), so
+    reverse mode differentiates the finite sequence directly, without the checkpoint buffers and
+    dynamic indexing of a checkpointed while loop, and XLA can drop the last step's unused descent.
+    """
+    carry = init_val
+    for _ in range(max_steps):
+        keep_going = cond_fun(carry)
+        new = body_fun(carry)
+        carry = jax.tree.map(lambda a, b: jnp.where(keep_going, a, b), new, carry)
+    return carry
+
+
+class UnrolledAdjoint(optx.AbstractAdjoint):
+    """Differentiate through optimistix's own iterates, with the solver loop unrolled in Python.
+
+    The derivative is the one ``optx.RecursiveCheckpointAdjoint`` computes; the cost differs: for
+    the two or three steps of the paper's solver this is several times faster under ``vmap``
+    (measured in ``kltnet bench triangulation``).  Needs a static ``max_steps``.
+    """
+
+    def apply(self, primal_fn, rewrite_fn, inputs, tags):
+        del rewrite_fn, tags
+        return primal_fn(inputs + (_unrolled_while_loop,))
+
+
+# Up to this many solver steps "unrolled" writes the loop out; beyond, it checkpoints (same
+# derivative, compile time independent of the step count).
+UNROLL_MAX_STEPS = 8
+
+
 def _make_adjoint(adjoint: Adjoint, iterations: int) -> optx.AbstractAdjoint:
-    if adjoint == "unrolled":
+    if adjoint == "unrolled" and iterations + 1 <= UNROLL_MAX_STEPS:
+        return UnrolledAdjoint()
+    if adjoint in ("unrolled", "checkpointed"):
         return optx.RecursiveCheckpointAdjoint(checkpoints=iterations + 1)
     if adjoint == "implicit":
         # Pseudo-inverse in the cotangent solve: zero weights make the Hessian singular.
         return optx.ImplicitAdjoint(linear_solver=lx.AutoLinearSolver(well_posed=False))
-    raise ValueError(f"adjoint must be 'unrolled' or 'implicit', got {adjoint!r}")
+    raise ValueError(f"adjoint must be 'unrolled', 'implicit' or 'checkpointed', got {adjoint!r}")
 
 
 def _normal_matrix(P, args):
@@ -238,7 +276,7 @@ def _solve_one(
     else:
         adj = _make_adjoint(adjoint, iterations)
         # The minimiser does not depend on the damping; the implicit adjoint cannot see it.
-        solver_damping = damping if adjoint == "unrolled" else jax.lax.stop_gradient(damping)
+        solver_damping = jax.lax.stop_gradient(damping) if adjoint == "implicit" else damping
         sol = optx.least_squares(
             whitened_residuals,
             FixedDampedGaussNewton(solver_damping, linear_solver),
@@ -321,8 +359,10 @@ def _validate(x, R, t, W, mask, iterations, damping, adjoint):
         d = np.asarray(damping)
         if d.shape != () or not np.isfinite(d) or d <= 0:
             raise ValueError(f"triangulate: damping must be a finite positive scalar, got {damping!r}")
-    if adjoint not in ("unrolled", "implicit"):
-        raise ValueError(f"triangulate: adjoint must be 'unrolled' or 'implicit', got {adjoint!r}")
+    if adjoint not in ("unrolled", "implicit", "checkpointed"):
+        raise ValueError(
+            f"triangulate: adjoint must be 'unrolled', 'implicit' or 'checkpointed', got {adjoint!r}"
+        )
 
 
 @eqx.filter_jit
@@ -348,7 +388,7 @@ def triangulate_result(
     damping: float | Float[Array, ""] = 0.1,
     adjoint: Adjoint = "unrolled",
     dlt_gradient: bool = False,
-    linear_solver: lx.AbstractLinearSolver = lx.Normal(lx.Cholesky()),
+    linear_solver: lx.AbstractLinearSolver = lx.Normal(lx.LU()),
 ) -> TriangulationResult:
     """Triangulate tracks and return the point with diagnostics (see :class:`TriangulationResult`).
 
@@ -359,7 +399,9 @@ def triangulate_result(
     fixed ``lambda`` of the normal matrix ``sum_j J_j^T W_j J_j + lambda I``.  ``adjoint`` selects
     how gradients are computed (module docstring).  ``dlt_gradient`` lets gradients flow through the
     DLT initialisation (stopped by default).  ``linear_solver`` solves the damped least-squares
-    system of each step; the default forms the 3x3 normal equations and uses Cholesky.
+    system of each step; the default forms the 3x3 normal equations ``J^T J + damping I`` and
+    solves them by LU (measured fastest for forward+gradient; ``lx.Normal(lx.Cholesky())`` gives the
+    same numbers but its differentiated solve was several times slower under ``vmap`` on CPU).
 
     Raises ``ValueError`` naming the argument for wrong shapes, mismatched view counts,
     non-finite poses (when concrete) and bad options -- before anything is traced.
@@ -397,7 +439,7 @@ def triangulate(
     damping: float | Float[Array, ""] = 0.1,
     adjoint: Adjoint = "unrolled",
     dlt_gradient: bool = False,
-    linear_solver: lx.AbstractLinearSolver = lx.Normal(lx.Cholesky()),
+    linear_solver: lx.AbstractLinearSolver = lx.Normal(lx.LU()),
 ) -> Float[Array, "*batch 3"]:
     """The refined point ``P*`` ``(..., 3)``; arguments as :func:`triangulate_result`.
 

@@ -278,6 +278,9 @@ def test_scale_identity_unrolled(x64, rng, scenes):
     lhs = float(np.sum(np.asarray(gW) * W))
     np.testing.assert_allclose(lhs, -d * float(gd), rtol=1e-8)
     assert abs(lhs) > 1e-3 * float(np.linalg.norm(gW) * np.linalg.norm(W))
+    # The written-out loop and optimistix's checkpointed while loop give the same derivative.
+    for g, g_ckpt in zip((gW, gd), _grad(x, W, d, R, t, m, target, adjoint="checkpointed")[1:]):
+        np.testing.assert_allclose(g, g_ckpt, rtol=1e-10, atol=1e-14)
 
 
 def test_implicit_adjoint_at_convergence_is_scale_blind(x64, rng, scenes):

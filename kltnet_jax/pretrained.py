@@ -1,0 +1,110 @@
+"""Loading trained weights: the files shipped in ``kltnet_jax/weights/`` or any exported run.
+
+Weights are ``save_params`` exports (a flax msgpack file and a JSON sidecar holding the model
+config, the command and data seed that made them, the training time and the machine).  Nothing is
+downloaded.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from kltnet_jax.models import CoarseFlowConfig, CoarseFlowNet, RefinerConfig, TriPatchRefiner
+
+WEIGHTS_DIR = Path(__file__).parent / "weights"
+SHIPPED = {
+    "coarse_flow": WEIGHTS_DIR / "coarse_flow.msgpack",
+    "refiner": WEIGHTS_DIR / "refiner_tri_aniso.msgpack",
+    "refiner_fixed": WEIGHTS_DIR / "refiner_fixed.msgpack",
+}
+
+
+def _config_from(cls, d: dict[str, Any]):
+    fields = {f.name for f in dataclasses.fields(cls)}
+    d = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in fields}
+    return cls(**d)
+
+
+def read_weights(path: str | Path) -> tuple[Any, dict[str, Any]]:
+    """Parameters and metadata of an exported weights file; a clear error when it is missing."""
+    from kltnet_jax.train._checkpoint import load_params, read_params_metadata
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(
+            f"weights file {path} not found; shipped weights live in {WEIGHTS_DIR} "
+            "(see kltnet_jax/weights/README.md for the commands that make them)"
+        )
+    return load_params(path), read_params_metadata(path)
+
+
+def load_coarse_flow(path: str | Path | None = None) -> tuple[CoarseFlowNet, Any, dict[str, Any]]:
+    params, meta = read_weights(path or SHIPPED["coarse_flow"])
+    return CoarseFlowNet(_config_from(CoarseFlowConfig, meta["model_config"])), params, meta
+
+
+def load_refiner(path: str | Path | None = None) -> tuple[TriPatchRefiner, Any, dict[str, Any]]:
+    params, meta = read_weights(path or SHIPPED["refiner"])
+    return TriPatchRefiner(_config_from(RefinerConfig, meta["model_config"])), params, meta
+
+
+def pad_to_multiple(image: jax.Array, m: int) -> jax.Array:
+    """Pad ``(..., H, W)`` at the bottom/right by edge replication to multiples of ``m``: pixel
+    coordinates of the original image are unchanged."""
+    H, W = image.shape[-2:]
+    ph, pw = (-H) % m, (-W) % m
+    if ph == 0 and pw == 0:
+        return image
+    pad = [(0, 0)] * (image.ndim - 2) + [(0, ph), (0, pw)]
+    return jnp.pad(image, pad, mode="edge")
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowPredictor:
+    """Frozen CoarseFlowNet for grayscale full-resolution frames ``(H, W)`` float32 in [0, 1].
+
+    :meth:`pair_flow` returns the flow from the first to the second frame at 1/4 resolution in
+    1/4-resolution pixels, ``(ceil16(H)/4, ceil16(W)/4, 2)`` (frames are edge-padded to multiples
+    of 16, which leaves pixel coordinates unchanged).
+    """
+
+    model: CoarseFlowNet
+    params: Any
+
+    @classmethod
+    def load(cls, path: str | Path | None = None) -> "FlowPredictor":
+        model, params, _ = load_coarse_flow(path)
+        return cls(model, params)
+
+    @functools.cached_property
+    def _pair(self):
+        stride = self.model.config.stride
+
+        @jax.jit
+        def f(params, a, b):
+            a, b = pad_to_multiple(a, stride)[None], pad_to_multiple(b, stride)[None]
+            out = self.model.apply(params, a, b, upsample="last")
+            return out.flows[-1, 0]
+
+        return f
+
+    def pair_flow(self, gray0: np.ndarray, gray1: np.ndarray) -> jax.Array:
+        return self._pair(self.params, jnp.asarray(gray0, jnp.float32), jnp.asarray(gray1, jnp.float32))
+
+    def encode(self, gray: jax.Array) -> jax.Array:
+        """FEN features of one padded frame (for reuse across the two pairs it belongs to)."""
+        return self.model.apply(self.params, pad_to_multiple(gray, self.model.config.stride)[None], method=CoarseFlowNet.encode)
+
+    def context(self, gray: jax.Array):
+        return self.model.apply(self.params, pad_to_multiple(gray, self.model.config.stride)[None], method=CoarseFlowNet.context)
+
+    def decode(self, feat1, feat2, hidden, ctx) -> jax.Array:
+        out = self.model.apply(self.params, feat1, feat2, hidden, ctx, upsample="last", method=CoarseFlowNet.decode)
+        return out.flows[-1, 0]

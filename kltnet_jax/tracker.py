@@ -1,0 +1,289 @@
+"""The KLTNet tracker: offline ``track(frames, points0)`` and the online ``init``/``step`` API a VIO
+front end calls.
+
+Conventions: frames are ``uint8`` ``(H, W)`` or ``(H, W, 3)`` RGB; positions are ``(x, y)`` pixels
+with pixel centres at integers.  The confidence weights returned are the refiner's W (for
+residuals in normalised image coordinates, as learned through triangulation) divided by the
+median scale measured on the training set, so ``trace(W) ~ 1`` for a typical observation of the
+anisotropic model.  A track is dropped when its patch leaves the image or its normalised scale
+falls below ``TrackerConfig.min_scale``; the online tracker refills free slots with new GFTT
+features away from existing tracks (a min-distance mask, as VINS-Mono does).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from kltnet_jax._track_result import TrackResult
+from kltnet_jax.models import RefinerConfig, TriPatchRefiner, refine_sequence, sparse_flow
+from kltnet_jax.ops import extract_patches
+from kltnet_jax.pretrained import SHIPPED, FlowPredictor, load_refiner, pad_to_multiple
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackerConfig:
+    """Online/offline tracking settings."""
+
+    capacity: int = 150
+    """Track slots (VINS-Mono's MAX_CNT); one compiled step serves every frame."""
+    min_distance: int = 30
+    """Minimum pixel distance between features at (re)detection (VINS-Mono's MIN_DIST)."""
+    quality_level: float = 0.01
+    """GFTT quality level (VINS-Mono: 0.01)."""
+    min_scale: float = 0.05
+    """Drop an observation whose scale s divided by the training median is below this."""
+    redetect: bool = True
+    """Online: fill free slots with new features each frame."""
+
+
+def to_gray(frame: np.ndarray | jax.Array) -> jax.Array:
+    """``uint8 (..., H, W[, 3])`` -> float32 ``(..., H, W)`` in [0, 1] (BT.601 luma)."""
+    f = jnp.asarray(frame).astype(jnp.float32) / 255.0
+    if f.shape[-1] == 3 and f.ndim >= 3:
+        f = f @ jnp.asarray([0.299, 0.587, 0.114], jnp.float32)
+    return f
+
+
+def _check_frames(frames: np.ndarray, single: bool = False) -> np.ndarray:
+    frames = np.asarray(frames)
+    if frames.dtype != np.uint8:
+        raise ValueError(f"frames must be uint8, got {frames.dtype}")
+    nd = frames.ndim - (0 if single else 1)
+    if nd not in (2, 3) or (nd == 3 and frames.shape[-1] != 3):
+        want = "(H, W) or (H, W, 3)" if single else "(T, H, W) or (T, H, W, 3)"
+        raise ValueError(f"frames must be {want}, got {frames.shape}")
+    return frames
+
+
+class TrackerState(NamedTuple):
+    """Everything the online tracker carries between frames (device arrays, fixed capacity)."""
+
+    gray: jax.Array  # (H, W) float32 previous frame
+    feat: jax.Array  # CoarseFlowNet features of the previous frame
+    hidden: jax.Array  # its context (initial hidden state)
+    ctx: jax.Array  # its context features
+    positions: jax.Array  # (C, 2)
+    prev_positions: jax.Array  # (C, 2) p_{j-2} for the motion prior
+    x0: jax.Array  # (C, r, r) reference patches, fixed at birth
+    alive: jax.Array  # (C,) bool
+    ids: jax.Array  # (C,) int32, -1 for an empty slot
+    next_id: int
+    frame_index: int
+
+
+class TrackerOutput(NamedTuple):
+    """Per-slot outputs of one frame (``C`` = capacity)."""
+
+    ids: np.ndarray  # (C,) int32; -1 for empty slots
+    positions: np.ndarray  # (C, 2) float32
+    weights: np.ndarray  # (C, 2, 2) normalised W
+    valid: np.ndarray  # (C,) bool
+    new: np.ndarray  # (C,) bool: born in this frame (position is the detection)
+
+
+class Tracker:
+    """KLTNet: frozen CoarseFlowNet + TriPatchRefiner."""
+
+    def __init__(
+        self,
+        flow: FlowPredictor,
+        refiner: TriPatchRefiner,
+        refiner_params: Any,
+        median_scale: float = 1.0,
+        config: TrackerConfig = TrackerConfig(),
+    ):
+        self.flow = flow
+        self.refiner = refiner
+        self.refiner_params = refiner_params
+        self.median_scale = float(median_scale)
+        self.config = config
+        self._shape: tuple[int, int] | None = None
+        self._build()
+
+    @classmethod
+    def pretrained(cls, refiner: str = "refiner", config: TrackerConfig = TrackerConfig()) -> "Tracker":
+        """The weights shipped in the package (no download): ``refiner`` is ``"refiner"`` (the
+        paper's anisotropic, triangulation-supervised model) or ``"refiner_fixed"`` (W = I)."""
+        return cls.from_files(None, SHIPPED[refiner], config)
+
+    @classmethod
+    def from_files(cls, flow_path, refiner_path, config: TrackerConfig = TrackerConfig()) -> "Tracker":
+        flow = FlowPredictor.load(flow_path)
+        model, params, meta = load_refiner(refiner_path)
+        return cls(flow, model, params, meta.get("median_scale", 1.0), config)
+
+    @property
+    def patch_size(self) -> int:
+        return self.refiner.config.patch_size
+
+    # -----------------------------------------------------------------------------------------
+    # compiled pieces
+
+    def _build(self):
+        flow, model, r = self.flow, self.refiner, self.patch_size
+        med = self.median_scale
+        fparams = flow.params
+
+        def encode_ctx(params, gray):
+            feat = flow.model.apply(params, pad_to_multiple(gray, flow.model.config.stride)[None], method=type(flow.model).encode)
+            hidden, ctx = flow.model.apply(params, pad_to_multiple(gray, flow.model.config.stride)[None], method=type(flow.model).context)
+            return feat, hidden, ctx
+
+        def flows_for(params, grays):
+            feat0, h0, c0 = encode_ctx(params, grays[0])
+
+            def body(carry, gray):
+                feat, hidden, ctx = carry
+                f1, h1, c1 = encode_ctx(params, gray)
+                out = flow.model.apply(params, feat, f1, hidden, ctx, upsample="last", method=type(flow.model).decode)
+                return (f1, h1, c1), out.flows[-1, 0]
+
+            _, flows = jax.lax.scan(body, (feat0, h0, c0), grays[1:])
+            return flows
+
+        def offline(fp, rp, frames_u8, points0):
+            grays = to_gray(frames_u8)
+            flows = flows_for(fp, grays)
+            u = refine_sequence(lambda *a: model.apply(rp, *a), grays, flows, points0, patch_size=r)
+            ok = u.patch_valid & (u.scale / med >= self.config.min_scale)
+            return u.positions, ok, u.W / med
+
+        self._offline = jax.jit(offline)
+
+        def step(fp, rp, state: TrackerState, frame_u8):
+            gray = to_gray(frame_u8)
+            f1, h1, c1 = encode_ctx(fp, gray)
+            out = flow.model.apply(fp, state.feat, f1, state.hidden, state.ctx, upsample="last", method=type(flow.model).decode)
+            flow_q = out.flows[-1, 0]
+            p_prev = state.positions
+            f_coarse = sparse_flow(flow_q, p_prev, scale=flow.model.config.downsample)
+            p_coarse = p_prev + f_coarse
+            x_prev, ok_prev = extract_patches(state.gray, p_prev, r)
+            x_cur, ok_cur = extract_patches(gray, p_coarse, r)
+            res = model.apply(rp, state.x0, x_prev, x_cur, f_coarse, p_prev - state.prev_positions)
+            p = p_coarse + res.offset
+            alive = state.alive & ok_prev & ok_cur & (res.scale / med >= self.config.min_scale)
+            _, inside = extract_patches(gray, p, r)
+            alive = alive & inside
+            return (gray, f1, h1, c1, p, p_prev, alive), res.W / med
+
+        self._step = jax.jit(step)
+
+        def spawn(gray, x0, positions, prev_positions, alive, new_pos, new_mask):
+            x0_new, _ = extract_patches(gray, new_pos, r)
+            m = new_mask
+            return (
+                jnp.where(m[:, None, None], x0_new, x0),
+                jnp.where(m[:, None], new_pos, positions),
+                jnp.where(m[:, None], new_pos, prev_positions),
+                alive | m,
+            )
+
+        self._spawn = jax.jit(spawn)
+        self._encode = jax.jit(encode_ctx)
+        self._fparams = fparams
+
+    # -----------------------------------------------------------------------------------------
+    # offline
+
+    def track(self, frames: np.ndarray, points0: np.ndarray) -> TrackResult:
+        """Track ``points0 (P, 2)`` through ``frames (T, H, W[, 3]) uint8`` without redetection."""
+        frames = _check_frames(frames)
+        points0 = np.asarray(points0, np.float32)
+        if points0.ndim != 2 or points0.shape[1] != 2:
+            raise ValueError(f"points0 must be (P, 2), got {points0.shape}")
+        T, H, W = frames.shape[:3]
+        if not np.all(np.isfinite(points0)) or np.any(points0 < 0) or np.any(points0[:, 0] > W - 1) or np.any(points0[:, 1] > H - 1):
+            raise ValueError(f"points0 must be finite and inside the {W}x{H} image")
+        P = len(points0)
+        tracks = np.zeros((T, P, 2), np.float32)
+        valid = np.zeros((T, P), bool)
+        weights = np.broadcast_to(np.eye(2, dtype=np.float32), (T, P, 2, 2)).copy()
+        tracks[0], valid[0] = points0, True
+        if T > 1 and P > 0:
+            pos, ok, Wn = self._offline(self._fparams, self.refiner_params, jnp.asarray(frames), jnp.asarray(points0))
+            tracks[1:] = np.asarray(pos)
+            valid[1:] = np.cumprod(np.asarray(ok), axis=0).astype(bool)
+            weights[1:] = np.asarray(Wn)
+        return TrackResult(tracks=tracks, valid=valid, weights=weights)
+
+    # -----------------------------------------------------------------------------------------
+    # online
+
+    def _detect(self, gray_u8: np.ndarray, positions: np.ndarray, alive: np.ndarray, n: int) -> np.ndarray:
+        if n <= 0:
+            return np.zeros((0, 2), np.float32)
+        H, W = gray_u8.shape
+        mask = np.full((H, W), 255, np.uint8)
+        margin = (self.patch_size - 1) // 2 + 1
+        mask[:margin], mask[-margin:], mask[:, :margin], mask[:, -margin:] = 0, 0, 0, 0
+        for x, y in positions[alive]:
+            cv2.circle(mask, (int(round(x)), int(round(y))), self.config.min_distance, 0, -1)
+        pts = cv2.goodFeaturesToTrack(gray_u8, n, self.config.quality_level, self.config.min_distance, mask=mask)
+        return np.zeros((0, 2), np.float32) if pts is None else pts.reshape(-1, 2).astype(np.float32)
+
+    def _fill(self, state: TrackerState, frame_u8: np.ndarray) -> tuple[TrackerState, np.ndarray]:
+        alive = np.asarray(state.alive)
+        positions = np.asarray(state.positions)
+        gray_u8 = cv2.cvtColor(frame_u8, cv2.COLOR_RGB2GRAY) if frame_u8.ndim == 3 else frame_u8
+        free = np.flatnonzero(~alive)
+        pts = self._detect(gray_u8, positions, alive, len(free))
+        C = self.config.capacity
+        new_mask = np.zeros(C, bool)
+        new_pos = np.zeros((C, 2), np.float32)
+        ids = np.asarray(state.ids).copy()
+        slots = free[: len(pts)]
+        new_mask[slots] = True
+        new_pos[slots] = pts[: len(slots)]
+        ids[slots] = state.next_id + np.arange(len(slots), dtype=np.int32)
+        x0, pos, prev, alive_j = self._spawn(state.gray, state.x0, state.positions, state.prev_positions, state.alive, jnp.asarray(new_pos), jnp.asarray(new_mask))
+        state = state._replace(x0=x0, positions=pos, prev_positions=prev, alive=alive_j, ids=jnp.asarray(ids), next_id=state.next_id + len(slots))
+        return state, new_mask
+
+    def _check_online_frame(self, frame) -> np.ndarray:
+        frame = _check_frames(frame, single=True)
+        if self._shape is not None and frame.shape[:2] != self._shape:
+            raise ValueError(f"frame size {frame.shape[1]}x{frame.shape[0]} differs from the sequence's {self._shape[1]}x{self._shape[0]}")
+        return frame
+
+    def _output(self, state: TrackerState, W, new: np.ndarray) -> TrackerOutput:
+        valid = np.asarray(state.alive)
+        ids = np.where(valid, np.asarray(state.ids), -1).astype(np.int32)
+        return TrackerOutput(ids, np.asarray(state.positions), np.asarray(W), valid, new & valid)
+
+    def init(self, frame: np.ndarray) -> tuple[TrackerState, TrackerOutput]:
+        """Start a sequence on its first frame: detect up to ``capacity`` features."""
+        self._shape = None
+        frame = self._check_online_frame(frame)
+        self._shape = frame.shape[:2]
+        gray = to_gray(frame)
+        feat, hidden, ctx = self._encode(self._fparams, gray)
+        C, r = self.config.capacity, self.patch_size
+        state = TrackerState(
+            gray, feat, hidden, ctx,
+            jnp.zeros((C, 2), jnp.float32), jnp.zeros((C, 2), jnp.float32),
+            jnp.zeros((C, r, r), jnp.float32), jnp.zeros((C,), bool),
+            jnp.full((C,), -1, jnp.int32), 0, 0,
+        )
+        state, new = self._fill(state, frame)
+        W = np.broadcast_to(np.eye(2, dtype=np.float32), (C, 2, 2))
+        return state, self._output(state, W, new)
+
+    def step(self, state: TrackerState, frame: np.ndarray) -> tuple[TrackerState, TrackerOutput]:
+        """Track every live slot into ``frame``; then (if enabled) refill free slots."""
+        frame = self._check_online_frame(frame)
+        (gray, f1, h1, c1, p, p_prev, alive), W = self._step(self._fparams, self.refiner_params, state, jnp.asarray(frame))
+        state = state._replace(gray=gray, feat=f1, hidden=h1, ctx=c1, positions=p, prev_positions=p_prev, alive=alive, frame_index=state.frame_index + 1)
+        # Slots that died this frame lose their id before anything is born in them.
+        state = state._replace(ids=jnp.where(alive, state.ids, -1))
+        new = np.zeros(self.config.capacity, bool)
+        if self.config.redetect:
+            state, new = self._fill(state, frame)
+        W = np.where(new[:, None, None], np.eye(2, dtype=np.float32), np.asarray(W))
+        return state, self._output(state, W, new)

@@ -11,13 +11,12 @@ import dataclasses
 import importlib
 import sys
 from pathlib import Path
-from typing import Literal
-
 import tyro
 
 # Benchmark sections: name -> module exposing ``run(quick: bool) -> list[Row]``.
 BENCH_SECTIONS: dict[str, str] = {
     "triangulation": "kltnet_jax.bench.triangulation",
+    "flow": "kltnet_jax.bench.flow",
     "data_gen": "kltnet_jax.bench.data_gen",
 }
 
@@ -64,7 +63,25 @@ def _bench_main(argv: list[str]) -> None:
 # Subcommands: name -> (module, function taking argv, one-line help).
 COMMANDS: dict[str, tuple[str, str, str]] = {
     "bench": ("kltnet_jax.cli", "_bench_main", "benchmarks: prints a table, writes JSON"),
+    "train-flow": ("kltnet_jax.cli", "_train_flow_main", "stage 1: train CoarseFlowNet"),
+    "train-refiner": ("kltnet_jax.cli", "_train_refiner_main", "stage 2: train TriPatchRefiner"),
 }
+
+
+def _train_flow_main(argv: list[str]) -> None:
+    from kltnet_jax.train.flow import FlowTrainConfig, train_flow
+
+    cfg = tyro.cli(FlowTrainConfig, args=argv, prog="kltnet train-flow")
+    res = train_flow(cfg)
+    print(f"trained {res.steps_run} steps in {res.wall_time_s:.0f} s; weights: {cfg.workdir / 'coarse_flow.msgpack'}")
+
+
+def _train_refiner_main(argv: list[str]) -> None:
+    from kltnet_jax.train.refiner import RefinerTrainConfig, train_refiner
+
+    cfg = tyro.cli(RefinerTrainConfig, args=argv, prog="kltnet train-refiner")
+    res = train_refiner(cfg)
+    print(f"trained {res.steps_run} steps in {res.wall_time_s:.0f} s; weights: {cfg.workdir / 'refiner.msgpack'}")
 
 
 def main(argv: list[str] | None = None) -> None:

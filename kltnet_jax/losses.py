@@ -96,3 +96,31 @@ def epe(
     pos = sq > 0
     norm = jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
     return _masked_mean(norm, mask)
+
+
+# ---------------------------------------------------------------------------------------------
+# Stage 2 (TriPatchRefiner).  The triangulation loss lives beside the solver in
+# ``kltnet_jax.geometry.triangulation_loss``.
+
+
+def offset_l1(
+    offset: Float[Array, "*s 2"], target: Float[Array, "*s 2"], mask: Bool[Array, "*s"]
+) -> Float[Array, ""]:
+    """The paper's L_offset: mean over masked observations of ``|target - offset|_1`` with
+    ``target = p_gt - p_coarse`` (full-resolution pixels; the L1 norm sums x and y)."""
+    target = jnp.where(mask[..., None], target, 0.0)  # masked GT may be NaN (behind the camera)
+    return _masked_mean(jnp.sum(jnp.abs(target - offset), axis=-1), mask)
+
+
+def gaussian_nll(
+    residual: Float[Array, "*s 2"], W: Float[Array, "*s 2 2"], mask: Bool[Array, "*s"]
+) -> Float[Array, ""]:
+    """Reprojection NLL baseline (paper R3/R4): ``0.5 r^T W r - 0.5 log det W`` per observation,
+    up to ``log 2 pi``, with ``r = p_gt - p`` in pixels and W the predicted precision; mean over
+    masked observations.  ``log det`` is taken of the symmetric 2x2 directly (clamped at a tiny
+    positive value, so a degenerate W gives a large but finite loss)."""
+    r = jnp.where(mask[..., None], residual, 0.0)
+    quad = jnp.einsum("...i,...ij,...j->...", r, W, r)
+    det = W[..., 0, 0] * W[..., 1, 1] - W[..., 0, 1] * W[..., 1, 0]
+    logdet = jnp.log(jnp.maximum(det, 1e-30))
+    return _masked_mean(0.5 * quad - 0.5 * logdet, mask)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from kltnet_jax.losses import epe, mol_loss
 
@@ -42,7 +43,8 @@ def test_matches_direct_formula(x64, rng):
     gt[0, 0, 0] = (500.0, 0.0)  # beyond max_flow: masked
     mols[1, 0, 1, 2] = 15.0  # above the log-b clamp
     mols[1, 0, 2, 2] = -4.0  # below it
-    got = mol_loss(jnp.asarray(flows), jnp.asarray(mols), jnp.asarray(gt), jnp.asarray(valid), gamma=0.85, max_flow=400.0)
+    args = (jnp.asarray(a) for a in (flows, mols, gt, valid))
+    got = mol_loss(*args, gamma=0.85, max_flow=400.0)
     want = _direct_mol(flows, mols, gt, valid, 0.85, 400.0)
     np.testing.assert_allclose(float(got), want, rtol=1e-12)
 
@@ -60,7 +62,8 @@ def test_mask_honoured(rng):
     # Pixels with |gt| >= max_flow are dropped as if invalid.
     big = gt.at[0, 1, 1].set(jnp.array([0.0, 450.0]))
     v2 = valid.at[0, 1, 1].set(False)
-    np.testing.assert_allclose(float(mol_loss(flows, mols, big, valid)), float(mol_loss(flows, mols, gt, v2)), rtol=1e-6)
+    got, want = mol_loss(flows, mols, big, valid), mol_loss(flows, mols, gt, v2)
+    np.testing.assert_allclose(float(got), float(want), rtol=1e-6)
     g = jax.grad(lambda f: mol_loss(f, mols, gt2, valid))(flows2)
     assert np.all(np.isfinite(np.asarray(g)))
     assert np.all(np.asarray(g)[:, np.asarray(inv)] == 0)
@@ -97,7 +100,8 @@ def test_loss_is_minimised_by_exact_sharp_prediction(rng):
     flows = jnp.asarray(gt[None], jnp.float32)
     sharp = jnp.asarray(mols, jnp.float32).at[..., 0].set(50.0).at[..., 1].set(-50.0)
     assert abs(float(mol_loss(flows, sharp, jnp.asarray(gt, jnp.float32), jnp.asarray(valid)))) < 1e-6
-    assert float(mol_loss(flows + 0.5, jnp.asarray(mols, jnp.float32), jnp.asarray(gt, jnp.float32), jnp.asarray(valid))) > 0
+    off = mol_loss(flows + 0.5, jnp.asarray(mols, jnp.float32), jnp.asarray(gt, jnp.float32), jnp.asarray(valid))
+    assert float(off) > 0
 
 
 def test_epe(x64, rng):
@@ -111,3 +115,32 @@ def test_epe(x64, rng):
     g = jax.grad(lambda p: epe(p, jnp.asarray(gt), jnp.asarray(valid)))(jnp.asarray(pred))
     assert np.all(np.isfinite(np.asarray(g)))
     assert float(epe(jnp.asarray(pred), jnp.asarray(gt), jnp.zeros(valid.shape, bool))) == 0.0
+
+
+# --- stage-2 losses -------------------------------------------------------------------------
+
+
+def test_offset_l1_hand_computed():
+    from kltnet_jax.losses import offset_l1
+
+    off = jnp.array([[1.0, 2.0], [0.0, 0.0], [5.0, 5.0]])
+    tgt = jnp.array([[0.5, 2.5], [1.0, -1.0], [jnp.nan, 0.0]])
+    mask = jnp.array([True, True, False])
+    # (0.5 + 0.5) and (1 + 1): mean 1.5; the NaN target is masked and must not leak.
+    assert float(offset_l1(off, tgt, mask)) == pytest.approx(1.5)
+    g = jax.grad(lambda o: offset_l1(o, tgt, mask))(off)
+    assert np.all(np.isfinite(np.asarray(g))) and np.all(np.asarray(g)[2] == 0)
+
+
+def test_gaussian_nll_matches_scipy(rng):
+    from scipy.stats import multivariate_normal
+
+    from kltnet_jax.geometry import weight_matrix
+    from kltnet_jax.losses import gaussian_nll
+
+    raw = rng.normal(size=(20, 3))
+    W = np.asarray(weight_matrix(jnp.asarray(raw, jnp.float32)), np.float64)
+    r = rng.normal(size=(20, 2))
+    want = np.mean([-multivariate_normal(np.zeros(2), np.linalg.inv(Wi)).logpdf(ri) - np.log(2 * np.pi) for Wi, ri in zip(W, r)])
+    got = gaussian_nll(jnp.asarray(r, jnp.float32), jnp.asarray(W, jnp.float32), jnp.ones(20, bool))
+    assert float(got) == pytest.approx(want, rel=1e-4, abs=1e-4)

@@ -15,7 +15,6 @@ import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from kltnet_jax.bench._report import Row, time_fn
 from kltnet_jax.models import CoarseFlowConfig, CoarseFlowNet, count_params
@@ -70,7 +69,9 @@ def run(quick: bool = False) -> list[Row]:
     h1, c1 = jax.jit(context)(params, img1)
     B, hh, ww, _ = f1.shape
     r = cfg.radius
-    corr = lambda a, b: jax.vmap(lambda x, y: correlation_pyramid(x, y, levels=cfg.levels, radius=r))(a, b)
+    corr = lambda a, b: jax.vmap(
+        lambda x, y: correlation_pyramid(x, y, levels=cfg.levels, radius=r, compute_dtype=cfg.corr_dtype)
+    )(a, b)
     pyr = jax.jit(corr)(f1, f2)
     ys, xs = jnp.meshgrid(jnp.arange(hh, dtype=jnp.float32), jnp.arange(ww, dtype=jnp.float32), indexing="ij")
     coords = jnp.stack([xs, ys], -1)[None] + 0.3

@@ -15,7 +15,7 @@ from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 
 def _xp(*arrays: Any):
@@ -26,8 +26,8 @@ def _xp(*arrays: Any):
 
 
 def pixel_to_normalized(
-    p: Float[Array, "... 2"], K: Float[Array, "3 3"]
-) -> Float[Array, "... 2"]:
+    p: Float[ArrayLike, "... 2"], K: Float[ArrayLike, "3 3"]
+) -> Float[ArrayLike, "... 2"]:
     """``x_n = K^-1 [u, v, 1]`` (first two entries) for pixels ``p = (u, v)``."""
     xp = _xp(p, K)
     fx, fy, cx, cy, skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
@@ -37,8 +37,8 @@ def pixel_to_normalized(
 
 
 def normalized_to_pixel(
-    x: Float[Array, "... 2"], K: Float[Array, "3 3"]
-) -> Float[Array, "... 2"]:
+    x: Float[ArrayLike, "... 2"], K: Float[ArrayLike, "3 3"]
+) -> Float[ArrayLike, "... 2"]:
     """Inverse of :func:`pixel_to_normalized`: ``K [x, y, 1]`` (first two entries)."""
     xp = _xp(x, K)
     u = K[0, 0] * x[..., 0] + K[0, 1] * x[..., 1] + K[0, 2]
@@ -46,15 +46,15 @@ def normalized_to_pixel(
     return xp.stack([u, v], axis=-1)
 
 
-def normalized_jacobian_scale(K: Float[Array, "3 3"]) -> Float[Array, "2"]:
+def normalized_jacobian_scale(K: Float[ArrayLike, "3 3"]) -> Float[ArrayLike, "2"]:
     """Pixels per normalised unit along x and y (``fx, fy``) for converting error magnitudes."""
     xp = _xp(K)
     return xp.stack([K[0, 0], K[1, 1]])
 
 
 def transform_points(
-    T: Float[Array, "*pose 4 4"], P: Float[Array, "... 3"]
-) -> Float[Array, "... 3"]:
+    T: Float[ArrayLike, "*pose 4 4"], P: Float[ArrayLike, "... 3"]
+) -> Float[ArrayLike, "... 3"]:
     """Apply a rigid transform ``T = [R t; 0 1]`` to points: ``R P + t``."""
     xp = _xp(T, P)
     R, t = T[..., :3, :3], T[..., :3, 3]
@@ -62,8 +62,8 @@ def transform_points(
 
 
 def project(
-    P: Float[Array, "... 3"], R: Float[Array, "... 3 3"], t: Float[Array, "... 3"]
-) -> tuple[Float[Array, "... 2"], Float[Array, "..."]]:
+    P: Float[ArrayLike, "... 3"], R: Float[ArrayLike, "... 3 3"], t: Float[ArrayLike, "... 3"]
+) -> tuple[Float[ArrayLike, "... 2"], Float[ArrayLike, "..."]]:
     """Project world points with a world-to-camera pose ``(R, t)``.
 
     Returns the normalised coordinates ``X_c[:2] / X_c[2]`` and the depth ``X_c[2]``.  No guard is
@@ -75,16 +75,16 @@ def project(
 
 
 def project_to_pixels(
-    P: Float[Array, "... 3"], K: Float[Array, "3 3"], T_cam_world: Float[Array, "... 4 4"]
-) -> tuple[Float[Array, "... 2"], Float[Array, "..."]]:
+    P: Float[ArrayLike, "... 3"], K: Float[ArrayLike, "3 3"], T_cam_world: Float[ArrayLike, "... 4 4"]
+) -> tuple[Float[ArrayLike, "... 2"], Float[ArrayLike, "..."]]:
     """World points to pixels ``(u, v)`` and z-depth in the camera of ``T_cam_world``."""
     x, z = project(P, T_cam_world[..., :3, :3], T_cam_world[..., :3, 3])
     return normalized_to_pixel(x, K), z
 
 
 def backproject(
-    p: Float[Array, "... 2"], depth: Float[Array, "..."], K: Float[Array, "3 3"]
-) -> Float[Array, "... 3"]:
+    p: Float[ArrayLike, "... 2"], depth: Float[ArrayLike, "..."], K: Float[ArrayLike, "3 3"]
+) -> Float[ArrayLike, "... 3"]:
     """Pixels with z-depth to camera-frame points ``depth * [x_n, y_n, 1]``."""
     xp = _xp(p, depth, K)
     x = pixel_to_normalized(p, K)
@@ -92,7 +92,7 @@ def backproject(
     return xp.concatenate([x, ones], axis=-1) * depth[..., None]
 
 
-def invert_pose(T_a_b: Float[Array, "... 4 4"]) -> Float[Array, "... 4 4"]:
+def invert_pose(T_a_b: Float[ArrayLike, "... 4 4"]) -> Float[ArrayLike, "... 4 4"]:
     """``T_b_a`` from ``T_a_b`` for rigid transforms (uses ``R^T``, not a general inverse)."""
     xp = _xp(T_a_b)
     R, t = T_a_b[..., :3, :3], T_a_b[..., :3, 3]
@@ -102,13 +102,13 @@ def invert_pose(T_a_b: Float[Array, "... 4 4"]) -> Float[Array, "... 4 4"]:
 
 
 def compose_poses(
-    T_a_b: Float[Array, "... 4 4"], T_b_c: Float[Array, "... 4 4"]
-) -> Float[Array, "... 4 4"]:
+    T_a_b: Float[ArrayLike, "... 4 4"], T_b_c: Float[ArrayLike, "... 4 4"]
+) -> Float[ArrayLike, "... 4 4"]:
     """``T_a_c = T_a_b @ T_b_c``."""
     return T_a_b @ T_b_c
 
 
-def make_pose(R: Float[Array, "... 3 3"], t: Float[Array, "... 3"]) -> Float[Array, "... 4 4"]:
+def make_pose(R: Float[ArrayLike, "... 3 3"], t: Float[ArrayLike, "... 3"]) -> Float[ArrayLike, "... 4 4"]:
     """Stack a rotation and a translation into a homogeneous ``4 x 4`` transform."""
     xp = _xp(R, t)
     top = xp.concatenate([R, t[..., :, None]], axis=-1)
@@ -119,8 +119,8 @@ def make_pose(R: Float[Array, "... 3 3"], t: Float[Array, "... 3"]) -> Float[Arr
 
 
 def pose_to_Rt(
-    T_cam_world: Float[Array, "... 4 4"],
-) -> tuple[Float[Array, "... 3 3"], Float[Array, "... 3"]]:
+    T_cam_world: Float[ArrayLike, "... 4 4"],
+) -> tuple[Float[ArrayLike, "... 3 3"], Float[ArrayLike, "... 3"]]:
     """Split a world-to-camera transform into the ``(R, t)`` that :func:`project` takes."""
     return T_cam_world[..., :3, :3], T_cam_world[..., :3, 3]
 
@@ -130,7 +130,7 @@ def intrinsics(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
-def rotation_from_axis_angle(w: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
+def rotation_from_axis_angle(w: Float[ArrayLike, "... 3"]) -> Float[ArrayLike, "... 3 3"]:
     """Rodrigues' formula, stable at zero angle."""
     xp = _xp(w)
     theta2 = xp.sum(w * w, axis=-1)[..., None, None]

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, ArrayLike, Bool, Float
 
 from ._triangulation import MIN_DEPTH, dlt
 
@@ -43,16 +43,16 @@ def gauss_newton_step(
 
 
 def triangulate_reference(
-    x: Float[Array, "n 2"],
-    R: Float[Array, "n 3 3"],
-    t: Float[Array, "n 3"],
-    W: Float[Array, "n 2 2"] | None = None,
-    mask: Bool[Array, "n"] | None = None,
+    x: Float[ArrayLike, "n 2"],
+    R: Float[ArrayLike, "n 3 3"],
+    t: Float[ArrayLike, "n 3"],
+    W: Float[ArrayLike, "n 2 2"] | None = None,
+    mask: Bool[ArrayLike, "n"] | None = None,
     *,
     iterations: int = 2,
-    damping: float | Float[Array, ""] = 0.1,
+    damping: float | Float[ArrayLike, ""] = 0.1,
     dlt_gradient: bool = False,
-) -> Float[Array, "3"]:
+) -> Float[ArrayLike, "3"]:
     """One track: DLT, then ``iterations`` damped Gauss-Newton steps (a Python-unrolled loop)."""
     n = x.shape[0]
     if W is None:

@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import lineax as lx
 import numpy as np
 import optimistix as optx
-from jaxtyping import Array, Bool, Float, Int, PyTree, Scalar
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, PyTree, Scalar
 
 from ._weights import sqrtm_psd_2x2
 
@@ -113,7 +113,7 @@ class FixedDampedGaussNewton(optx.AbstractGaussNewton):
     def __init__(
         self,
         damping: Float[Array, ""] | float,
-        linear_solver: lx.AbstractLinearSolver = lx.Normal(lx.LU()),
+        linear_solver: lx.AbstractLinearSolver = lx.Normal(lx.Cholesky()),
     ):
         self.rtol = 0.0
         self.atol = 0.0
@@ -176,15 +176,15 @@ def dlt(
     that its backward pass (which divides by singular-value gaps) cannot produce NaN.
     """
     A = _dlt_matrix(x, R, t, mask)
-    s = jnp.linalg.svd(jax.lax.stop_gradient(A), compute_uv=False)
     eps = jnp.finfo(A.dtype).eps
-    gap_ok = (s[-2] - s[-1]) > 10 * eps * s[0]
+    gap = lambda s: (s[-2] - s[-1]) > 10 * eps * s[0]
     if differentiable:
+        gap_ok = gap(jnp.linalg.svd(jax.lax.stop_gradient(A), compute_uv=False))
         fixed = jnp.zeros_like(A).at[:4, :4].set(jnp.diag(jnp.arange(4.0, 0.0, -1.0, dtype=A.dtype)))
-        A_in = jnp.where(gap_ok, A, fixed)
+        _, _, vt = jnp.linalg.svd(jnp.where(gap_ok, A, fixed), full_matrices=False)
     else:
-        A_in = jax.lax.stop_gradient(A)
-    _, _, vt = jnp.linalg.svd(A_in, full_matrices=False)
+        _, s, vt = jnp.linalg.svd(jax.lax.stop_gradient(A), full_matrices=False)
+        gap_ok = gap(s)
     v = vt[-1]
     w = v[3]
     finite_ok = (jnp.abs(w) > 1e3 * eps) & gap_ok
@@ -378,17 +378,17 @@ def _batched(x, R, t, W, mask, damping, iterations, adjoint, dlt_gradient, linea
 
 
 def triangulate_result(
-    x: Float[Array, "*batch views 2"],
-    R: Float[Array, "*batch views 3 3"],
-    t: Float[Array, "*batch views 3"],
-    W: Float[Array, "*batch views 2 2"] | None = None,
-    mask: Bool[Array, "*batch views"] | None = None,
+    x: Float[ArrayLike, "*batch views 2"],
+    R: Float[ArrayLike, "*batch views 3 3"],
+    t: Float[ArrayLike, "*batch views 3"],
+    W: Float[ArrayLike, "*batch views 2 2"] | None = None,
+    mask: Bool[ArrayLike, "*batch views"] | None = None,
     *,
     iterations: int = 2,
-    damping: float | Float[Array, ""] = 0.1,
+    damping: float | Float[ArrayLike, ""] = 0.1,
     adjoint: Adjoint = "unrolled",
     dlt_gradient: bool = False,
-    linear_solver: lx.AbstractLinearSolver = lx.Normal(lx.LU()),
+    linear_solver: lx.AbstractLinearSolver = lx.Normal(lx.Cholesky()),
 ) -> TriangulationResult:
     """Triangulate tracks and return the point with diagnostics (see :class:`TriangulationResult`).
 
@@ -399,9 +399,9 @@ def triangulate_result(
     fixed ``lambda`` of the normal matrix ``sum_j J_j^T W_j J_j + lambda I``.  ``adjoint`` selects
     how gradients are computed (module docstring).  ``dlt_gradient`` lets gradients flow through the
     DLT initialisation (stopped by default).  ``linear_solver`` solves the damped least-squares
-    system of each step; the default forms the 3x3 normal equations ``J^T J + damping I`` and
-    solves them by LU (measured fastest for forward+gradient; ``lx.Normal(lx.Cholesky())`` gives the
-    same numbers but its differentiated solve was several times slower under ``vmap`` on CPU).
+    system of each step; the default forms the 3x3 normal equations ``J^T J + damping I`` (positive
+    definite for any ``damping > 0``, even with all weights zero) and solves them by Cholesky, the
+    fastest of Cholesky / LU / QR in ``kltnet bench triangulation``.
 
     Raises ``ValueError`` naming the argument for wrong shapes, mismatched view counts,
     non-finite poses (when concrete) and bad options -- before anything is traced.
@@ -429,17 +429,17 @@ def triangulate_result(
 
 
 def triangulate(
-    x: Float[Array, "*batch views 2"],
-    R: Float[Array, "*batch views 3 3"],
-    t: Float[Array, "*batch views 3"],
-    W: Float[Array, "*batch views 2 2"] | None = None,
-    mask: Bool[Array, "*batch views"] | None = None,
+    x: Float[ArrayLike, "*batch views 2"],
+    R: Float[ArrayLike, "*batch views 3 3"],
+    t: Float[ArrayLike, "*batch views 3"],
+    W: Float[ArrayLike, "*batch views 2 2"] | None = None,
+    mask: Bool[ArrayLike, "*batch views"] | None = None,
     *,
     iterations: int = 2,
-    damping: float | Float[Array, ""] = 0.1,
+    damping: float | Float[ArrayLike, ""] = 0.1,
     adjoint: Adjoint = "unrolled",
     dlt_gradient: bool = False,
-    linear_solver: lx.AbstractLinearSolver = lx.Normal(lx.LU()),
+    linear_solver: lx.AbstractLinearSolver = lx.Normal(lx.Cholesky()),
 ) -> Float[Array, "*batch 3"]:
     """The refined point ``P*`` ``(..., 3)``; arguments as :func:`triangulate_result`.
 
@@ -452,11 +452,11 @@ def triangulate(
 
 
 def triangulation_loss(
-    x: Float[Array, "*batch views 2"],
-    P: Float[Array, "*batch 3"],
-    R: Float[Array, "*batch views 3 3"],
-    t: Float[Array, "*batch views 3"],
-    mask: Bool[Array, "*batch views"] | None = None,
+    x: Float[ArrayLike, "*batch views 2"],
+    P: Float[ArrayLike, "*batch 3"],
+    R: Float[ArrayLike, "*batch views 3 3"],
+    t: Float[ArrayLike, "*batch views 3"],
+    mask: Bool[ArrayLike, "*batch views"] | None = None,
 ) -> Float[Array, "*batch"]:
     """Paper's ``L_tri``: mean over unmasked views of ``||x_j - Pi_j(P)||_1`` (normalised coords).
 

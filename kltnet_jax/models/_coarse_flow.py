@@ -5,10 +5,11 @@ A lightweight SEA-RAFT-style dense flow network run at 1/4 of the input resoluti
 
     I (B,H,W[,3]) in [0,1] --gray, 4x4 area mean--> (B,H/4,W/4,1)
       FEN: 3x3/s2 -> 3x3 -> 3x3/s2 -> residual block -> 1x1   --> features (B,H/16,W/16,128)
-      CEN (on I_{j-1}): same layout, own weights              --> hidden (tanh), context (relu)
+      CEN (on I_{j-1}): same layout, narrower, own weights    --> hidden (tanh), context (relu)
     correlation pyramid of f(I_{j-1}) against f(I_j) pooled at strides 1 and 2 (ops._correlation)
-    4 x [detach flow, look up (2r+1)^2 window per level, motion encoder, depthwise-separable
-         gated recurrent update, heads: flow delta + Mixture-of-Laplace params + upsampling mask]
+    4 x [detach flow, look up (2r+1)^2 window per level, 1x1 motion encoder, depthwise-separable
+         (dw 7x7 + 1x1) mixing, GRU-style gates on the hidden state,
+         heads: flow delta + Mixture-of-Laplace params + upsampling mask]
     convex upsampling 1/16 -> 1/4 (softmax over the 3x3 neighbourhood, flow scaled by 4)
 
 Units: the outputs ``flows`` are at 1/4 resolution **in 1/4-resolution pixels**; the internal
@@ -51,8 +52,9 @@ class CoarseFlowConfig:
     encoder_blocks: int = 1
     """Residual 3x3 blocks at 1/16 in FEN and CEN."""
 
-    context_channels: tuple[int, int] = (32, 64)
-    """CEN widths at 1/8 and 1/16 of the full resolution."""
+    context_channels: tuple[int, int] = (16, 48)
+    """CEN widths at 1/8 and 1/16 of the full resolution (narrower than FEN: CEN runs once per
+    frame in the tracker too, and its output is only 2 x 64 channels)."""
 
     hidden_dim: int = 64
     """Channels of the recurrent hidden state (initialised by CEN, tanh)."""
@@ -61,7 +63,10 @@ class CoarseFlowConfig:
     """Channels of the context features injected at every iteration (CEN, relu)."""
 
     motion_dim: int = 64
-    """Channels of the motion features (encoded correlation + flow; the last 2 are the raw flow)."""
+    """Channels of the encoded correlation window (a 1x1 layer over levels * (2r+1)^2 values)."""
+
+    flow_dim: int = 16
+    """Channels of the encoded flow (a 1x1 layer; the raw flow is passed along beside it)."""
 
     radius: int = 4
     """Correlation lookup radius r: a (2r+1)^2 window per level (paper/RAFT: 4)."""
@@ -86,6 +91,10 @@ class CoarseFlowConfig:
 
     upsample: int = 4
     """Convex upsampling factor from the feature grid to the output grid (1/16 -> 1/4)."""
+
+    corr_dtype: Literal["float32", "bfloat16"] = "bfloat16"
+    """Input type of the correlation matmul (accumulated in float32).  bfloat16 halves its cost on
+    CPUs with AMX/AVX512-BF16 (the dev machine) for ~1e-3 relative error in the volume."""
 
     mol_channels: int = 3
     """Mixture-of-Laplace outputs per pixel: [logit of the b=1 component, logit of the wide
@@ -134,6 +143,10 @@ def to_model_input(image: Float[Array, "B H W *C"], config: CoarseFlowConfig) ->
     return (2.0 * small - 1.0)[..., None].astype(jnp.float32)
 
 
+def _scaled_init(scale: float):
+    return nn.initializers.variance_scaling(scale, "fan_in", "normal")
+
+
 class _Encoder(nn.Module):
     """3x3/s2 -> 3x3 -> 3x3/s2 -> residual blocks -> 1x1: stride 4 on the 1/4 input (1/16 overall).
     No normalisation layers (pure functions, small CPU batches; DESIGN: no BatchNorm)."""
@@ -150,7 +163,8 @@ class _Encoder(nn.Module):
         x = nn.relu(nn.Conv(c1, (3, 3), strides=2, padding="SAME")(x))
         for _ in range(self.blocks):
             y = nn.relu(nn.Conv(c1, (3, 3), padding="SAME")(x))
-            y = nn.Conv(c1, (3, 3), padding="SAME", kernel_init=nn.initializers.variance_scaling(0.1, "fan_in", "normal"))(y)
+            # Small init of the residual branch: each block starts near the identity.
+            y = nn.Conv(c1, (3, 3), padding="SAME", kernel_init=_scaled_init(0.1))(y)
             x = nn.relu(x + y)
         return nn.Dense(self.out_dim)(x)
 
@@ -163,7 +177,8 @@ class _DepthwiseConv(nn.Module):
     @nn.compact
     def __call__(self, x: Float[Array, "B h w C"]) -> Float[Array, "B h w C"]:
         C = x.shape[-1]
-        k = self.param("kernel", nn.initializers.variance_scaling(1.0, "fan_in", "normal", in_axis=(0, 1), out_axis=()), (self.kernel, self.kernel, C))
+        init = nn.initializers.variance_scaling(1.0, "fan_in", "normal", in_axis=(0, 1), out_axis=())
+        k = self.param("kernel", init, (self.kernel, self.kernel, C))
         b = self.param("bias", nn.initializers.zeros, (C,))
         return depthwise_conv2d(x, k, b)
 
@@ -176,14 +191,13 @@ class _Update(nn.Module):
     @nn.compact
     def __call__(self, hidden, ctx_proj, corr, flow, *, with_mask: bool):
         cfg = self.config
-        # Motion encoder: correlation and flow -> motion features; the raw flow rides along.
+        # Motion encoder (1x1 layers: matmuls are what XLA CPU does fastest); the spatial mixing
+        # happens in the depthwise conv below.  First 1x1 over [hidden, context, motion]: the
+        # context part (ctx_proj) is computed once per pair by the caller, it is the same every step.
         c = nn.relu(nn.Dense(cfg.motion_dim, name="corr_in")(corr))
-        f = nn.relu(nn.Conv(16, (7, 7), padding="SAME", name="flow_in")(flow))
-        m = nn.relu(nn.Dense(cfg.motion_dim - 2, name="motion")(jnp.concatenate([c, f], -1)))
-        motion = jnp.concatenate([m, flow], -1)
-        # First 1x1 layer over [hidden, context, motion]; the context part (ctx_proj) is computed
-        # once per pair by the caller since it does not change between iterations.
-        x = nn.gelu(nn.Dense(cfg.hidden_dim, name="mix_in")(jnp.concatenate([hidden, motion], -1)) + ctx_proj)
+        f = nn.relu(nn.Dense(cfg.flow_dim, name="flow_in")(flow))
+        x = nn.Dense(cfg.hidden_dim, name="mix_in")(jnp.concatenate([hidden, c, f, flow], -1))
+        x = nn.gelu(x + ctx_proj)
         for i in range(cfg.mixer_blocks):
             y = _DepthwiseConv(cfg.dw_kernel, name=f"dw{i}")(x)
             x = x + nn.Dense(cfg.hidden_dim, name=f"pw{i}")(nn.gelu(y))
@@ -193,7 +207,8 @@ class _Update(nn.Module):
         hidden = (1 - z) * hidden + z * q
         # Heads: flow delta (1/16 px) and Mixture-of-Laplace params from a shared hidden layer.
         g = nn.relu(nn.Dense(cfg.head_dim, name="head")(_DepthwiseConv(3, name="head_dw")(hidden)))
-        out = nn.Dense(2 + cfg.mol_channels, name="head_out", kernel_init=nn.initializers.variance_scaling(0.01, "fan_in", "normal"))(g)
+        # Near-zero initial deltas and MoL logits: the first steps start from "no motion, 50/50".
+        out = nn.Dense(2 + cfg.mol_channels, name="head_out", kernel_init=_scaled_init(0.01))(g)
         delta, mol = out[..., :2], out[..., 2:]
         mask = None
         if with_mask:
@@ -245,7 +260,9 @@ class CoarseFlowNet(nn.Module):
         """FEN features of one frame (compute once per frame; reuse for both pairs it is in)."""
         return self.fen(to_model_input(image, self.config))
 
-    def context(self, image: Float[Array, "B H W *C"]) -> tuple[Float[Array, "B h16 w16 D"], Float[Array, "B h16 w16 E"]]:
+    def context(
+        self, image: Float[Array, "B H W *C"]
+    ) -> tuple[Float[Array, "B h16 w16 D"], Float[Array, "B h16 w16 E"]]:
         """CEN on the first frame of a pair: (initial hidden state (tanh), context (relu))."""
         x = self.cen(to_model_input(image, self.config))
         hd = self.config.hidden_dim
@@ -269,7 +286,9 @@ class CoarseFlowNet(nn.Module):
         """
         cfg = self.config
         B, h, w, _ = feat1.shape
-        pyramid = jax.vmap(lambda a, b: correlation_pyramid(a, b, levels=cfg.levels, radius=cfg.radius))(feat1, feat2)
+        pyramid = jax.vmap(
+            lambda a, b: correlation_pyramid(a, b, levels=cfg.levels, radius=cfg.radius, compute_dtype=cfg.corr_dtype)
+        )(feat1, feat2)
         lookup = jax.vmap(lambda p, c: lookup_pyramid(p, c, radius=cfg.radius))
         ys, xs = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
         grid = jnp.broadcast_to(jnp.stack([xs, ys], -1), (B, h, w, 2))

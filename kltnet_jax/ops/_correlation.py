@@ -6,11 +6,12 @@ so a level-0 position ``c`` maps to ``(c + 0.5) / 2**l - 0.5`` at level ``l`` (c
 
 Pooling the features is the same as pooling the correlation volume (the dot product is linear), and
 it is cheaper.  Each level's volume is stored zero-padded by ``2 * radius + 2`` on every side so a
-lookup is one contiguous ``(2r+2)^2`` slice per query plus a bilinear blend; with coordinates clamped
+lookup is one contiguous ``(2r+2)^2`` slice per query plus a bilinear blend (XLA CPU: ~0.3 ms per
+level for 1200 queries, ~3x faster than gathering the taps one by one); with coordinates clamped
 to ``[-(r+1), size + r]`` a window that leaves the padded range would be all zeros anyway, so the
 result equals sampling with zeros outside the feature map (checked against a direct computation in
-``tests/ops/test_correlation.py``).  The padding is produced by the matmul itself (zero feature
-columns), which on XLA CPU is cheaper than padding the volume afterwards.
+``tests/ops/test_correlation.py``).  Producing the padding in the matmul (zero feature columns)
+would be ~2.5x the matmul work; padding the product is a cheaper copy.
 """
 
 from __future__ import annotations
@@ -48,24 +49,33 @@ def correlation_pyramid(
     *,
     levels: int = 2,
     radius: int = 4,
-) -> tuple[Float[Array, "HW hp wp"], ...]:
+    compute_dtype: jnp.dtype | str | None = None,
+) -> tuple[Float[Array, "HW _ _"], ...]:
     """Per-level correlation volumes between every ``f1`` pixel and ``f2`` pooled by ``2**l``.
 
     Level ``l`` has shape ``(H*W, h_l + 2p, w_l + 2p)`` with ``p = corr_padding(radius)`` zero rows and
     columns on each side; entry ``[i*W + j, p + y, p + x]`` is ``<f1[i, j], pool_l(f2)[y, x]> / sqrt(C)``.
+
+    ``compute_dtype`` (default: ``f1.dtype``) is the matmul input type; products are accumulated and
+    returned in ``f1.dtype``.  ``"bfloat16"`` is ~2x faster on CPUs with AMX/AVX512-BF16 (the matmul
+    is the cost: 1200 x 1500 x 128 at 640x480) for ~1e-3 relative error.
     """
     H, W, C = f1.shape
     p = corr_padding(radius)
-    a = f1.reshape(H * W, C) / jnp.sqrt(jnp.float32(C)).astype(f1.dtype)
+    out_dtype = f1.dtype
+    dt = out_dtype if compute_dtype is None else jnp.dtype(compute_dtype)
+    a = (f1.reshape(H * W, C) / jnp.sqrt(jnp.float32(C)).astype(out_dtype)).astype(dt)
     out = []
     g = f2
     for level in range(levels):
         if level > 0:
             g = avg_pool2(g)
-        gp = jnp.pad(g, ((p, p), (p, p), (0, 0)))
-        hp, wp = gp.shape[0], gp.shape[1]
-        vol = a @ gp.reshape(hp * wp, C).T
-        out.append(vol.reshape(H * W, hp, wp))
+        h, w = g.shape[0], g.shape[1]
+        vol = lax.dot_general(
+            a, g.reshape(h * w, C).astype(dt), (((1,), (1,)), ((), ())), preferred_element_type=out_dtype
+        )
+        # Padding the product (a copy) is cheaper than multiplying by zero-padded features.
+        out.append(jnp.pad(vol.reshape(H * W, h, w), ((0, 0), (p, p), (p, p))))
     return tuple(out)
 
 
@@ -94,7 +104,7 @@ def _lookup_level(
 
 
 def lookup_pyramid(
-    pyramid: tuple[Float[Array, "HW hp wp"], ...],
+    pyramid: tuple[Float[Array, "HW _ _"], ...],
     coords: Float[Array, "H W 2"],
     *,
     radius: int = 4,

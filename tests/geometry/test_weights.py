@@ -1,5 +1,6 @@
 import jax
 import jax.numpy as jnp
+import jaxtyping
 import numpy as np
 import pytest
 import scipy.linalg
@@ -79,5 +80,6 @@ def test_weight_grads_finite(x64, rng):
 
 
 def test_weight_matrix_rejects_bad_shape():
-    with pytest.raises(ValueError, match="raw"):
+    # ValueError from the function; TypeCheckError (also naming it) under the jaxtyping hook.
+    with pytest.raises((ValueError, jaxtyping.TypeCheckError), match="raw"):
         weight_matrix(jnp.zeros((4, 2)))

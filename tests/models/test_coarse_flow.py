@@ -102,7 +102,8 @@ def test_convex_upsample_constant(rng):
     up = convex_upsample(x, mask, f)
     assert up.shape == (B, h * f, w * f, 3)
     np.testing.assert_allclose(np.asarray(up), np.broadcast_to(np.asarray(const), up.shape), rtol=1e-6)
-    np.testing.assert_allclose(np.asarray(convex_upsample(f * x, mask, f)), f * np.broadcast_to(np.asarray(const), up.shape), rtol=1e-6)
+    scaled = convex_upsample(f * x, mask, f)
+    np.testing.assert_allclose(np.asarray(scaled), f * np.broadcast_to(np.asarray(const), up.shape), rtol=1e-6)
 
 
 def test_convex_upsample_uniform_mask_is_local_average():

@@ -1,0 +1,71 @@
+"""The KLTNet recurrence (lax.scan, p_{j-1} detached) against an explicit Python loop."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from kltnet_jax.models import RefinerConfig, init_refiner, refine_sequence, sparse_flow
+from kltnet_jax.ops import extract_patches
+
+
+def _inputs(rng, N=5, H=64, W=80, P=6):
+    frames = jnp.asarray(rng.uniform(size=(N, H, W)).astype(np.float32))
+    flows = jnp.asarray(rng.normal(scale=0.4, size=(N - 1, H // 4, W // 4, 2)).astype(np.float32))
+    p0 = jnp.asarray(rng.uniform([20, 20], [W - 21, H - 21], size=(P, 2)).astype(np.float32))
+    return frames, flows, p0
+
+
+@pytest.fixture(scope="module")
+def refiner():
+    model, params = init_refiner(jax.random.key(3), RefinerConfig())
+    # Perturb the zero-initialised heads so offsets are non-trivial and depend on the inputs.
+    leaves, tree = jax.tree.flatten(params)
+    ks = jax.random.split(jax.random.key(4), len(leaves))
+    leaves = [l + 0.05 * jax.random.normal(k, l.shape) for l, k in zip(leaves, ks)]
+    return model, jax.tree.unflatten(tree, leaves)
+
+
+def _loop(refine, frames, flows, p0):
+    x0, _ = extract_patches(frames[0], p0)
+    p_prev, p_pp = p0, p0
+    out = []
+    for j in range(1, frames.shape[0]):
+        fc = sparse_flow(flows[j - 1], p_prev)
+        pc = p_prev + fc
+        xp, _ = extract_patches(frames[j - 1], p_prev)
+        xc, _ = extract_patches(frames[j], pc)
+        o = refine(x0, xp, xc, fc, p_prev - p_pp)
+        p = pc + o.offset
+        out.append(p)
+        p_pp, p_prev = p_prev, p
+    return jnp.stack(out)
+
+
+def test_scan_matches_python_loop(rng, refiner):
+    model, params = refiner
+    frames, flows, p0 = _inputs(rng)
+    refine = lambda *a: model.apply(params, *a)  # noqa: E731
+    u = refine_sequence(refine, frames, flows, p0)
+    ref = _loop(refine, frames, flows, p0)
+    np.testing.assert_allclose(u.positions, ref, atol=1e-4)
+    assert not np.allclose(u.offset, 0)
+    np.testing.assert_allclose(u.positions, u.coarse + u.offset, atol=1e-5)
+
+
+def test_positions_are_detached_between_frames(rng, refiner):
+    """Every p_coarse_j is built from a detached p_{j-1}: no gradient flows back along the chain."""
+    model, params = refiner
+    frames, flows, p0 = _inputs(rng)
+
+    def first_pos(p):
+        return refine_sequence(lambda *a: model.apply(params, *a), frames, flows, p).coarse[-1].sum()
+
+    np.testing.assert_allclose(jax.grad(first_pos)(p0), 0.0, atol=1e-7)
+
+
+def test_bad_shapes(rng, refiner):
+    model, params = refiner
+    frames, flows, p0 = _inputs(rng)
+    with pytest.raises(ValueError, match="N-1"):
+        refine_sequence(lambda *a: model.apply(params, *a), frames, flows[:-1], p0)

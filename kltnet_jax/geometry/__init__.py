@@ -24,6 +24,7 @@ from ._reference import triangulate_reference as triangulate_reference
 from ._triangulation import MIN_DEPTH as MIN_DEPTH
 from ._triangulation import FixedDampedGaussNewton as FixedDampedGaussNewton
 from ._triangulation import TriangulationResult as TriangulationResult
+from ._triangulation import UnrolledAdjoint as UnrolledAdjoint
 from ._triangulation import dlt as dlt
 from ._triangulation import triangulate as triangulate
 from ._triangulation import triangulate_result as triangulate_result

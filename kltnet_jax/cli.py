@@ -65,6 +65,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "bench": ("kltnet_jax.cli", "_bench_main", "benchmarks: prints a table, writes JSON"),
     "train-flow": ("kltnet_jax.cli", "_train_flow_main", "stage 1: train CoarseFlowNet"),
     "train-refiner": ("kltnet_jax.cli", "_train_refiner_main", "stage 2: train TriPatchRefiner"),
+    "eval-flow": ("kltnet_jax.cli", "_eval_flow_main", "stage 1: flow EPE vs OpenCV DIS/Farneback"),
 }
 
 
@@ -82,6 +83,14 @@ def _train_refiner_main(argv: list[str]) -> None:
     cfg = tyro.cli(RefinerTrainConfig, args=argv, prog="kltnet train-refiner")
     res = train_refiner(cfg)
     print(f"trained {res.steps_run} steps in {res.wall_time_s:.0f} s; weights: {cfg.workdir / 'refiner.msgpack'}")
+
+
+def _eval_flow_main(argv: list[str]) -> None:
+    from kltnet_jax.eval.flow_eval import FlowEvalConfig, evaluate_flow
+
+    cfg = tyro.cli(FlowEvalConfig, args=argv, prog="kltnet eval-flow")
+    evaluate_flow(cfg)
+    print(f"wrote {cfg.out} and {cfg.out.with_suffix('.md')}")
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -80,6 +80,26 @@ def mol_loss(
     return total
 
 
+def l1_sequence_loss(
+    flows: Float[Array, "n *s 2"],
+    flow_gt: Float[Array, "*s 2"],
+    valid: Bool[Array, "*s"] | None = None,
+    *,
+    gamma: float = 0.85,
+    max_flow: float = 400.0,
+) -> Float[Array, ""]:
+    """RAFT's sequence loss ``sum_i gamma^(n-i-1) mean |flow_i - gt|_1`` (same masking and units as
+    :func:`mol_loss`); an optional auxiliary term for stage 1."""
+    mask = flow_mask(flow_gt, valid, max_flow)
+    gt = jnp.where(mask[..., None], flow_gt, 0.0)
+    n = flows.shape[0]
+    total = jnp.zeros((), flows.dtype)
+    for i in range(n):
+        err = jnp.sum(jnp.abs(flows[i] - gt), axis=-1)
+        total = total + gamma ** (n - i - 1) * _masked_mean(err, mask)
+    return total
+
+
 def epe(
     flow: Float[Array, "*s 2"],
     flow_gt: Float[Array, "*s 2"],

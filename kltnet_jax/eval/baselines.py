@@ -5,6 +5,8 @@
   forward-backward check (a track is kept when tracking it back lands within 0.5 px).
 - :func:`dense_flow_track`: a dense classical flow (OpenCV DIS, medium preset) sampled bilinearly
   at each feature and chained frame to frame, the stand-in for the paper's "RAFT-Sparse".
+- :func:`coarse_track`: CoarseFlowNet alone (the paper's ablation R1): its 1/4-resolution flow
+  sampled at each feature and chained frame to frame, no refiner, W = I.
 """
 
 from __future__ import annotations
@@ -112,6 +114,41 @@ def dense_flow_track(
         ok = valid[j - 1] & _inside(p1, H, W, border)
         tracks[j] = np.where(ok[:, None], p1, p)
         valid[j] = ok
+        prev = cur
+    weights = np.broadcast_to(np.eye(2, dtype=np.float32), (T, P, 2, 2)).copy()
+    return TrackResult(tracks=tracks, valid=valid, weights=weights)
+
+
+def coarse_track(flow, frames: np.ndarray, points0: np.ndarray, *, border: float = 1.0) -> TrackResult:
+    """Chain CoarseFlowNet's flow (a :class:`~kltnet_jax.pretrained.FlowPredictor`), sampled at
+    each tracked point, frame to frame: ``p_j = p_{j-1} + f_coarse(p_{j-1})``, the first step of
+    the KLTNet recurrence without the refinement.
+
+    Frames are converted to grayscale as the tracker does (BT.601 luma in [0, 1]); the
+    1/4-resolution flow (in 1/4-resolution pixels) is sampled and scaled to full-resolution pixels
+    by :func:`kltnet_jax.models.sparse_flow`.  A track is lost when it leaves the image (``border``
+    px margin); W = I.
+    """
+    from kltnet_jax.models import sparse_flow
+    from kltnet_jax.tracker import to_gray
+
+    frames, points0 = _check(frames, points0)
+    T, H, W = frames.shape[:3]
+    P = len(points0)
+    tracks = np.zeros((T, P, 2), np.float32)
+    valid = np.zeros((T, P), bool)
+    tracks[0], valid[0] = points0, True
+    down = flow.model.config.downsample
+    prev = to_gray(frames[0])
+    for j in range(1, T):
+        cur = to_gray(frames[j])
+        p = tracks[j - 1]
+        if P:
+            f = np.asarray(sparse_flow(flow.pair_flow(prev, cur), p, scale=down))
+            p1 = p + f
+            ok = valid[j - 1] & np.all(np.isfinite(p1), axis=1) & _inside(p1, H, W, border)
+            tracks[j] = np.where(ok[:, None], p1, p)
+            valid[j] = ok
         prev = cur
     weights = np.broadcast_to(np.eye(2, dtype=np.float32), (T, P, 2, 2)).copy()
     return TrackResult(tracks=tracks, valid=valid, weights=weights)

@@ -42,6 +42,8 @@ class FlowTrainConfig:
     """Iteration weighting of the sequence loss (SEA-RAFT: 0.85)."""
     max_flow: float = 400.0
     """GT flow magnitudes above this (full-resolution pixels) are masked out."""
+    l1_weight: float = 0.0
+    """Weight of RAFT's plain L1 sequence loss added to the MoL loss (0: pure MoL, as the paper)."""
     seed: int = 0
     """Data-order and initialisation seed."""
     optim: OptimConfig = OptimConfig(total_steps=3000, lr=4e-4, warmup_steps=100, weight_decay=1e-5)
@@ -72,13 +74,22 @@ class PairSource:
         self.n = n if cfg.max_pairs is None else min(n, cfg.max_pairs)
         if self.n == 0:
             raise ValueError(f"{cfg.data} holds no flow pairs")
+        # Decoding PNGs and recomputing exact GT flow costs ~0.1 s a pair; kept in memory as
+        # uint8 frames + 1/4 flow (~2 MB a pair at 640x480) after first use.
+        self._cache: dict[int, tuple] = {}
+
+    def _load(self, k: int) -> tuple:
+        if k not in self._cache:
+            p = self.ds.flow_pair(k)
+            q, ok = quarter_flow(p.flow, p.valid, self.cfg.model.downsample)
+            self._cache[k] = (p.frame0, p.frame1, q, ok)
+        return self._cache[k]
 
     def item(self, k: int) -> dict[str, np.ndarray]:
-        p = self.ds.flow_pair(k)
-        q, ok = quarter_flow(p.flow, p.valid, self.cfg.model.downsample)
+        f0, f1, q, ok = self._load(k)
         return {
-            "img1": p.frame0.astype(np.float32) / 255.0,
-            "img2": p.frame1.astype(np.float32) / 255.0,
+            "img1": f0.astype(np.float32) / 255.0,
+            "img2": f1.astype(np.float32) / 255.0,
             "flow_q": q,
             "valid_q": ok,
         }
@@ -100,6 +111,8 @@ def make_loss_fn(model, cfg: FlowTrainConfig):
         )
         out = model.apply(params, img1, img2)
         loss = losses.mol_loss(out.flows, out.mol, flow_q, valid_q, gamma=cfg.gamma, max_flow=max_flow_q)
+        if cfg.l1_weight:
+            loss = loss + cfg.l1_weight * losses.l1_sequence_loss(out.flows, flow_q, valid_q, gamma=cfg.gamma, max_flow=max_flow_q)
         # EPE reported in full-resolution pixels, the unit users compare against.
         epe = losses.epe(out.flows[-1], flow_q, valid_q, max_flow=max_flow_q) * cfg.model.downsample
         return loss, {"epe": epe, "valid_share": valid_q.mean()}

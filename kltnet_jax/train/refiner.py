@@ -183,14 +183,15 @@ class SequenceSource:
     """Deterministic stage-2 batches from a data_gen dataset: ``batch(step)`` depends only on the
     step and the seed, so a resumed run sees the same data as an uninterrupted one."""
 
-    def __init__(self, cfg: RefinerTrainConfig, flow_fn):
+    def __init__(self, cfg: RefinerTrainConfig, flow_fn, flow_id: str):
         import data_gen
 
         self.cfg = cfg
         self.ds = data_gen.Dataset(cfg.data)
         n = len(self.ds) if cfg.max_sequences is None else min(cfg.max_sequences, len(self.ds))
         self.flow_fn = flow_fn
-        self.cache = Path(cfg.workdir) / "flow_cache"
+        # Keyed by the flow weights: a cache made with other weights is never reused.
+        self.cache = Path(cfg.workdir) / "flow_cache" / flow_id
         self.cache.mkdir(parents=True, exist_ok=True)
         self.candidates: list[np.ndarray] = []
         self.indices: list[int] = []
@@ -271,16 +272,23 @@ def median_scale(model, params, source: SequenceSource, n: int) -> float:
     return float(np.median(np.concatenate(scales))) if scales else 1.0
 
 
-def train_refiner(cfg: RefinerTrainConfig, flow_fn=None):
+def train_refiner(cfg: RefinerTrainConfig, flow_fn=None, flow_id: str = "custom"):
     """Train, export ``<workdir>/refiner.msgpack`` (+ metadata with the median scale), return the
-    :class:`~kltnet_jax.train.FitResult`."""
+    :class:`~kltnet_jax.train.FitResult`.
+
+    ``flow_fn(gray0, gray1) -> (h4, w4, 2)`` overrides the CoarseFlowNet of ``cfg.flow_weights``
+    (tests use it); ``flow_id`` then names its flow cache."""
     from kltnet_jax.train._checkpoint import save_params
 
+    flow_meta: dict = {}
     if flow_fn is None:
-        from kltnet_jax.flow_inference import FlowPredictor
+        from kltnet_jax.pretrained import SHIPPED, FlowPredictor, read_weights
 
-        flow_fn = FlowPredictor.load(cfg.flow_weights).pair_flow
-    source = SequenceSource(cfg, flow_fn)
+        path = cfg.flow_weights or SHIPPED["coarse_flow"]
+        flow_fn = FlowPredictor.load(path).pair_flow
+        flow_meta = read_weights(path)[1]
+        flow_id = flow_meta["sha256"][:16]
+    source = SequenceSource(cfg, flow_fn, flow_id)
     model, params = init_refiner(jax.random.key(cfg.seed), cfg.model_config)
     result = fit(
         make_loss_fn(model, cfg), params, source.batch, cfg.workdir, optim=cfg.optim, loop=cfg.loop, config=cfg
@@ -295,6 +303,7 @@ def train_refiner(cfg: RefinerTrainConfig, flow_fn=None):
         "seed": cfg.seed,
         "data": str(cfg.data),
         "data_manifest_seed": source.ds.manifest.get("seed"),
+        "flow_weights_sha256": flow_meta.get("sha256"),
         "train_wall_time_s": result.wall_time_s,
     }
     save_params(Path(cfg.workdir) / "refiner.msgpack", result.params, meta)

@@ -1,0 +1,124 @@
+"""The ablation runner end to end on its smoke preset (what CI runs, ~3 minutes on 2 busy cores):
+every artefact is written, a rerun skips finished rows and reuses finished trainings, and the
+cached-flow tracking used by the runner is ``Tracker.track``."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from experiments import configs, run
+from kltnet_jax.train import refiner as refiner_training
+
+SMOKE_ROWS = ("R1", "R2", "R3", "R4", "R5", "R6", "KLT")
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ablation")
+    assert run.main(["--preset", "smoke", "--out", str(out)]) == 0
+    return out
+
+
+def test_smoke_writes_every_artefact(smoke_run):
+    out = smoke_run
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["preset"] == "smoke" and tuple(cfg["rows"]) == SMOKE_ROWS
+    for name in SMOKE_ROWS:
+        r = json.loads((out / "rows" / f"{name}.json").read_text())
+        assert r["row"] == name
+        assert {"tracking", "triangulation", "pnp"} <= set(r)
+        assert r["tracking"]["n_tracks"] > 0 and r["triangulation"]["n"] > 0 and r["pnp"]["n"] > 0
+        assert 0.0 <= r["tracking"]["prec@5px"] <= 1.0
+        E = np.load(out / "rows" / f"{name}_errors.npy")
+        assert E.shape == (r["eval_frames"] - 1, r["tracking"]["n_tracks"])
+    # KLT predicts no weights: every proxy variant is the same estimate.
+    klt = json.loads((out / "rows" / "KLT.json").read_text())
+    assert klt["pnp"]["identity/rot_deg_median"] == klt["pnp"]["weighted_rej/rot_deg_median"]
+    md = (out / "tables.md").read_text()
+    for name in SMOKE_ROWS:
+        assert f"| {name} |" in md
+    for table in ("main", "baselines"):
+        lines = (out / f"{table}.csv").read_text().strip().splitlines()
+        assert len(lines) == 1 + sum(n in SMOKE_ROWS for n in configs.TABLES[table])
+    for fig in ("precision_curve", "temporal_boxplot", "proxy_triangulation", "proxy_pnp"):
+        png = out / "figures" / f"{fig}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # Held-out data: the eval split is data_gen's eval preset (own seed salt, eval textures).
+    ev = json.loads((out / "data" / "eval" / "manifest.json").read_text())
+    tr = json.loads((out / "data" / "train" / "manifest.json").read_text())
+    assert ev["config"]["sequence"]["scene"]["texture_split"] == "eval"
+    assert ev["config"]["seed_salt"] != tr["config"]["seed_salt"]
+
+
+def test_rerun_skips_finished_rows_and_reuses_trainings(smoke_run, monkeypatch):
+    out = smoke_run
+    stamps = {p.name: p.stat().st_mtime_ns for p in (out / "rows").glob("*.json")}
+
+    def no_training(*a, **k):
+        raise AssertionError("a finished training was rerun")
+
+    monkeypatch.setattr(refiner_training, "train_refiner", no_training)
+    monkeypatch.setattr(run, "run_row", lambda *a, **k: pytest.fail("a finished row was rerun"))
+    assert run.main(["--preset", "smoke", "--out", str(out)]) == 0
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "rows").glob("*.json")} == stamps
+    monkeypatch.undo()
+    # N25 evaluates R6's refiner on fewer tracks: it must reuse R6's training, not train again.
+    monkeypatch.setattr(refiner_training, "train_refiner", no_training)
+    assert run.main(["--preset", "smoke", "--out", str(out), "--only", "N25,KLT-FB,DIS"]) == 0
+    n25 = json.loads((out / "rows" / "N25.json").read_text())
+    r6 = json.loads((out / "rows" / "R6.json").read_text())
+    assert n25["tracking"] == r6["tracking"]
+    assert n25["pnp"]["n"] <= r6["pnp"]["n"]
+    assert (out / "figures" / "proxy_tracks.png").exists()
+    assert "| DIS |" in (out / "tables.md").read_text()
+
+
+def test_rerun_with_another_config_is_refused(smoke_run):
+    with pytest.raises(run.ConfigMismatchError):
+        run.main(["--preset", "smoke", "--out", str(smoke_run), "--eval-sequences", "3"])
+    with pytest.raises(ValueError, match="unknown rows"):
+        run.main(["--preset", "smoke", "--out", str(smoke_run), "--only", "R7"])
+
+
+def test_cached_flow_tracking_matches_tracker(smoke_run):
+    from experiments.evaluate import kltnet_track, load_eval_sequences
+    from kltnet_jax.pretrained import FlowPredictor
+    from kltnet_jax.tracker import Tracker
+
+    out = smoke_run
+    cfg = configs.make_experiment("smoke", out)
+    flow, flow_id = run.load_flow(cfg, out)
+    rows = configs.make_rows(cfg.base)
+    model, params, med, _ = run.train_row(rows["R6"], cfg, out, flow, flow_id)
+    seq = load_eval_sequences(cfg.eval_data, cfg.eval)[0]
+    flows = np.load(next((out / "cache" / "eval_flow" / flow_id).glob(f"{seq.name}_*.npy")))
+    ours = kltnet_track(model, params, med, seq.frames, flows, seq.gt[0])
+    ref = Tracker(FlowPredictor(flow.model, flow.params), model, params, med).track(seq.frames, seq.gt[0])
+    np.testing.assert_array_equal(ours.valid, ref.valid)
+    np.testing.assert_allclose(ours.tracks, ref.tracks, atol=1e-3)
+    np.testing.assert_allclose(ours.weights, ref.weights, rtol=1e-3, atol=1e-6)
+
+
+def test_rows_are_variants_of_the_base():
+    base = configs.make_experiment("smoke", "/tmp/unused").base
+    rows = configs.make_rows(base)
+    assert tuple(rows) == configs.ROW_NAMES
+    assert all(n in rows for names in configs.TABLES.values() for n in names)
+    expect = {
+        "R2": {"strategy"}, "R3": {"strategy"}, "R4": {"strategy"}, "R5": {"strategy"}, "R6": set(),
+        "P-two": {"refiner"}, "S-implicit": {"adjoint"}, "S-gn1": {"tri_iterations"},
+        "S-gn5": {"tri_iterations"}, "S-damp0.01": {"damping"}, "S-damp1": {"damping"},
+    }
+    for name, fields in expect.items():
+        t = rows[name].train
+        changed = {f.name for f in dataclasses.fields(t) if getattr(t, f.name) != getattr(base, f.name)}
+        assert changed == fields, name
+    # The N rows train exactly R6's refiner, so they share its training run.
+    for n in ("N150", "N100", "N50", "N25"):
+        assert configs.config_hash(rows[n].train) == configs.config_hash(rows["R6"].train)
+    with pytest.raises(ValueError, match="--train-data"):
+        configs.make_experiment("cpu", "/tmp/unused")

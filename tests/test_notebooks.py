@@ -1,0 +1,71 @@
+"""Every ``notebooks/*.ipynb`` runs top to bottom without a cell error, and is stored without outputs.
+
+New notebooks are picked up by the glob; nothing to register.  The kernel is a temporary
+kernelspec that runs *this* interpreter (``sys.executable``): a ``python3`` kernelspec elsewhere
+on the Jupyter path (a user-level one pointing at another Python) cannot shadow it, and nothing is
+installed into the environment or the user's Jupyter directories.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+nbformat = pytest.importorskip("nbformat")
+nbclient = pytest.importorskip("nbclient")
+
+NOTEBOOK_DIR = Path(__file__).resolve().parents[1] / "notebooks"
+NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
+KERNEL_NAME = "kltnet-test-python"
+CELL_TIMEOUT_S = 300  # one cell; whole notebooks are meant to take a minute or a few
+
+
+@pytest.fixture(scope="module")
+def kernel_name(tmp_path_factory):
+    """A kernelspec on a private JUPYTER_PATH entry whose argv is this interpreter."""
+    root = tmp_path_factory.mktemp("jupyter")
+    spec_dir = root / "kernels" / KERNEL_NAME
+    spec_dir.mkdir(parents=True)
+    spec = {
+        "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
+        "display_name": "kltnet-jax tests",
+        "language": "python",
+    }
+    (spec_dir / "kernel.json").write_text(json.dumps(spec))
+    mp = pytest.MonkeyPatch()
+    # JUPYTER_PATH entries come before the user and environment data directories.
+    mp.setenv("JUPYTER_PATH", str(root))
+    yield KERNEL_NAME
+    mp.undo()
+
+
+def _ids(paths):
+    return [p.name for p in paths]
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=_ids(NOTEBOOKS))
+def test_notebook_stored_without_outputs(path):
+    nb = nbformat.read(path, as_version=4)
+    nbformat.validate(nb)
+    dirty = [
+        i for i, c in enumerate(nb.cells)
+        if c.cell_type == "code" and (c.get("outputs") or c.get("execution_count") is not None)
+    ]
+    assert not dirty, f"{path.name}: cells {dirty} carry outputs; clear them before committing"
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=_ids(NOTEBOOKS))
+def test_notebook_executes(path, kernel_name):
+    nb = nbformat.read(path, as_version=4)
+    client = nbclient.NotebookClient(
+        nb,
+        kernel_name=kernel_name,
+        timeout=CELL_TIMEOUT_S,
+        allow_errors=False,  # the first failing cell raises CellExecutionError with its traceback
+        resources={"metadata": {"path": str(NOTEBOOK_DIR)}},  # run where the notebook lives
+    )
+    client.execute()
+    assert any(c.cell_type == "code" for c in nb.cells), f"{path.name} has no code cell"

@@ -1,0 +1,85 @@
+"""The KLTNet tracker's behaviour (offline and online) with randomly initialised networks: what is
+checked here does not depend on trained weights (ids, lifetimes, compilation, shapes, errors)."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+import data_gen as dg
+from kltnet_jax.models import CoarseFlowConfig, RefinerConfig, init_coarse_flow, init_refiner
+from kltnet_jax.pretrained import FlowPredictor
+from kltnet_jax.tracker import Tracker, TrackerConfig
+
+
+@pytest.fixture(scope="module")
+def sequence():
+    cfg = dg.preset("debug", frames=8).sequence
+    return dg.generate_sequence(cfg, seed=3)
+
+
+@pytest.fixture(scope="module")
+def tracker():
+    fm, fp = init_coarse_flow(jax.random.key(0), CoarseFlowConfig(), (64, 64))
+    rm, rp = init_refiner(jax.random.key(1), RefinerConfig())
+    return Tracker(FlowPredictor(fm, fp), rm, rp, median_scale=1.0, config=TrackerConfig(capacity=24, min_distance=10))
+
+
+def test_offline_track_shapes_and_validity(tracker, sequence):
+    frames = sequence.frames
+    p0 = np.array([[40.0, 40.0], [80.0, 60.0], [120.0, 80.0], [2.0, 2.0]], np.float32)
+    res = tracker.track(frames, p0)
+    T = len(frames)
+    assert res.tracks.shape == (T, 4, 2) and res.valid.shape == (T, 4) and res.weights.shape == (T, 4, 2, 2)
+    np.testing.assert_array_equal(res.tracks[0], p0)
+    # A feature whose 31x31 patch does not fit in the image is lost at once and stays lost.
+    assert not res.valid[1:, 3].any()
+    assert res.valid[1:, 0].all()
+    # Lost tracks never come back.
+    for p in range(4):
+        v = res.valid[:, p]
+        assert np.all(v[np.argmin(v):] == False) or v.all()  # noqa: E712
+
+
+def test_online_ids_stable_and_single_compile(tracker, sequence):
+    frames = sequence.frames
+    state, out = tracker.init(frames[0])
+    assert out.valid.sum() > 0
+    assert len(set(out.ids[out.valid])) == out.valid.sum()
+    seen_dead: set[int] = set()
+    id_slot = {int(i): s for s, i in enumerate(out.ids) if i >= 0}
+    cache0 = None
+    for j in range(1, len(frames)):
+        prev_ids = {int(i) for i in out.ids[out.valid]}
+        state, out = tracker.step(state, frames[j])
+        ids = out.ids[out.valid]
+        assert len(set(ids.tolist())) == len(ids), "duplicate ids"
+        alive_now = {int(i) for i in ids}
+        # A track keeps its slot for life; new ones get fresh ids never used before.
+        for s, i in enumerate(out.ids):
+            if i < 0:
+                continue
+            if out.new[s]:
+                assert i not in id_slot and i not in seen_dead
+                id_slot[int(i)] = s
+            else:
+                assert id_slot[int(i)] == s
+        seen_dead |= prev_ids - alive_now
+        assert not (seen_dead & alive_now), "a dropped track came back"
+        if j == 1:
+            cache0 = tracker._step._cache_size()
+    assert tracker._step._cache_size() == cache0 == 1, "the per-frame step recompiled"
+
+
+def test_bad_input(tracker, sequence):
+    frames = sequence.frames
+    with pytest.raises(ValueError, match="uint8"):
+        tracker.track(frames.astype(np.float32), np.zeros((1, 2), np.float32) + 40)
+    with pytest.raises(ValueError, match="inside"):
+        tracker.track(frames, np.array([[1e4, 3.0]], np.float32))
+    with pytest.raises(ValueError, match=r"\(P, 2\)"):
+        tracker.track(frames, np.zeros((3,), np.float32))
+    state, _ = tracker.init(frames[0])
+    with pytest.raises(ValueError, match="differs"):
+        tracker.step(state, frames[1][:-16])

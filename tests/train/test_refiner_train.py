@@ -1,0 +1,74 @@
+"""Stage-2 training end to end on a tiny generated dataset (zero coarse flow stands in for the
+frozen CoarseFlowNet, so the refiner alone must explain the motion)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import data_gen as dg
+from kltnet_jax.models import init_refiner
+from kltnet_jax.train import LoopConfig, OptimConfig, read_metrics, read_params_metadata
+from kltnet_jax.train.refiner import RefinerTrainConfig, SequenceSource, make_loss_fn, train_refiner
+
+
+def zero_flow(a, b):
+    return np.zeros((a.shape[0] // 4, a.shape[1] // 4, 2), np.float32)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("s2data")
+    dg.write_dataset(root, dg.preset("debug", sequences=2, frames=8), "debug")
+    return root
+
+
+def _cfg(dataset, workdir, **kw):
+    base = RefinerTrainConfig(
+        data=dataset, workdir=workdir, seq_len=8, tracks_per_sequence=16, sequences_per_step=2,
+        min_parallax_deg=0.3, median_sequences=2,
+        optim=OptimConfig(total_steps=2, warmup_steps=1), loop=LoopConfig(checkpoint_every=1, progress=False),
+    )
+    return dataclasses.replace(base, **kw)
+
+
+def test_triangulation_gradient_reaches_offset_and_weight_heads(dataset, tmp_path):
+    cfg = _cfg(dataset, tmp_path)
+    src = SequenceSource(cfg, zero_flow, "zero")
+    model, params = init_refiner(jax.random.key(0), cfg.model_config)
+    # Nudge the zero-initialised heads so W varies across observations (else dL/dW has no
+    # direction to act on beyond the global scale).
+    params = jax.tree.map(lambda p: p + 0.01 * jnp.ones_like(p), params)
+    batch = jax.tree.map(jnp.asarray, src.batch(0))
+    loss_fn = make_loss_fn(model, cfg)
+    g = jax.grad(lambda p: loss_fn(p, batch, None)[1]["l_tri"])(params)["params"]
+    assert float(jnp.abs(g["FlowDec_out"]["kernel"]).max()) > 0
+    assert float(jnp.abs(g["ConfDec_out"]["kernel"]).max()) > 0
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(g))
+
+
+@pytest.mark.parametrize("strategy", ["tri_aniso", "nll_iso", "fixed"])
+def test_train_refiner_exports_weights_and_metrics(dataset, tmp_path, strategy):
+    cfg = _cfg(dataset, tmp_path / strategy, strategy=strategy)
+    res = train_refiner(cfg, flow_fn=zero_flow, flow_id="zero")
+    assert res.steps_run == 2
+    lines = read_metrics(cfg.workdir)
+    assert [l["step"] for l in lines] == [1, 2]
+    assert all(np.isfinite(l["loss"]) for l in lines)
+    assert ("l_tri" in lines[0]) == strategy.startswith("tri")
+    meta = read_params_metadata(cfg.workdir / "refiner.msgpack")
+    assert meta["strategy"] == strategy and meta["median_scale"] > 0
+    assert meta["model_config"]["weights"] == {"tri_aniso": "anisotropic", "nll_iso": "isotropic", "fixed": "none"}[strategy]
+
+
+def test_batches_depend_only_on_step(dataset, tmp_path):
+    cfg = _cfg(dataset, tmp_path)
+    a, b = SequenceSource(cfg, zero_flow, "zero"), SequenceSource(cfg, zero_flow, "zero")
+    for k in ("frames", "gt", "track_mask", "R"):
+        np.testing.assert_array_equal(a.batch(5)[k], b.batch(5)[k])
+    assert not np.array_equal(a.batch(5)["gt"], a.batch(6)["gt"]) or len(a.indices) == 1

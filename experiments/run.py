@@ -23,6 +23,7 @@ import json
 import os
 import sys
 import time
+import traceback
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +33,10 @@ from .configs import ROW_NAMES, ExperimentConfig, Preset, Row, config_hash, make
 
 class ConfigMismatchError(RuntimeError):
     """The run directory was made with another resolved config."""
+
+
+class RowsFailedError(RuntimeError):
+    """Some rows failed; every other row ran and the tables and figures were written."""
 
 
 def _log(msg: str) -> None:
@@ -185,6 +190,7 @@ def run_experiment(cfg: ExperimentConfig, out: Path, only: tuple[str, ...] | Non
         raise ValueError(f"unknown rows {unknown}; choose from {list(rows)}")
     done, _ = load_results(out, rows)
     todo = [n for n in selected if n not in done]
+    failed: list[str] = []
     _log(f"{len(selected) - len(todo)} of {len(selected)} rows already done; running {todo}")
     if todo:
         if cfg.generate is not None:
@@ -194,12 +200,24 @@ def run_experiment(cfg: ExperimentConfig, out: Path, only: tuple[str, ...] | Non
         flows = EvalFlows(flow, flow_id, out / "cache" / "eval_flow")
         for n in todo:
             t = time.time()
-            r = run_row(rows[n], cfg, out, seqs, flow, flow_id, flows)
+            err_path = out / "rows" / f"{n}.error.txt"
+            try:
+                r = run_row(rows[n], cfg, out, seqs, flow, flow_id, flows)
+            except Exception as e:  # noqa: BLE001
+                # One failed row (e.g. a diverged training) must not cost the others; it is
+                # recorded, reported, and retried on the next run.
+                _log(f"{n}: FAILED ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); see {err_path}")
+                _atomic_write(err_path, "".join(traceback.format_exception(e)))
+                failed.append(n)
+                continue
+            err_path.unlink(missing_ok=True)
             tr = r["tracking"]
             _log(f"{n}: prec@1px {tr['prec@1px']:.3f}, median long {tr.get('median_last', float('nan')):.3f} px, {time.time() - t:.0f} s")
     results, errors = load_results(out, rows)
     write_tables(out, results)
     write_figures(out, results, errors)
+    if failed:
+        raise RowsFailedError(f"rows {failed} failed (tracebacks in {out / 'rows'}/<row>.error.txt); the others are reported")
     return results
 
 
@@ -235,7 +253,11 @@ def main(argv: list[str] | None = None) -> int:
         cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, sequences=args.eval_sequences))
     only = tuple(s.strip() for s in args.only.split(",") if s.strip()) if args.only else None
     t = time.time()
-    results = run_experiment(cfg, args.out, only)
+    try:
+        results = run_experiment(cfg, args.out, only)
+    except RowsFailedError as e:
+        _log(str(e))
+        return 1
     _log(f"{len(results)} rows reported in {args.out.absolute()} ({time.time() - t:.0f} s)")
     return 0
 

@@ -16,6 +16,7 @@ import tyro
 # Benchmark sections: name -> module exposing ``run(quick: bool) -> list[Row]``.
 BENCH_SECTIONS: dict[str, str] = {
     "triangulation": "kltnet_jax.bench.triangulation",
+    "tracker": "kltnet_jax.bench.tracker",
     "flow": "kltnet_jax.bench.flow",
     "data_gen": "kltnet_jax.bench.data_gen",
 }
@@ -63,10 +64,28 @@ def _bench_main(argv: list[str]) -> None:
 # Subcommands: name -> (module, function taking argv, one-line help).
 COMMANDS: dict[str, tuple[str, str, str]] = {
     "bench": ("kltnet_jax.cli", "_bench_main", "benchmarks: prints a table, writes JSON"),
+    "demo": ("kltnet_jax.cli", "_demo_main", "track a generated held-out sequence with KLTNet and OpenCV KLT"),
+    "track": ("kltnet_jax.cli", "_track_main", "track a folder of images or a video; CSV/JSON lines out"),
     "train-flow": ("kltnet_jax.cli", "_train_flow_main", "stage 1: train CoarseFlowNet"),
     "train-refiner": ("kltnet_jax.cli", "_train_refiner_main", "stage 2: train TriPatchRefiner"),
     "eval-flow": ("kltnet_jax.cli", "_eval_flow_main", "stage 1: flow EPE vs OpenCV DIS/Farneback"),
 }
+
+
+def _demo_main(argv: list[str]) -> None:
+    from kltnet_jax.demo import DemoConfig, run_demo
+
+    run_demo(tyro.cli(DemoConfig, args=argv, prog="kltnet demo"))
+
+
+def _track_main(argv: list[str]) -> None:
+    from kltnet_jax.track_cmd import TrackConfig, run_track
+
+    # INPUT is positional for convenience: `kltnet track frames/ --out DIR`.
+    if argv and not argv[0].startswith("-"):
+        argv = ["--input", argv[0], *argv[1:]]
+    path = run_track(tyro.cli(TrackConfig, args=argv, prog="kltnet track"))
+    print(f"wrote {path}")
 
 
 def _train_flow_main(argv: list[str]) -> None:

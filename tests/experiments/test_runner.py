@@ -77,6 +77,19 @@ def test_rerun_skips_finished_rows_and_reuses_trainings(smoke_run, monkeypatch):
     assert "| DIS |" in (out / "tables.md").read_text()
 
 
+def test_a_failing_row_is_recorded_and_the_others_still_run(smoke_run, monkeypatch):
+    out = smoke_run
+
+    def diverged(*a, **k):
+        raise FloatingPointError("loss became NaN")
+
+    monkeypatch.setattr(refiner_training, "train_refiner", diverged)
+    assert run.main(["--preset", "smoke", "--out", str(out), "--only", "S-gn5,N50"]) == 1
+    assert "FloatingPointError" in (out / "rows" / "S-gn5.error.txt").read_text()
+    assert not (out / "rows" / "S-gn5.json").exists()
+    assert (out / "rows" / "N50.json").exists()  # shares R6's finished training
+
+
 def test_rerun_with_another_config_is_refused(smoke_run):
     with pytest.raises(run.ConfigMismatchError):
         run.main(["--preset", "smoke", "--out", str(smoke_run), "--eval-sequences", "3"])

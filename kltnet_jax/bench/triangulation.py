@@ -33,9 +33,9 @@ VIEWS = 23
 
 # Linear solvers tried for the damped step (J^T J + damping I) d = J^T r on the whitened system.
 SOLVERS = {
-    "normal_cholesky": lambda: lx.Normal(lx.Cholesky()),  # the library default
+    "qr": lambda: lx.QR(),  # the library default (robust in float32; see triangulate's docstring)
+    "normal_cholesky": lambda: lx.Normal(lx.Cholesky()),  # fastest, squares the condition number
     "normal_lu": lambda: lx.Normal(lx.LU()),
-    "qr": lambda: lx.AutoLinearSolver(well_posed=None),  # optimistix's default for this descent
 }
 
 
@@ -99,7 +99,7 @@ def run(quick: bool = False) -> list[Row]:
     rows += measured
     rows += _measure("forward_grad.hand_loop", _loss_grad(_ref_point), grad_args, tracks, repeats, None, size)[0]
     compiled_fwd = {}
-    solvers = {"normal_cholesky": SOLVERS["normal_cholesky"]} if quick else SOLVERS
+    solvers = {"qr": SOLVERS["qr"]} if quick else SOLVERS
     for sname, make in solvers.items():
         fn = _functions(make())
         measured, compiled_fwd[sname] = _measure(
@@ -113,13 +113,13 @@ def run(quick: bool = False) -> list[Row]:
     if not quick:
         # The same derivative through optimistix's RecursiveCheckpointAdjoint (while loop with
         # checkpoints) instead of the written-out loop of adjoint="unrolled".
-        fn = _functions(SOLVERS["normal_cholesky"](), adjoint="checkpointed")
+        fn = _functions(SOLVERS["qr"](), adjoint="checkpointed")
         rows += _measure(
-            "forward_grad.optx[normal_cholesky,checkpointed]", _loss_grad(fn), grad_args, tracks, repeats,
+            "forward_grad.optx[qr,checkpointed]", _loss_grad(fn), grad_args, tracks, repeats,
             "forward_grad.hand_loop", size,
         )[0]
     # Agreement of the two paths on this problem (float32), so a fast wrong answer cannot pass.
-    diff = np.abs(np.asarray(compiled_fwd["normal_cholesky"](*fwd_args) - ref_fwd(*fwd_args))).max(-1)
+    diff = np.abs(np.asarray(compiled_fwd["qr"](*fwd_args) - ref_fwd(*fwd_args))).max(-1)
     rows.append(Row(SECTION, "abs_diff_optx_vs_hand_loop.p50", float(np.median(diff)), "m", notes="float32, depth ~5 m"))
     rows.append(Row(SECTION, "abs_diff_optx_vs_hand_loop.max", float(diff.max()), "m", notes="float32, depth ~5 m"))
     return rows

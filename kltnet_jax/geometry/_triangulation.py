@@ -113,7 +113,7 @@ class FixedDampedGaussNewton(optx.AbstractGaussNewton):
     def __init__(
         self,
         damping: Float[Array, ""] | float,
-        linear_solver: lx.AbstractLinearSolver = lx.Normal(lx.Cholesky()),
+        linear_solver: lx.AbstractLinearSolver = lx.QR(),
     ):
         self.rtol = 0.0
         self.atol = 0.0
@@ -388,7 +388,7 @@ def triangulate_result(
     damping: float | Float[ArrayLike, ""] = 0.1,
     adjoint: Adjoint = "unrolled",
     dlt_gradient: bool = False,
-    linear_solver: lx.AbstractLinearSolver = lx.Normal(lx.Cholesky()),
+    linear_solver: lx.AbstractLinearSolver = lx.QR(),
 ) -> TriangulationResult:
     """Triangulate tracks and return the point with diagnostics (see :class:`TriangulationResult`).
 
@@ -399,9 +399,12 @@ def triangulate_result(
     fixed ``lambda`` of the normal matrix ``sum_j J_j^T W_j J_j + lambda I``.  ``adjoint`` selects
     how gradients are computed (module docstring).  ``dlt_gradient`` lets gradients flow through the
     DLT initialisation (stopped by default).  ``linear_solver`` solves the damped least-squares
-    system of each step; the default forms the 3x3 normal equations ``J^T J + damping I`` (positive
-    definite for any ``damping > 0``, even with all weights zero) and solves them by Cholesky, the
-    fastest of Cholesky / LU / QR in ``kltnet bench triangulation``.
+    system of each step; the default QR factorises the stacked system ``[J; sqrt(damping) I]``
+    directly.  Forming the normal equations ``J^T J + damping I`` and solving them by Cholesky
+    (``lx.Normal(lx.Cholesky())``) is faster in ``kltnet bench triangulation`` but squares the
+    condition number: in float32, a view just in front of a camera (Jacobian ~ 1/depth^2) or a
+    large learned weight scale makes the Cholesky of the cotangent solve fail, and lineax's
+    transposed solves raise on non-finite output unconditionally, which aborts a training step.
 
     Raises ``ValueError`` naming the argument for wrong shapes, mismatched view counts,
     non-finite poses (when concrete) and bad options -- before anything is traced.
@@ -439,7 +442,7 @@ def triangulate(
     damping: float | Float[ArrayLike, ""] = 0.1,
     adjoint: Adjoint = "unrolled",
     dlt_gradient: bool = False,
-    linear_solver: lx.AbstractLinearSolver = lx.Normal(lx.Cholesky()),
+    linear_solver: lx.AbstractLinearSolver = lx.QR(),
 ) -> Float[Array, "*batch 3"]:
     """The refined point ``P*`` ``(..., 3)``; arguments as :func:`triangulate_result`.
 

@@ -96,6 +96,22 @@ class CoarseFlowConfig:
     """Input type of the correlation matmul (accumulated in float32).  bfloat16 halves its cost on
     CPUs with AMX/AVX512-BF16 (the dev machine) for ~1e-3 relative error in the volume."""
 
+    norm: Literal["none", "layer", "group"] = "none"
+    """Normalisation after every FEN/CEN convolution (before the ReLU): "layer" = per-pixel
+    LayerNorm over channels (independent of the image size), "group" = GroupNorm with 8 groups
+    (statistics over the image, like RAFT's instance norm).  No BatchNorm (DESIGN)."""
+
+    soft_argmax: bool = False
+    """Also read each level's correlation window as a soft-argmax (the softmax-weighted mean
+    offset, learned temperature, in level-0 feature pixels): fed to the motion encoder and added
+    to the flow delta with a learned per-level gain.  A parameter-free path from the correlation to
+    the flow that gives FEN a direct matching gradient from the first step (the plain RAFT update
+    needs thousands of steps to start reading the correlation; see train.flow)."""
+
+    head_init_scale: float = 0.01
+    """Variance scale of the flow/MoL output layer's initialisation (small: the first steps start
+    from "no motion, 50/50")."""
+
     mol_channels: int = 3
     """Mixture-of-Laplace outputs per pixel: [logit of the b=1 component, logit of the wide
     component, raw log b of the wide component] (the loss fixes/clamps log b; see losses.mol_loss)."""
@@ -154,15 +170,23 @@ class _Encoder(nn.Module):
     channels: tuple[int, int]
     blocks: int
     out_dim: int
+    norm: str = "none"
+
+    def _norm(self, x):
+        if self.norm == "layer":
+            return nn.LayerNorm()(x)
+        if self.norm == "group":
+            return nn.GroupNorm(num_groups=8)(x)
+        return x
 
     @nn.compact
     def __call__(self, x: Float[Array, "B h w 1"]) -> Float[Array, "B h4 w4 C"]:
         c0, c1 = self.channels
-        x = nn.relu(nn.Conv(c0, (3, 3), strides=2, padding="SAME")(x))
-        x = nn.relu(nn.Conv(c0, (3, 3), padding="SAME")(x))
-        x = nn.relu(nn.Conv(c1, (3, 3), strides=2, padding="SAME")(x))
+        x = nn.relu(self._norm(nn.Conv(c0, (3, 3), strides=2, padding="SAME")(x)))
+        x = nn.relu(self._norm(nn.Conv(c0, (3, 3), padding="SAME")(x)))
+        x = nn.relu(self._norm(nn.Conv(c1, (3, 3), strides=2, padding="SAME")(x)))
         for _ in range(self.blocks):
-            y = nn.relu(nn.Conv(c1, (3, 3), padding="SAME")(x))
+            y = nn.relu(self._norm(nn.Conv(c1, (3, 3), padding="SAME")(x)))
             # Small init of the residual branch: each block starts near the identity.
             y = nn.Conv(c1, (3, 3), padding="SAME", kernel_init=_scaled_init(0.1))(y)
             x = nn.relu(x + y)
@@ -196,7 +220,11 @@ class _Update(nn.Module):
         # context part (ctx_proj) is computed once per pair by the caller, it is the same every step.
         c = nn.relu(nn.Dense(cfg.motion_dim, name="corr_in")(corr))
         f = nn.relu(nn.Dense(cfg.flow_dim, name="flow_in")(flow))
-        x = nn.Dense(cfg.hidden_dim, name="mix_in")(jnp.concatenate([hidden, c, f, flow], -1))
+        extra = [flow]
+        if cfg.soft_argmax:
+            sa = _soft_argmax(self, corr, cfg)  # (B h w levels*2), level-0 feature px
+            extra.append(sa)
+        x = nn.Dense(cfg.hidden_dim, name="mix_in")(jnp.concatenate([hidden, c, f] + extra, -1))
         x = nn.gelu(x + ctx_proj)
         for i in range(cfg.mixer_blocks):
             y = _DepthwiseConv(cfg.dw_kernel, name=f"dw{i}")(x)
@@ -208,8 +236,11 @@ class _Update(nn.Module):
         # Heads: flow delta (1/16 px) and Mixture-of-Laplace params from a shared hidden layer.
         g = nn.relu(nn.Dense(cfg.head_dim, name="head")(_DepthwiseConv(3, name="head_dw")(hidden)))
         # Near-zero initial deltas and MoL logits: the first steps start from "no motion, 50/50".
-        out = nn.Dense(2 + cfg.mol_channels, name="head_out", kernel_init=_scaled_init(0.01))(g)
+        out = nn.Dense(2 + cfg.mol_channels, name="head_out", kernel_init=_scaled_init(cfg.head_init_scale))(g)
         delta, mol = out[..., :2], out[..., 2:]
+        if cfg.soft_argmax:
+            gain = self.param("sa_gain", nn.initializers.constant(0.1), (cfg.levels,))
+            delta = delta + jnp.einsum("...lc,l->...c", sa.reshape(sa.shape[:-1] + (cfg.levels, 2)), gain)
         mask = None
         if with_mask:
             u = cfg.upsample
@@ -217,6 +248,20 @@ class _Update(nn.Module):
             # RAFT scales the mask logits by 0.25 to keep the initial softmax near uniform.
             mask = 0.25 * nn.Dense(9 * u * u, name="mask_out")(mh)
         return hidden, delta, mol, mask
+
+
+def _soft_argmax(module: nn.Module, corr, cfg: CoarseFlowConfig):
+    """Per level: softmax(t_l * corr window) -> expected (dx, dy) offset, in level-0 feature pixels."""
+    r = cfg.radius
+    k = 2 * r + 1
+    d = jnp.arange(-r, r + 1, dtype=jnp.float32)
+    log_t = module.param("sa_log_temp", nn.initializers.zeros, (cfg.levels,))
+    c = corr.reshape(corr.shape[:-1] + (cfg.levels, k * k)) * jnp.exp(log_t)[:, None]
+    p = jax.nn.softmax(c, axis=-1).reshape(corr.shape[:-1] + (cfg.levels, k, k))  # (..., l, dy, dx)
+    ex = jnp.einsum("...lij,j->...l", p, d)
+    ey = jnp.einsum("...lij,i->...l", p, d)
+    scale = 2.0 ** jnp.arange(cfg.levels, dtype=jnp.float32)
+    return (jnp.stack([ex, ey], -1) * scale[:, None]).reshape(corr.shape[:-1] + (2 * cfg.levels,))
 
 
 def convex_upsample(
@@ -251,8 +296,8 @@ class CoarseFlowNet(nn.Module):
 
     def setup(self):
         cfg = self.config
-        self.fen = _Encoder(cfg.encoder_channels, cfg.encoder_blocks, cfg.feature_dim)
-        self.cen = _Encoder(cfg.context_channels, cfg.encoder_blocks, cfg.hidden_dim + cfg.context_dim)
+        self.fen = _Encoder(cfg.encoder_channels, cfg.encoder_blocks, cfg.feature_dim, cfg.norm)
+        self.cen = _Encoder(cfg.context_channels, cfg.encoder_blocks, cfg.hidden_dim + cfg.context_dim, cfg.norm)
         self.ctx_proj = nn.Dense(cfg.hidden_dim, use_bias=False)
         self.update = _Update(cfg)
 

@@ -115,7 +115,9 @@ def make_loss_fn(model, cfg: FlowTrainConfig):
             loss = loss + cfg.l1_weight * losses.l1_sequence_loss(out.flows, flow_q, valid_q, gamma=cfg.gamma, max_flow=max_flow_q)
         # EPE reported in full-resolution pixels, the unit users compare against.
         epe = losses.epe(out.flows[-1], flow_q, valid_q, max_flow=max_flow_q) * cfg.model.downsample
-        return loss, {"epe": epe, "valid_share": valid_q.mean()}
+        # The zero-flow EPE of the same crops: a net that learns nothing scores exactly this.
+        epe_zero = losses.epe(jnp.zeros_like(flow_q), flow_q, valid_q, max_flow=max_flow_q) * cfg.model.downsample
+        return loss, {"epe": epe, "epe_zero": epe_zero, "valid_share": valid_q.mean()}
 
     return loss_fn
 

@@ -7,6 +7,7 @@ Most tests run in float64 (``x64``) against outside oracles, with many tracks th
 from __future__ import annotations
 
 import functools
+from pathlib import Path
 
 import cv2
 import jax
@@ -111,7 +112,7 @@ def test_step_counting_and_damping_parameterisation(x64, rng, scenes):
     )
 
 
-@pytest.mark.parametrize("solver", ["qr", "normal_lu"])
+@pytest.mark.parametrize("solver", ["normal_cholesky", "normal_lu"])
 def test_linear_solver_choices_agree(x64, rng, scenes, solver):
     solvers = {
         "normal_cholesky": lx.Normal(lx.Cholesky()),
@@ -457,3 +458,23 @@ def test_traced_poses_skip_value_check_but_shapes_are_checked(rng, scenes):
     assert f(args["R"]).shape == (2, 3)
     with pytest.raises((ValueError, jaxtyping.TypeCheckError), match=r"\bR\b"):
         jax.jit(lambda R: triangulate(args["x"], R[..., :2], args["t"]))(args["R"])
+
+
+def test_ill_conditioned_training_track_has_finite_gradients():
+    """Regression: a stage-2 batch from data_gen (an untrained refiner reporting the same position
+    in all 23 views of a moving camera) put the DLT point behind the cameras with a view just in
+    front of one; with float32 Cholesky on the normal equations the cotangent solve went
+    non-finite and lineax raised inside the training step.  The default QR path must give finite
+    values and gradients, flagged invalid."""
+    d = np.load(Path(__file__).parent / "data" / "ill_conditioned_track.npz")
+    x, W, R, t = (jnp.asarray(d[k], jnp.float32) for k in ("x", "W", "R", "t"))
+    m = jnp.asarray(d["m"], bool)
+
+    def loss(x1, W1):
+        P = triangulate(x1, R, t, W1, m)
+        return triangulation_loss(x1, P, R, t, m)
+
+    value, (gx, gW) = jax.value_and_grad(loss, argnums=(0, 1))(x, W)
+    assert np.isfinite(float(value))
+    assert np.all(np.isfinite(np.asarray(gx))) and np.all(np.isfinite(np.asarray(gW)))
+    assert not bool(triangulate_result(x, R, t, W, m).valid)

@@ -1,3 +1,20 @@
-"""kltnet-jax: KLTNet, a learned sparse feature tracker, in JAX."""
+"""kltnet-jax: KLTNet, a learned sparse feature tracker, in JAX.
+
+``kltnet_jax.Tracker`` is imported lazily so that ``import kltnet_jax.geometry`` stays light.
+"""
 
 __version__ = "0.1.0"
+
+__all__ = ["Tracker", "TrackerConfig", "TrackResult"]
+
+
+def __getattr__(name):
+    if name in ("Tracker", "TrackerConfig"):
+        from kltnet_jax import tracker
+
+        return getattr(tracker, name)
+    if name == "TrackResult":
+        from kltnet_jax._track_result import TrackResult
+
+        return TrackResult
+    raise AttributeError(f"module 'kltnet_jax' has no attribute {name!r}")

@@ -119,7 +119,7 @@ def random_path(
     dense = np.clip(catmull_rom(np.asarray(ctrl), 50), lo, hi)
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
 
-    n_knots = 3 if slow else max(3, frames // 12 + 2)
+    n_knots = 3 if slow else max(3, frames // cfg.look_interval + 2)
     travelled = np.concatenate([[0.0], np.cumsum(per_frame[:-1])])
     knot_s = np.interp(np.linspace(0, frames - 1, n_knots), np.arange(frames), travelled)
     knot_pos = np.stack([np.interp(knot_s, arc, dense[:, k]) for k in range(3)], -1)

@@ -69,6 +69,9 @@ class CameraConfig:
     """Translation per frame (metres) for 'slow'."""
     control_spacing: float = 1.0
     """Approximate path length between spline control points (metres)."""
+    look_interval: int = 12
+    """Frames between random viewing-direction knots of 'smooth'/'rotation_burst' paths (a longer
+    interval turns the camera more slowly); 'slow' paths keep one target."""
     rotation_noise: float = 3.0
     """Amplitude (degrees) of smooth pitch/yaw/roll jitter on top of look-at."""
     burst_rate: tuple[float, float] = (3.0, 8.0)

@@ -8,6 +8,7 @@ import dataclasses
 from .config import CameraConfig, DatasetConfig, RenderConfig, SceneConfig, SequenceConfig
 
 _EVAL_SCENE = SceneConfig(texture_split="eval")
+_EVAL_CAMERA = CameraConfig(motions=("smooth", "slow"), speed=(0.005, 0.015), rotation_noise=2.0, look_interval=60)
 _LOWTEX = dict(low_texture=True, layouts=("corridor",), n_panels=(0, 1), n_boxes=(0, 1))
 
 PRESETS: dict[str, DatasetConfig] = {
@@ -15,7 +16,9 @@ PRESETS: dict[str, DatasetConfig] = {
     # consecutive pairs of the same sequences train the flow network.
     "train": DatasetConfig(SequenceConfig(frames=24), sequences=1000, seed_salt=1),
     # Held-out evaluation: long sequences (the paper reports frames 0-40 and 160-200), eval textures.
-    "eval": DatasetConfig(SequenceConfig(frames=200, scene=_EVAL_SCENE), sequences=20, seed_salt=2),
+    # Handheld-like motion (the paper evaluates on Replica): at the training speeds features leave
+    # the view within 20-40 frames, and the protocol scores only tracks visible in all frames.
+    "eval": DatasetConfig(SequenceConfig(frames=200, scene=_EVAL_SCENE, camera=_EVAL_CAMERA), sequences=20, seed_salt=2),
     # Low-texture corridors (near-uniform walls, few posters), held out like "eval".
     "lowtex": DatasetConfig(
         SequenceConfig(frames=200, scene=SceneConfig(texture_split="eval", **_LOWTEX)), sequences=10, seed_salt=3,

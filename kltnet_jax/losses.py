@@ -144,3 +144,35 @@ def gaussian_nll(
     det = W[..., 0, 0] * W[..., 1, 1] - W[..., 0, 1] * W[..., 1, 0]
     logdet = jnp.log(jnp.maximum(det, 1e-30))
     return _masked_mean(0.5 * quad - 0.5 * logdet, mask)
+
+
+def match_loss(
+    f1: Float[Array, "h w C"],
+    f2: Float[Array, "h w C"],
+    flow: Float[Array, "h w 2"],
+    valid: Bool[Array, "h w"],
+) -> Float[Array, ""]:
+    """Auxiliary stage-1 matching loss on the feature grid (GMFlow-style global matching): for every
+    valid ``f1`` pixel, the cross-entropy between ``softmax_q <f1[p], f2[q]> / sqrt(C)`` over all
+    ``f2`` pixels and the bilinear weights of the true match ``p + flow[p]`` on its 4 neighbouring
+    pixels.  ``flow`` in feature-grid pixels; matches outside the map are masked out.  Trains the
+    feature encoder to make the correlation peak at the true match directly."""
+    h, w, C = f1.shape
+    logits = jnp.einsum("ijc,klc->ijkl", f1, f2).reshape(h, w, h * w) / jnp.sqrt(jnp.float32(C))
+    logp = logits - jnp.max(logits, -1, keepdims=True)
+    logp = logp - jnp.log(jnp.sum(jnp.exp(logp), -1, keepdims=True))
+    finite = jnp.all(jnp.isfinite(flow), -1)
+    fl = jnp.where(finite[..., None], flow, 0.0)
+    ys, xs = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
+    tx, ty = xs + fl[..., 0], ys + fl[..., 1]
+    inside = (tx >= 0) & (tx <= w - 1) & (ty >= 0) & (ty <= h - 1)
+    mask = valid.astype(bool) & finite & inside
+    x0, y0 = jnp.floor(tx), jnp.floor(ty)
+    ax, ay = tx - x0, ty - y0
+    nll = jnp.zeros((h, w), logits.dtype)
+    for dx, dy, wgt in ((0, 0, (1 - ax) * (1 - ay)), (1, 0, ax * (1 - ay)), (0, 1, (1 - ax) * ay), (1, 1, ax * ay)):
+        qx = jnp.clip(x0 + dx, 0, w - 1).astype(jnp.int32)
+        qy = jnp.clip(y0 + dy, 0, h - 1).astype(jnp.int32)
+        lp = jnp.take_along_axis(logp, (qy * w + qx)[..., None], axis=-1)[..., 0]
+        nll = nll - wgt * lp
+    return _masked_mean(nll, mask)

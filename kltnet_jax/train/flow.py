@@ -44,6 +44,8 @@ class FlowTrainConfig:
     """GT flow magnitudes above this (full-resolution pixels) are masked out."""
     l1_weight: float = 0.0
     """Weight of RAFT's plain L1 sequence loss added to the MoL loss (0: pure MoL, as the paper)."""
+    match_weight: float = 0.0
+    """Weight of the auxiliary matching loss ``losses.match_loss`` on the FEN features (0: off)."""
     seed: int = 0
     """Data-order and initialisation seed."""
     optim: OptimConfig = OptimConfig(total_steps=3000, lr=4e-4, warmup_steps=100, weight_decay=1e-5)
@@ -113,6 +115,17 @@ def make_loss_fn(model, cfg: FlowTrainConfig):
         loss = losses.mol_loss(out.flows, out.mol, flow_q, valid_q, gamma=cfg.gamma, max_flow=max_flow_q)
         if cfg.l1_weight:
             loss = loss + cfg.l1_weight * losses.l1_sequence_loss(out.flows, flow_q, valid_q, gamma=cfg.gamma, max_flow=max_flow_q)
+        if cfg.match_weight:
+            from kltnet_jax.models import CoarseFlowNet
+
+            f1 = model.apply(params, img1, method=CoarseFlowNet.encode)
+            f2 = model.apply(params, img2, method=CoarseFlowNet.encode)
+            u = cfg.model.upsample
+            B, hq, wq, _ = flow_q.shape
+            f16 = flow_q.reshape(B, hq // u, u, wq // u, u, 2).mean((2, 4)) / u
+            v16 = valid_q.reshape(B, hq // u, u, wq // u, u).all((2, 4))
+            v16 = v16 & (jnp.linalg.norm(f16, axis=-1) < max_flow_q / u)
+            loss = loss + cfg.match_weight * jnp.mean(jax.vmap(losses.match_loss)(f1, f2, f16, v16))
         # EPE reported in full-resolution pixels, the unit users compare against.
         epe = losses.epe(out.flows[-1], flow_q, valid_q, max_flow=max_flow_q) * cfg.model.downsample
         # The zero-flow EPE of the same crops: a net that learns nothing scores exactly this.

@@ -158,7 +158,8 @@ def match_loss(
     pixels.  ``flow`` in feature-grid pixels; matches outside the map are masked out.  Trains the
     feature encoder to make the correlation peak at the true match directly."""
     h, w, C = f1.shape
-    logits = jnp.einsum("ijc,klc->ijkl", f1, f2).reshape(h, w, h * w) / jnp.sqrt(jnp.float32(C))
+    logits = jnp.einsum("ijc,klc->ijkl", f1, f2).reshape(h, w, h * w)
+    logits = logits / jnp.sqrt(jnp.asarray(C, logits.dtype))
     logp = logits - jnp.max(logits, -1, keepdims=True)
     logp = logp - jnp.log(jnp.sum(jnp.exp(logp), -1, keepdims=True))
     finite = jnp.all(jnp.isfinite(flow), -1)

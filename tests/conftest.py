@@ -39,3 +39,14 @@ def rng(request):
     import zlib
 
     return np.random.default_rng(zlib.crc32(request.node.nodeid.encode()))
+
+
+@pytest.fixture(scope="session")
+def smoke_ablation(tmp_path_factory):
+    """The ablation runner's smoke preset, run once per test session (about 3 minutes) and shared
+    by the runner's tests and the notebook that reads a run directory."""
+    from experiments import run
+
+    out = tmp_path_factory.mktemp("ablation_smoke")
+    assert run.main(["--preset", "smoke", "--out", str(out)]) == 0
+    return out

@@ -10,12 +10,12 @@ def test_bench_triangulation_quick_writes_json(tmp_path, capsys):
     main(["bench", "triangulation", "--quick", "--out", str(out)])
     payload = json.loads(out.read_text())
     rows = {r["name"]: r for r in payload["rows"] if r["section"] == "triangulation"}
-    for name in ("forward.hand_loop", "forward_grad.hand_loop", "forward.optx[normal_cholesky]", "forward_grad.optx[normal_cholesky]"):
+    for name in ("forward.hand_loop", "forward_grad.hand_loop", "forward.optx[qr]", "forward_grad.optx[qr]"):
         assert rows[name]["unit"] == "tracks/s" and rows[name]["value"] > 0, name
-    ratio = rows["forward_grad.optx[normal_cholesky]"]
+    ratio = rows["forward_grad.optx[qr]"]
     assert ratio["ratio_to"] == "forward_grad.hand_loop" and ratio["ratio"] > 0
     assert rows["abs_diff_optx_vs_hand_loop.p50"]["value"] < 1e-4
-    assert "forward_grad.optx[normal_cholesky]" in capsys.readouterr().out
+    assert "forward_grad.optx[qr]" in capsys.readouterr().out
 
 
 def test_bench_unknown_section_exits(tmp_path):

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kltnet_jax.losses import epe, mol_loss
+from kltnet_jax.losses import epe, match_loss, mol_loss
 
 
 def _direct_mol(flows, mols, gt, valid, gamma, max_flow):
@@ -144,3 +144,50 @@ def test_gaussian_nll_matches_scipy(rng):
     want = np.mean([-multivariate_normal(np.zeros(2), np.linalg.inv(Wi)).logpdf(ri) - np.log(2 * np.pi) for Wi, ri in zip(W, r)])
     got = gaussian_nll(jnp.asarray(r, jnp.float32), jnp.asarray(W, jnp.float32), jnp.ones(20, bool))
     assert float(got) == pytest.approx(want, rel=1e-4, abs=1e-4)
+
+
+def _direct_match(f1, f2, flow, valid):
+    """numpy float64: softmax over all f2 pixels of <f1[p], f2[q]>/sqrt(C); cross-entropy against
+    the bilinear weights of p + flow[p] on its 4 neighbours; mean over valid matches inside the map."""
+    f1, f2, flow = (np.asarray(a, np.float64) for a in (f1, f2, flow))
+    h, w, C = f1.shape
+    logits = np.einsum("ijc,klc->ijkl", f1, f2).reshape(h, w, h * w) / np.sqrt(C)
+    logp = logits - logits.max(-1, keepdims=True)
+    logp -= np.log(np.exp(logp).sum(-1, keepdims=True))
+    tot, cnt = 0.0, 0
+    for i in range(h):
+        for j in range(w):
+            tx, ty = j + flow[i, j, 0], i + flow[i, j, 1]
+            if not valid[i, j] or not (0 <= tx <= w - 1 and 0 <= ty <= h - 1):
+                continue
+            x0, y0 = int(np.floor(tx)), int(np.floor(ty))
+            ax, ay = tx - x0, ty - y0
+            nll = 0.0
+            for dx, dy, wgt in ((0, 0, (1 - ax) * (1 - ay)), (1, 0, ax * (1 - ay)), (0, 1, (1 - ax) * ay), (1, 1, ax * ay)):
+                qx, qy = min(x0 + dx, w - 1), min(y0 + dy, h - 1)
+                nll -= wgt * logp[i, j, qy * w + qx]
+            tot += nll
+            cnt += 1
+    return tot / max(cnt, 1)
+
+
+def test_match_loss_matches_direct_formula(x64, rng):
+    h, w, C = 4, 5, 6
+    f1, f2 = rng.normal(size=(h, w, C)), rng.normal(size=(h, w, C))
+    flow = rng.uniform(-2, 2, size=(h, w, 2))
+    valid = rng.uniform(size=(h, w)) > 0.2
+    got = float(match_loss(jnp.asarray(f1), jnp.asarray(f2), jnp.asarray(flow), jnp.asarray(valid)))
+    np.testing.assert_allclose(got, _direct_match(f1, f2, flow, valid), rtol=1e-9)
+
+
+def test_match_loss_prefers_true_match_and_empty_mask_is_zero(rng):
+    h, w, C = 4, 5, 16
+    f = rng.normal(size=(h + 1, w, C)).astype(np.float32) * 3
+    f1, f2 = jnp.asarray(f[:h]), jnp.asarray(f[1:])  # f2[y] = f1[y + 1]: content moves up by 1
+    up = jnp.broadcast_to(jnp.asarray([0.0, -1.0], jnp.float32), (h, w, 2))
+    valid = jnp.ones((h, w), bool)
+    right, wrong = match_loss(f1, f2, up, valid), match_loss(f1, f2, -up, valid)
+    assert float(right) < 0.1 * float(wrong)
+    nan = jnp.full((h, w, 2), jnp.nan, jnp.float32)
+    val, g = jax.value_and_grad(lambda a: match_loss(a, f2, nan, valid))(f1)
+    assert float(val) == 0.0 and np.all(np.asarray(g) == 0)

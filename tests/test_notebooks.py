@@ -57,8 +57,15 @@ def test_notebook_stored_without_outputs(path):
     assert not dirty, f"{path.name}: cells {dirty} carry outputs; clear them before committing"
 
 
+# Notebooks that read an ablation run directory get the suite's shared smoke run (see
+# tests/conftest.py) instead of running the smoke preset again inside the kernel.
+NEEDS_ABLATION_RUN = {"03_weight_supervision.ipynb"}
+
+
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=_ids(NOTEBOOKS))
-def test_notebook_executes(path, kernel_name):
+def test_notebook_executes(path, kernel_name, request, monkeypatch):
+    if path.name in NEEDS_ABLATION_RUN:
+        monkeypatch.setenv("KLTNET_RUN_DIR", str(request.getfixturevalue("smoke_ablation")))
     nb = nbformat.read(path, as_version=4)
     client = nbclient.NotebookClient(
         nb,

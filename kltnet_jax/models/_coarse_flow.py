@@ -5,11 +5,13 @@ A lightweight SEA-RAFT-style dense flow network run at 1/4 of the input resoluti
 
     I (B,H,W[,3]) in [0,1] --gray, 4x4 area mean--> (B,H/4,W/4,1)
       FEN: 3x3/s2 -> 3x3 -> 3x3/s2 -> residual block -> 1x1   --> features (B,H/16,W/16,128)
+           (per-pixel LayerNorm after each conv, ``norm="layer"``)
       CEN (on I_{j-1}): same layout, narrower, own weights    --> hidden (tanh), context (relu)
     correlation pyramid of f(I_{j-1}) against f(I_j) pooled at strides 1 and 2 (ops._correlation)
-    4 x [detach flow, look up (2r+1)^2 window per level, 1x1 motion encoder, depthwise-separable
-         (dw 7x7 + 1x1) mixing, GRU-style gates on the hidden state,
-         heads: flow delta + Mixture-of-Laplace params + upsampling mask]
+    4 x [detach flow, look up (2r+1)^2 window per level, soft-argmax of each window,
+         1x1 motion encoder, depthwise-separable (dw 7x7 + 1x1) mixing, GRU-style gates on the
+         hidden state, heads: flow delta (+ learned gain x soft-argmax) + Mixture-of-Laplace
+         params + upsampling mask]
     convex upsampling 1/16 -> 1/4 (softmax over the 3x3 neighbourhood, flow scaled by 4)
 
 Units: the outputs ``flows`` are at 1/4 resolution **in 1/4-resolution pixels**; the internal
@@ -96,17 +98,20 @@ class CoarseFlowConfig:
     """Input type of the correlation matmul (accumulated in float32).  bfloat16 halves its cost on
     CPUs with AMX/AVX512-BF16 (the dev machine) for ~1e-3 relative error in the volume."""
 
-    norm: Literal["none", "layer", "group"] = "none"
+    norm: Literal["none", "layer", "group"] = "layer"
     """Normalisation after every FEN/CEN convolution (before the ReLU): "layer" = per-pixel
     LayerNorm over channels (independent of the image size), "group" = GroupNorm with 8 groups
     (statistics over the image, like RAFT's instance norm).  No BatchNorm (DESIGN)."""
 
-    soft_argmax: bool = False
+    soft_argmax: bool = True
     """Also read each level's correlation window as a soft-argmax (the softmax-weighted mean
     offset, learned temperature, in level-0 feature pixels): fed to the motion encoder and added
     to the flow delta with a learned per-level gain.  A parameter-free path from the correlation to
     the flow that gives FEN a direct matching gradient from the first step (the plain RAFT update
     needs thousands of steps to start reading the correlation; see train.flow)."""
+
+    soft_argmax_gain: float = 0.1
+    """Initial per-level gain of the soft-argmax term in the flow delta (learned)."""
 
     head_init_scale: float = 0.01
     """Variance scale of the flow/MoL output layer's initialisation (small: the first steps start
@@ -165,7 +170,8 @@ def _scaled_init(scale: float):
 
 class _Encoder(nn.Module):
     """3x3/s2 -> 3x3 -> 3x3/s2 -> residual blocks -> 1x1: stride 4 on the 1/4 input (1/16 overall).
-    No normalisation layers (pure functions, small CPU batches; DESIGN: no BatchNorm)."""
+    ``norm``: "layer" (per-pixel LayerNorm over channels), "group" (GroupNorm, 8 groups) or "none",
+    after each conv before its ReLU; never BatchNorm (pure functions; DESIGN)."""
 
     channels: tuple[int, int]
     blocks: int
@@ -239,7 +245,7 @@ class _Update(nn.Module):
         out = nn.Dense(2 + cfg.mol_channels, name="head_out", kernel_init=_scaled_init(cfg.head_init_scale))(g)
         delta, mol = out[..., :2], out[..., 2:]
         if cfg.soft_argmax:
-            gain = self.param("sa_gain", nn.initializers.constant(0.1), (cfg.levels,))
+            gain = self.param("sa_gain", nn.initializers.constant(cfg.soft_argmax_gain), (cfg.levels,))
             delta = delta + jnp.einsum("...lc,l->...c", sa.reshape(sa.shape[:-1] + (cfg.levels, 2)), gain)
         mask = None
         if with_mask:
@@ -254,14 +260,15 @@ def _soft_argmax(module: nn.Module, corr, cfg: CoarseFlowConfig):
     """Per level: softmax(t_l * corr window) -> expected (dx, dy) offset, in level-0 feature pixels."""
     r = cfg.radius
     k = 2 * r + 1
-    d = jnp.arange(-r, r + 1, dtype=jnp.float32)
+    d = np.arange(-r, r + 1, dtype=np.float32)
+    # Window channel (dy + r) * k + (dx + r) -> its offset (dx, dy), times the level's stride.
+    off = np.stack(np.meshgrid(d, d, indexing="xy"), -1).reshape(k * k, 2)
     log_t = module.param("sa_log_temp", nn.initializers.zeros, (cfg.levels,))
-    c = corr.reshape(corr.shape[:-1] + (cfg.levels, k * k)) * jnp.exp(log_t)[:, None]
-    p = jax.nn.softmax(c, axis=-1).reshape(corr.shape[:-1] + (cfg.levels, k, k))  # (..., l, dy, dx)
-    ex = jnp.einsum("...lij,j->...l", p, d)
-    ey = jnp.einsum("...lij,i->...l", p, d)
-    scale = 2.0 ** jnp.arange(cfg.levels, dtype=jnp.float32)
-    return (jnp.stack([ex, ey], -1) * scale[:, None]).reshape(corr.shape[:-1] + (2 * cfg.levels,))
+    lead = (1,) * (corr.ndim - 1)  # explicit broadcast shapes (the tests forbid rank promotion)
+    c = corr.reshape(corr.shape[:-1] + (cfg.levels, k * k)) * jnp.exp(log_t).reshape(lead + (cfg.levels, 1))
+    p = jax.nn.softmax(c, axis=-1)  # (..., levels, k*k)
+    outs = [p[..., lvl, :] @ jnp.asarray(off * 2.0**lvl) for lvl in range(cfg.levels)]  # (..., 2) each
+    return jnp.concatenate(outs, -1)
 
 
 def convex_upsample(

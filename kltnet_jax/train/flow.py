@@ -42,14 +42,18 @@ class FlowTrainConfig:
     """Iteration weighting of the sequence loss (SEA-RAFT: 0.85)."""
     max_flow: float = 400.0
     """GT flow magnitudes above this (full-resolution pixels) are masked out."""
-    l1_weight: float = 0.0
-    """Weight of RAFT's plain L1 sequence loss added to the MoL loss (0: pure MoL, as the paper)."""
-    match_weight: float = 0.0
-    """Weight of the auxiliary matching loss ``losses.match_loss`` on the FEN features (0: off)."""
+    l1_weight: float = 1.0
+    """Weight of RAFT's plain L1 sequence loss added to the MoL loss (0: pure MoL, as the paper).
+    On by default: with pure MoL on a CPU budget the wide component absorbs the loss first (the MoL
+    loss falls while the EPE rises above the zero-flow EPE), so the flow gets almost no gradient."""
+    match_weight: float = 1.0
+    """Weight of the auxiliary matching loss ``losses.match_loss`` on the FEN features (0: off).
+    Trains FEN to make the correlation peak at the true match directly, instead of only through
+    the recurrent update (which starts reading the correlation only once the features match)."""
     seed: int = 0
     """Data-order and initialisation seed."""
-    optim: OptimConfig = OptimConfig(total_steps=3000, lr=4e-4, warmup_steps=100, weight_decay=1e-5)
-    loop: LoopConfig = LoopConfig(checkpoint_every=200, log_every=10)
+    optim: OptimConfig = OptimConfig(total_steps=1500, lr=1e-3, warmup_steps=50, weight_decay=1e-5)
+    loop: LoopConfig = LoopConfig(checkpoint_every=100, log_every=10)
 
 
 def quarter_flow(flow: np.ndarray, valid: np.ndarray, factor: int = 4) -> tuple[np.ndarray, np.ndarray]:

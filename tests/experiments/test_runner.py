@@ -17,10 +17,8 @@ SMOKE_ROWS = ("R1", "R2", "R3", "R4", "R5", "R6", "KLT")
 
 
 @pytest.fixture(scope="module")
-def smoke_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ablation")
-    assert run.main(["--preset", "smoke", "--out", str(out)]) == 0
-    return out
+def smoke_run(smoke_ablation):
+    return smoke_ablation
 
 
 def test_smoke_writes_every_artefact(smoke_run):

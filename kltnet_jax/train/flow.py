@@ -52,7 +52,7 @@ class FlowTrainConfig:
     the recurrent update (which starts reading the correlation only once the features match)."""
     seed: int = 0
     """Data-order and initialisation seed."""
-    optim: OptimConfig = OptimConfig(total_steps=1500, lr=1e-3, warmup_steps=50, weight_decay=1e-5)
+    optim: OptimConfig = OptimConfig(total_steps=2500, lr=1e-3, warmup_steps=50, weight_decay=1e-5)
     loop: LoopConfig = LoopConfig(checkpoint_every=100, log_every=10)
 
 

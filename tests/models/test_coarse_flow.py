@@ -180,3 +180,27 @@ def test_tiny_model_overfits_one_pair(key, rng):
     assert first[1] / last[1] > 5, (first, last)  # final-iteration MoL loss
     assert first[2] / last[2] > 10 and last[2] < 0.2, (first, last)  # final-iteration EPE (1/4 px)
     assert first[0] / last[0] > 3, (first, last)  # whole sequence loss
+
+
+def test_soft_argmax_reads_window_offsets_in_level0_pixels():
+    """A sharp peak at (dx, dy) in level l's window reads as (dx, dy) * 2**l (level-0 feature px),
+    with window channel l * (2r+1)^2 + (dy + r) * (2r+1) + (dx + r) as ``lookup_pyramid`` lays it out."""
+    import flax.linen as nn
+
+    from kltnet_jax.models._coarse_flow import _soft_argmax
+
+    cfg = CoarseFlowConfig()
+    r, k = cfg.radius, 2 * cfg.radius + 1
+
+    class M(nn.Module):
+        @nn.compact
+        def __call__(self, c):
+            return _soft_argmax(self, c, cfg)
+
+    c = np.full((1, 2, 3, cfg.levels * k * k), -5.0, np.float32)
+    c[0, 1, 2, (0 + r) * k + (2 + r)] = 40.0  # level 0: dx=+2, dy=0
+    c[0, 1, 2, k * k + (-3 + r) * k + (1 + r)] = 40.0  # level 1: dx=+1, dy=-3
+    m = M()
+    out = np.asarray(m.apply(m.init(jax.random.key(0), c), c))
+    np.testing.assert_allclose(out[0, 1, 2], [2.0, 0.0, 2.0, -6.0], atol=1e-5)
+    np.testing.assert_allclose(out[0, 0, 0], 0.0, atol=1e-5)  # flat window: no preferred offset

@@ -57,7 +57,7 @@ def run_demo(cfg: DemoConfig) -> dict:
 
     tracker = Tracker.pretrained(cfg.refiner)
     t1 = time.perf_counter()
-    tracker.track(seq.frames[:2], p0)  # compile outside the timing
+    tracker.track(seq.frames, p0)  # compiles for this (T, H, W, P): kept out of the timing
     t_compile = time.perf_counter() - t1
     t1 = time.perf_counter()
     res_net = tracker.track(seq.frames, p0)

@@ -22,7 +22,7 @@ import numpy as np
 
 from kltnet_jax._track_result import TrackResult
 from kltnet_jax.models import RefinerConfig, TriPatchRefiner, refine_sequence, sparse_flow
-from kltnet_jax.ops import extract_patches
+from kltnet_jax.ops import extract_patches, to_gray
 from kltnet_jax.pretrained import SHIPPED, FlowPredictor, load_refiner, pad_to_multiple
 
 
@@ -40,14 +40,6 @@ class TrackerConfig:
     """Drop an observation whose scale s divided by the training median is below this."""
     redetect: bool = True
     """Online: fill free slots with new features each frame."""
-
-
-def to_gray(frame: np.ndarray | jax.Array) -> jax.Array:
-    """``uint8 (..., H, W[, 3])`` -> float32 ``(..., H, W)`` in [0, 1] (BT.601 luma)."""
-    f = jnp.asarray(frame).astype(jnp.float32) / 255.0
-    if f.shape[-1] == 3 and f.ndim >= 3:
-        f = f @ jnp.asarray([0.299, 0.587, 0.114], jnp.float32)
-    return f
 
 
 def _check_frames(frames: np.ndarray, single: bool = False) -> np.ndarray:
@@ -262,7 +254,7 @@ class Tracker:
         self._shape = None
         frame = self._check_online_frame(frame)
         self._shape = frame.shape[:2]
-        gray = to_gray(frame)
+        gray = to_gray(jnp.asarray(frame))  # a device array, like every later state.gray (one jit cache entry)
         feat, hidden, ctx = self._encode(self._fparams, gray)
         C, r = self.config.capacity, self.patch_size
         state = TrackerState(

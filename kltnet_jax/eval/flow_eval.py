@@ -42,6 +42,7 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 from jaxtyping import Bool, Float, UInt8
+from kltnet_jax.ops import to_gray
 
 from data_gen import TrackConfig
 
@@ -178,8 +179,7 @@ def to_gray_u8(img: np.ndarray) -> UInt8[np.ndarray, "H W"]:
 
 def to_gray_f32(img: np.ndarray) -> Float[np.ndarray, "H W"]:
     """BT.601 luma in [0, 1] without rounding: what the model sees in training and the tracker."""
-    f = np.asarray(img, np.float32) / 255.0
-    return f @ np.asarray([0.299, 0.587, 0.114], np.float32) if f.ndim == 3 else f
+    return to_gray(np.asarray(img))
 
 
 _DIS_PRESETS = {

@@ -8,3 +8,4 @@ from ._correlation import avg_pool2 as avg_pool2
 from ._correlation import corr_padding as corr_padding
 from ._correlation import correlation_pyramid as correlation_pyramid
 from ._correlation import lookup_pyramid as lookup_pyramid
+from ._image import to_gray as to_gray

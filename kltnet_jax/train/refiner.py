@@ -33,6 +33,7 @@ import numpy as np
 
 from kltnet_jax import geometry, losses
 from kltnet_jax.models import RefinerConfig, TriPatchRefiner, init_refiner, refine_sequence
+from kltnet_jax.ops import to_gray
 from kltnet_jax.train._config import LoopConfig, OptimConfig
 from kltnet_jax.train._loop import fit
 
@@ -169,14 +170,6 @@ def make_loss_fn(model: TriPatchRefiner, cfg: RefinerTrainConfig):
 
 # ---------------------------------------------------------------------------------------------
 # Data
-
-
-def to_gray(frames: np.ndarray) -> np.ndarray:
-    """``(..., H, W, 3) uint8`` -> ``(..., H, W)`` float32 in [0, 1] (ITU-R BT.601 luma, as OpenCV)."""
-    f = frames.astype(np.float32) / 255.0
-    if f.ndim >= 3 and f.shape[-1] == 3:
-        f = f @ np.array([0.299, 0.587, 0.114], np.float32)
-    return f
 
 
 class SequenceSource:

@@ -65,8 +65,13 @@ class TrackerState(NamedTuple):
     x0: jax.Array  # (C, r, r) reference patches, fixed at birth
     alive: jax.Array  # (C,) bool
     ids: jax.Array  # (C,) int32, -1 for an empty slot
-    next_id: int
+    next_id: int  # host-side bookkeeping: never passed to the compiled step
     frame_index: int
+
+    @property
+    def device_arrays(self) -> tuple[jax.Array, ...]:
+        """The fields the compiled per-frame step reads (all but the host-side counters)."""
+        return tuple(self[:9])
 
 
 class TrackerOutput(NamedTuple):
@@ -92,7 +97,8 @@ class Tracker:
     ):
         self.flow = flow
         self.refiner = refiner
-        self.refiner_params = refiner_params
+        # On the device once: host (NumPy) parameters would be copied again at every frame.
+        self.refiner_params = jax.device_put(refiner_params)
         self.median_scale = float(median_scale)
         self.config = config
         self._shape: tuple[int, int] | None = None
@@ -148,7 +154,8 @@ class Tracker:
 
         self._offline = jax.jit(offline)
 
-        def step(fp, rp, state: TrackerState, frame_u8):
+        def step(fp, rp, arrays: tuple[jax.Array, ...], frame_u8):
+            state = TrackerState(*arrays, next_id=0, frame_index=0)
             gray = to_gray(frame_u8)
             f1, h1, c1 = encode_ctx(fp, gray)
             out = flow.model.apply(fp, state.feat, f1, state.hidden, state.ctx, upsample="last", method=type(flow.model).decode)
@@ -163,7 +170,9 @@ class Tracker:
             alive = state.alive & ok_prev & ok_cur & (res.scale / med >= self.config.min_scale)
             _, inside = extract_patches(gray, p, r)
             alive = alive & inside
-            return (gray, f1, h1, c1, p, p_prev, alive), res.W / med
+            # Slots that died this frame lose their id before anything is born in them.
+            ids = jnp.where(alive, state.ids, -1)
+            return (gray, f1, h1, c1, p, p_prev, state.x0, alive, ids), res.W / med
 
         self._step = jax.jit(step)
 
@@ -179,7 +188,7 @@ class Tracker:
 
         self._spawn = jax.jit(spawn)
         self._encode = jax.jit(encode_ctx)
-        self._fparams = fparams
+        self._fparams = jax.device_put(fparams)
 
     # -----------------------------------------------------------------------------------------
     # offline
@@ -220,23 +229,27 @@ class Tracker:
         pts = cv2.goodFeaturesToTrack(gray_u8, n, self.config.quality_level, self.config.min_distance, mask=mask)
         return np.zeros((0, 2), np.float32) if pts is None else pts.reshape(-1, 2).astype(np.float32)
 
-    def _fill(self, state: TrackerState, frame_u8: np.ndarray) -> tuple[TrackerState, np.ndarray]:
-        alive = np.asarray(state.alive)
-        positions = np.asarray(state.positions)
+    def _fill(self, state: TrackerState, host: dict[str, np.ndarray], frame_u8: np.ndarray) -> tuple[TrackerState, dict[str, np.ndarray], np.ndarray]:
+        """Detect features in the free slots (GFTT on the host) and start them on the device.
+
+        ``host`` holds this frame's ``alive``, ``positions`` and ``ids`` already fetched; it is
+        updated in place, so the caller's outputs need no second device-to-host copy."""
+        alive, positions, ids = host["alive"].copy(), host["positions"].copy(), host["ids"].copy()
         gray_u8 = cv2.cvtColor(frame_u8, cv2.COLOR_RGB2GRAY) if frame_u8.ndim == 3 else frame_u8
         free = np.flatnonzero(~alive)
         pts = self._detect(gray_u8, positions, alive, len(free))
         C = self.config.capacity
         new_mask = np.zeros(C, bool)
         new_pos = np.zeros((C, 2), np.float32)
-        ids = np.asarray(state.ids).copy()
         slots = free[: len(pts)]
         new_mask[slots] = True
         new_pos[slots] = pts[: len(slots)]
         ids[slots] = state.next_id + np.arange(len(slots), dtype=np.int32)
-        x0, pos, prev, alive_j = self._spawn(state.gray, state.x0, state.positions, state.prev_positions, state.alive, jnp.asarray(new_pos), jnp.asarray(new_mask))
-        state = state._replace(x0=x0, positions=pos, prev_positions=prev, alive=alive_j, ids=jnp.asarray(ids), next_id=state.next_id + len(slots))
-        return state, new_mask
+        positions[slots], alive[slots] = new_pos[slots], True
+        new_pos_d, new_mask_d, ids_d = jax.device_put((new_pos, new_mask, ids))
+        x0, pos, prev, alive_j = self._spawn(state.gray, state.x0, state.positions, state.prev_positions, state.alive, new_pos_d, new_mask_d)
+        state = state._replace(x0=x0, positions=pos, prev_positions=prev, alive=alive_j, ids=ids_d, next_id=state.next_id + len(slots))
+        return state, {"alive": alive, "positions": positions, "ids": ids}, new_mask
 
     def _check_online_frame(self, frame) -> np.ndarray:
         frame = _check_frames(frame, single=True)
@@ -244,17 +257,17 @@ class Tracker:
             raise ValueError(f"frame size {frame.shape[1]}x{frame.shape[0]} differs from the sequence's {self._shape[1]}x{self._shape[0]}")
         return frame
 
-    def _output(self, state: TrackerState, W, new: np.ndarray) -> TrackerOutput:
-        valid = np.asarray(state.alive)
-        ids = np.where(valid, np.asarray(state.ids), -1).astype(np.int32)
-        return TrackerOutput(ids, np.asarray(state.positions), np.asarray(W), valid, new & valid)
+    def _output(self, host: dict[str, np.ndarray], W: np.ndarray, new: np.ndarray) -> TrackerOutput:
+        valid = host["alive"]
+        ids = np.where(valid, host["ids"], -1).astype(np.int32)
+        return TrackerOutput(ids, host["positions"], W, valid, new & valid)
 
     def init(self, frame: np.ndarray) -> tuple[TrackerState, TrackerOutput]:
         """Start a sequence on its first frame: detect up to ``capacity`` features."""
         self._shape = None
         frame = self._check_online_frame(frame)
         self._shape = frame.shape[:2]
-        gray = to_gray(jnp.asarray(frame))  # a device array, like every later state.gray (one jit cache entry)
+        gray = to_gray(jax.device_put(frame))  # a device array, like every later state.gray (one jit cache entry)
         feat, hidden, ctx = self._encode(self._fparams, gray)
         C, r = self.config.capacity, self.patch_size
         state = TrackerState(
@@ -263,19 +276,22 @@ class Tracker:
             jnp.zeros((C, r, r), jnp.float32), jnp.zeros((C,), bool),
             jnp.full((C,), -1, jnp.int32), 0, 0,
         )
-        state, new = self._fill(state, frame)
+        host = {"alive": np.zeros(C, bool), "positions": np.zeros((C, 2), np.float32), "ids": np.full(C, -1, np.int32)}
+        state, host, new = self._fill(state, host, frame)
         W = np.broadcast_to(np.eye(2, dtype=np.float32), (C, 2, 2))
-        return state, self._output(state, W, new)
+        return state, self._output(host, W, new)
 
     def step(self, state: TrackerState, frame: np.ndarray) -> tuple[TrackerState, TrackerOutput]:
         """Track every live slot into ``frame``; then (if enabled) refill free slots."""
         frame = self._check_online_frame(frame)
-        (gray, f1, h1, c1, p, p_prev, alive), W = self._step(self._fparams, self.refiner_params, state, jnp.asarray(frame))
-        state = state._replace(gray=gray, feat=f1, hidden=h1, ctx=c1, positions=p, prev_positions=p_prev, alive=alive, frame_index=state.frame_index + 1)
-        # Slots that died this frame lose their id before anything is born in them.
-        state = state._replace(ids=jnp.where(alive, state.ids, -1))
+        # The only transfers of a frame: the image in, one fetch of the per-slot outputs (which
+        # redetection needs on the host anyway), and the new detections back in.
+        arrays, W = self._step(self._fparams, self.refiner_params, state.device_arrays, jax.device_put(frame))
+        state = TrackerState(*arrays, next_id=state.next_id, frame_index=state.frame_index + 1)
+        alive, positions, ids, W = jax.device_get((state.alive, state.positions, state.ids, W))
+        host = {"alive": alive, "positions": positions, "ids": ids}
         new = np.zeros(self.config.capacity, bool)
         if self.config.redetect:
-            state, new = self._fill(state, frame)
-        W = np.where(new[:, None, None], np.eye(2, dtype=np.float32), np.asarray(W))
-        return state, self._output(state, W, new)
+            state, host, new = self._fill(state, host, frame)
+        W = np.where(new[:, None, None], np.eye(2, dtype=np.float32), W)
+        return state, self._output(host, W, new)

@@ -83,3 +83,21 @@ def test_bad_input(tracker, sequence):
     state, _ = tracker.init(frames[0])
     with pytest.raises(ValueError, match="differs"):
         tracker.step(state, frames[1][:-16])
+
+
+def test_online_step_has_no_hidden_transfers(tracker, sequence):
+    """Inside ``step`` the only host<->device copies are the explicit ones (frame in, per-slot
+    outputs out, new detections in): an implicit one (NumPy parameters or host arrays handed to
+    a compiled function, ``np.asarray`` of a device array, a Python scalar argument) raises."""
+    frames = sequence.frames
+    state, _ = tracker.init(frames[0])
+    state, _ = tracker.step(state, frames[1])  # compile outside the guard
+    with jax.transfer_guard("disallow"):
+        for f in frames[2:]:
+            state, out = tracker.step(state, f)
+    assert out.valid.any()
+    # The guard is live: an implicit transfer in the same setting does raise.
+    with pytest.raises(Exception, match="[Dd]isallowed"):
+        with jax.transfer_guard("disallow"):
+            tracker._step(tracker._fparams, tracker.refiner_params, tuple(np.asarray(a) for a in state.device_arrays),
+                          jax.device_put(frames[1]))

@@ -161,7 +161,9 @@ def to_model_input(image: Float[Array, "B H W *C"], config: CoarseFlowConfig) ->
         raise ValueError(f"CoarseFlowNet: H and W must be multiples of {s}, got {H}x{W}; pad or crop")
     d = config.downsample
     small = image.reshape(B, H // d, d, W // d, d).mean(axis=(2, 4))
-    return (2.0 * small - 1.0)[..., None].astype(jnp.float32)
+    # bfloat16 stays bfloat16 (mixed-precision training casts the inputs); all else is float32.
+    dtype = jnp.bfloat16 if image.dtype == jnp.bfloat16 else jnp.float32
+    return (2.0 * small - 1.0)[..., None].astype(dtype)
 
 
 def _scaled_init(scale: float):

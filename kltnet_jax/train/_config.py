@@ -70,6 +70,10 @@ class LoopConfig:
     optimiser state)."""
     progress: bool = True
     """Show a tqdm progress bar."""
+    num_devices: int | None = None
+    """Data parallelism: the batch's leading axis is split across this many devices (None: every
+    visible device, in all processes of a ``jax.distributed`` run) and the state is replicated.
+    The batch size must be a multiple of it.  One device is the same code path."""
     allow_config_change: bool = False
     """Resume even if ``config.json`` in the workdir records a different optimiser/experiment
     config or seed. Off by default because a run directory belongs to one experiment."""
@@ -78,5 +82,7 @@ class LoopConfig:
         for name in ("log_every", "checkpoint_every", "keep_checkpoints"):
             if getattr(self, name) < 1:
                 raise ValueError(f"LoopConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.num_devices is not None and self.num_devices < 1:
+            raise ValueError(f"LoopConfig.num_devices must be >= 1 or None, got {self.num_devices}")
         if self.eval_every < 0:
             raise ValueError(f"LoopConfig.eval_every must be >= 0, got {self.eval_every}")

@@ -31,6 +31,7 @@ from ._checkpoint import RunCheckpoints
 from ._config import LoopConfig, OptimConfig
 from ._metrics import METRICS_FILE, MetricsWriter
 from ._optim import make_optimizer, make_schedule
+from ._parallel import data_mesh, replicate, replicated, shard_batch
 
 CONFIG_FILE = "config.json"
 
@@ -182,13 +183,16 @@ def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation, schedule:
 
 
 @functools.lru_cache(maxsize=4)
-def _compiled_step(loss_fn: LossFn, optim: OptimConfig, donate: bool):
+def _compiled_step(loss_fn: LossFn, optim: OptimConfig, donate: bool, mesh: jax.sharding.Mesh):
     """The jitted step and its trace counter, cached so that fitting again in one process (a
     resume, a sweep, the tests) reuses the compiled executable instead of recompiling. Small,
-    because each entry keeps ``loss_fn`` (and whatever it closes over) alive."""
+    because each entry keeps ``loss_fn`` (and whatever it closes over) alive.
+
+    The state and the metrics come out replicated over ``mesh``; the batch comes in split along
+    its leading axis, so the gradient of the batch-mean loss is an all-reduce across devices."""
     counter = [0]
     step = make_train_step(loss_fn, make_optimizer(optim), make_schedule(optim), counter)
-    return jax.jit(step, donate_argnums=(0,) if donate else ()), counter
+    return jax.jit(step, donate_argnums=(0,) if donate else (), out_shardings=replicated(mesh)), counter
 
 
 class _DeferredInterrupt:
@@ -217,6 +221,19 @@ class _DeferredInterrupt:
     def __exit__(self, *exc):
         if self._previous is not None:
             signal.signal(signal.SIGINT, self._previous)
+
+
+class _NoMetrics:
+    """The metrics writer of the non-primary processes."""
+
+    def truncate_after(self, step: int) -> int:
+        return 0
+
+    def write(self, step: int, metrics) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 def _is_intact(state: TrainState) -> bool:
@@ -260,20 +277,25 @@ def fit(
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     record = {"optim": _jsonable(optim), "loop": _jsonable(loop), "experiment": _jsonable(config)}
-    _check_and_write_config(workdir, record, loop.allow_config_change)
+    # In a multi-process run every process reads the same workdir; only the first one writes the
+    # config, the metrics and the progress bar (orbax coordinates the checkpoints itself).
+    primary = jax.process_index() == 0
+    if primary:
+        _check_and_write_config(workdir, record, loop.allow_config_change)
 
     tx = make_optimizer(optim)
+    mesh = data_mesh(loop.num_devices)
     try:
-        step_fn, counter = _compiled_step(loss_fn, optim, loop.donate)
+        step_fn, counter = _compiled_step(loss_fn, optim, loop.donate, mesh)
     except TypeError:  # an unhashable loss_fn (e.g. a mutable callable object): no reuse
-        step_fn, counter = _compiled_step.__wrapped__(loss_fn, optim, loop.donate)
+        step_fn, counter = _compiled_step.__wrapped__(loss_fn, optim, loop.donate, mesh)
     traces_before = counter[0]
 
     # A copy, because the first donated step would otherwise delete the caller's arrays.
     params = jax.tree.map(jnp.array, init_params)
     opt_state = tx.init(params)
     ckpts = RunCheckpoints(workdir, keep=loop.keep_checkpoints)
-    writer = MetricsWriter(workdir / METRICS_FILE)
+    writer = MetricsWriter(workdir / METRICS_FILE) if primary else _NoMetrics()
     try:
         resumed_from = ckpts.latest_step()
         if resumed_from is None:
@@ -284,7 +306,9 @@ def fit(
             key = jax.random.wrap_key_data(jnp.asarray(meta["key_data"], jnp.uint32))
         # Lines past the restored step belong to updates that are about to be re-run.
         writer.truncate_after(start)
-        state = TrainState(step=jnp.asarray(start, jnp.int32), params=params, opt_state=opt_state, key=key)
+        state = replicate(
+            TrainState(step=jnp.asarray(start, jnp.int32), params=params, opt_state=opt_state, key=key), mesh
+        )
 
         total = optim.total_steps
         t0 = time.perf_counter()
@@ -303,11 +327,13 @@ def fit(
             ckpts.save(step, state.params, state.opt_state, meta)
             last_saved = step
 
-        bar = tqdm(total=total, initial=start, disable=not loop.progress, desc=workdir.name, dynamic_ncols=True)
+        bar = tqdm(
+            total=total, initial=start, disable=not (loop.progress and primary), desc=workdir.name, dynamic_ncols=True
+        )
         with _DeferredInterrupt() as interrupt:
             try:
                 for s in range(start, total):
-                    batch = batch_fn(s)
+                    batch = shard_batch(batch_fn(s), mesh)
                     state, metrics = step_fn(state, batch)
                     metrics = {k: v.item() for k, v in jax.device_get(metrics).items()}
                     if not metrics.pop("finite"):

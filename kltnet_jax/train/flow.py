@@ -20,6 +20,7 @@ from kltnet_jax.models import CoarseFlowConfig, init_coarse_flow
 from kltnet_jax.train._augment import AugmentConfig, augment_pair
 from kltnet_jax.train._config import LoopConfig, OptimConfig
 from kltnet_jax.train._loop import fit
+from kltnet_jax.train._precision import ComputeDtype, mixed_apply
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +51,9 @@ class FlowTrainConfig:
     """Weight of the auxiliary matching loss ``losses.match_loss`` on the FEN features (0: off).
     Trains FEN to make the correlation peak at the true match directly, instead of only through
     the recurrent update (which starts reading the correlation only once the features match)."""
+    compute_dtype: ComputeDtype = "float32"
+    """Dtype the network computes in; parameters, optimiser state and losses stay float32
+    (``train._precision``).  "bfloat16" halves activation memory and speeds up accelerators."""
     seed: int = 0
     """Data-order and initialisation seed."""
     optim: OptimConfig = OptimConfig(total_steps=2500, lr=1e-3, warmup_steps=50, weight_decay=1e-5)
@@ -109,21 +113,22 @@ class PairSource:
 
 def make_loss_fn(model, cfg: FlowTrainConfig):
     max_flow_q = cfg.max_flow / cfg.model.downsample
+    apply = mixed_apply(model.apply, cfg.compute_dtype)
 
     def loss_fn(params, batch, key):
         keys = jax.random.split(key, batch["img1"].shape[0])
         img1, img2, flow_q, valid_q = jax.vmap(lambda k, a, b, f, v: augment_pair(k, a, b, f, v, cfg.augment))(
             keys, batch["img1"], batch["img2"], batch["flow_q"], batch["valid_q"]
         )
-        out = model.apply(params, img1, img2)
+        out = apply(params, img1, img2)
         loss = losses.mol_loss(out.flows, out.mol, flow_q, valid_q, gamma=cfg.gamma, max_flow=max_flow_q)
         if cfg.l1_weight:
             loss = loss + cfg.l1_weight * losses.l1_sequence_loss(out.flows, flow_q, valid_q, gamma=cfg.gamma, max_flow=max_flow_q)
         if cfg.match_weight:
             from kltnet_jax.models import CoarseFlowNet
 
-            f1 = model.apply(params, img1, method=CoarseFlowNet.encode)
-            f2 = model.apply(params, img2, method=CoarseFlowNet.encode)
+            f1 = apply(params, img1, method=CoarseFlowNet.encode)
+            f2 = apply(params, img2, method=CoarseFlowNet.encode)
             u = cfg.model.upsample
             B, hq, wq, _ = flow_q.shape
             f16 = flow_q.reshape(B, hq // u, u, wq // u, u, 2).mean((2, 4)) / u

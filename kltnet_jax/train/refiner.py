@@ -36,6 +36,7 @@ from kltnet_jax.models import RefinerConfig, TriPatchRefiner, init_refiner, refi
 from kltnet_jax.ops import to_gray
 from kltnet_jax.train._config import LoopConfig, OptimConfig
 from kltnet_jax.train._loop import fit
+from kltnet_jax.train._precision import ComputeDtype, mixed_apply
 
 Strategy = Literal["fixed", "nll_iso", "nll_aniso", "tri_iso", "tri_aniso"]
 WEIGHTS_OF: dict[str, str] = {
@@ -83,6 +84,9 @@ class RefinerTrainConfig:
     """Damping lambda of the Gauss-Newton normal matrix (paper: 0.1)."""
     adjoint: Literal["unrolled", "implicit"] = "unrolled"
     """How gradients pass through the triangulation (see ``geometry.triangulate``)."""
+    compute_dtype: ComputeDtype = "float32"
+    """Dtype the refiner computes in; parameters, optimiser state, positions, triangulation and
+    losses stay float32 (``train._precision``)."""
     seed: int = 0
     """Data-order and initialisation seed."""
     optim: OptimConfig = OptimConfig(total_steps=2000, lr=5e-4, warmup_steps=100)
@@ -114,7 +118,8 @@ def sequence_loss(
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Loss of one sequence: ``batch`` holds ``frames (N, H, W)``, ``flows (N-1, h4, w4, 2)``,
     ``gt (N, P, 2)``, ``track_mask (P,)``, ``K (3, 3)``, ``R (N, 3, 3)``, ``t (N, 3)``."""
-    refine = lambda *a: model.apply(params, *a)  # noqa: E731
+    apply = mixed_apply(model.apply, cfg.compute_dtype)
+    refine = lambda *a: apply(params, *a)  # noqa: E731
     u = refine_sequence(refine, batch["frames"], batch["flows"], batch["gt"][0], patch_size=cfg.refiner.patch_size)
     gt = batch["gt"][1:]
     m = batch["track_mask"][None, :] & u.patch_valid  # (N-1, P)

@@ -1,0 +1,63 @@
+"""Run by test_parallel.py in a subprocess with several forced host devices (XLA_FLAGS must be set
+before JAX starts): trains each stage for a few steps on 1 device and on all of them, prints JSON."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+import data_gen as dg
+from kltnet_jax.models import CoarseFlowConfig
+from kltnet_jax.train import LoopConfig, OptimConfig, read_metrics
+from kltnet_jax.train.flow import FlowTrainConfig, train_flow
+from kltnet_jax.train.refiner import RefinerTrainConfig, train_refiner
+
+TINY_FLOW = CoarseFlowConfig(
+    feature_dim=16, encoder_channels=(8, 16), context_channels=(8, 16), hidden_dim=16, context_dim=16,
+    motion_dim=16, head_dim=16, iterations=2, dw_kernel=3,
+)
+
+
+def zero_flow(a, b):
+    return np.zeros((a.shape[0] // 4, a.shape[1] // 4, 2), np.float32)
+
+
+def summary(res, workdir: Path) -> dict:
+    leaves = jax.tree.leaves(res.state.params)
+    return {
+        "metrics": [{k: v for k, v in m.items() if k != "step"} for m in read_metrics(workdir)],
+        "params": [np.asarray(x).ravel().tolist() for x in leaves],
+        "param_devices": sorted({len(x.sharding.device_set) for x in leaves}),
+        "num_compiles": res.num_compiles,
+    }
+
+
+def main(root: Path) -> None:
+    data = root / "data"
+    dg.write_dataset(data, dg.preset("debug", sequences=2, frames=8), "debug")
+    steps = 3
+    out = {"device_count": jax.device_count()}
+    for n in (1, jax.device_count()):
+        loop = LoopConfig(num_devices=n, progress=False, checkpoint_every=steps)
+        flow = FlowTrainConfig(
+            data=data, workdir=root / f"flow_{n}", model=TINY_FLOW, batch_size=4,
+            augment=dataclasses.replace(FlowTrainConfig().augment, crop_size=(64, 96)),
+            optim=OptimConfig(total_steps=steps, lr=1e-3, warmup_steps=0), loop=loop,
+        )
+        out[f"flow_{n}"] = summary(train_flow(flow), flow.workdir)
+        ref = RefinerTrainConfig(
+            data=data, workdir=root / f"refiner_{n}", seq_len=8, tracks_per_sequence=8, sequences_per_step=4,
+            min_parallax_deg=0.3, median_sequences=1,
+            optim=OptimConfig(total_steps=steps, lr=1e-3, warmup_steps=0), loop=loop,
+        )
+        out[f"refiner_{n}"] = summary(train_refiner(ref, flow_fn=zero_flow, flow_id="zero"), ref.workdir)
+    print("RESULT " + json.dumps(out))
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1]))

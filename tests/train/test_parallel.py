@@ -1,0 +1,66 @@
+"""Data-parallel training: both stages on 4 forced host devices match a single-device run, the
+batch really is split, and bad batch sizes fail with a clear message."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from kltnet_jax.train._parallel import check_batch, data_mesh, shard_batch
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def multi_device_runs(tmp_path_factory) -> dict:
+    root = tmp_path_factory.mktemp("multi_device")
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
+               PYTHONPATH=str(REPO))
+    proc = subprocess.run(
+        [sys.executable, str(Path(__file__).with_name("_multi_device_fit.py")), str(root)],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=800,
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    line = next(l for l in proc.stdout.splitlines() if l.startswith("RESULT "))
+    return json.loads(line[len("RESULT "):])
+
+
+@pytest.mark.parametrize("stage", ["flow", "refiner"])
+def test_four_devices_match_one(multi_device_runs, stage):
+    r = multi_device_runs
+    assert r["device_count"] == 4
+    one, four = r[f"{stage}_1"], r[f"{stage}_4"]
+    assert one["param_devices"] == [1] and four["param_devices"] == [4]  # replicated on all four
+    assert one["num_compiles"] == four["num_compiles"] == 1
+    assert len(one["metrics"]) == len(four["metrics"]) == 3
+    for m1, m4 in zip(one["metrics"], four["metrics"]):
+        for k in ("loss", "grad_norm", "param_norm"):
+            np.testing.assert_allclose(m4[k], m1[k], rtol=2e-4, err_msg=k)
+    # The runs must differ from their initialisation, or equality would prove nothing.
+    assert one["metrics"][-1]["loss"] != one["metrics"][0]["loss"]
+    for p1, p4 in zip(one["params"], four["params"]):
+        np.testing.assert_allclose(np.asarray(p4), np.asarray(p1), rtol=1e-3, atol=2e-5)
+
+
+def test_batch_is_split_along_leading_axis():
+    mesh = data_mesh()
+    batch = {"x": np.zeros((4, 3), np.float32), "s": np.float32(1.0)}
+    sharded = shard_batch(batch, mesh)
+    assert sharded["x"].shape == (4, 3)
+    assert sharded["x"].sharding.spec[0] == "data"
+    assert sharded["s"].shape == ()
+
+
+def test_bad_batches_fail_clearly():
+    mesh = data_mesh()
+    with pytest.raises(ValueError, match="same leading"):
+        check_batch({"a": np.zeros((4, 1)), "b": np.zeros((3, 1))}, mesh)
+    with pytest.raises(ValueError, match="num_devices must be in"):
+        data_mesh(jax.device_count() + 1)

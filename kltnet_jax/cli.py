@@ -19,6 +19,8 @@ BENCH_SECTIONS: dict[str, str] = {
     "tracker": "kltnet_jax.bench.tracker",
     "flow": "kltnet_jax.bench.flow",
     "data_gen": "kltnet_jax.bench.data_gen",
+    "training": "kltnet_jax.bench.training",
+    "profile": "kltnet_jax.bench.profile",
 }
 
 
@@ -89,17 +91,21 @@ def _track_main(argv: list[str]) -> None:
 
 
 def _train_flow_main(argv: list[str]) -> None:
+    from kltnet_jax.train import initialize_distributed
     from kltnet_jax.train.flow import FlowTrainConfig, train_flow
 
     cfg = tyro.cli(FlowTrainConfig, args=argv, prog="kltnet train-flow")
+    initialize_distributed()  # a no-op unless launched as several processes (README)
     res = train_flow(cfg)
     print(f"trained {res.steps_run} steps in {res.wall_time_s:.0f} s; weights: {cfg.workdir / 'coarse_flow.msgpack'}")
 
 
 def _train_refiner_main(argv: list[str]) -> None:
+    from kltnet_jax.train import initialize_distributed
     from kltnet_jax.train.refiner import RefinerTrainConfig, train_refiner
 
     cfg = tyro.cli(RefinerTrainConfig, args=argv, prog="kltnet train-refiner")
+    initialize_distributed()  # a no-op unless launched as several processes (README)
     res = train_refiner(cfg)
     print(f"trained {res.steps_run} steps in {res.wall_time_s:.0f} s; weights: {cfg.workdir / 'refiner.msgpack'}")
 

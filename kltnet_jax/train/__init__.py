@@ -30,4 +30,8 @@ from ._loop import make_train_step as make_train_step
 from ._metrics import MetricsWriter as MetricsWriter
 from ._metrics import read_metrics as read_metrics
 from ._optim import make_optimizer as make_optimizer
+from ._parallel import data_mesh as data_mesh
+from ._parallel import initialize_distributed as initialize_distributed
+from ._parallel import is_primary as is_primary
+from ._precision import mixed_apply as mixed_apply
 from ._optim import make_schedule as make_schedule

@@ -70,6 +70,10 @@ class LoopConfig:
     optimiser state)."""
     progress: bool = True
     """Show a tqdm progress bar."""
+    prefetch: int = 2
+    """Build up to this many batches ahead in a background thread while the device runs the
+    current step (0: build each batch in the loop).  ``batch_fn`` sees the same steps in the same
+    order either way, so results do not depend on it."""
     num_devices: int | None = None
     """Data parallelism: the batch's leading axis is split across this many devices (None: every
     visible device, in all processes of a ``jax.distributed`` run) and the state is replicated.
@@ -84,5 +88,7 @@ class LoopConfig:
                 raise ValueError(f"LoopConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.num_devices is not None and self.num_devices < 1:
             raise ValueError(f"LoopConfig.num_devices must be >= 1 or None, got {self.num_devices}")
+        if self.prefetch < 0:
+            raise ValueError(f"LoopConfig.prefetch must be >= 0, got {self.prefetch}")
         if self.eval_every < 0:
             raise ValueError(f"LoopConfig.eval_every must be >= 0, got {self.eval_every}")

@@ -32,6 +32,7 @@ from ._config import LoopConfig, OptimConfig
 from ._metrics import METRICS_FILE, MetricsWriter
 from ._optim import make_optimizer, make_schedule
 from ._parallel import data_mesh, replicate, replicated, shard_batch
+from ._prefetch import Prefetcher
 
 CONFIG_FILE = "config.json"
 
@@ -330,10 +331,10 @@ def fit(
         bar = tqdm(
             total=total, initial=start, disable=not (loop.progress and primary), desc=workdir.name, dynamic_ncols=True
         )
-        with _DeferredInterrupt() as interrupt:
+        prefetch = Prefetcher(lambda s: shard_batch(batch_fn(s), mesh), start, total, loop.prefetch)
+        with _DeferredInterrupt() as interrupt, prefetch:
             try:
-                for s in range(start, total):
-                    batch = shard_batch(batch_fn(s), mesh)
+                for s, batch in prefetch:
                     state, metrics = step_fn(state, batch)
                     metrics = {k: v.item() for k, v in jax.device_get(metrics).items()}
                     if not metrics.pop("finite"):

@@ -10,6 +10,7 @@ then turns the batch mean of the loss into an all-reduce of the gradients.
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import jax
@@ -17,6 +18,37 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 DATA_AXIS = "data"
+
+
+def initialize_distributed() -> bool:
+    """Join a multi-process run if this process was launched as one; returns whether it is.
+
+    Must run before anything touches a JAX device.  Recognised launches: the variables
+    ``JAX_COORDINATOR_ADDRESS`` (host:port of process 0), ``JAX_NUM_PROCESSES`` and
+    ``JAX_PROCESS_ID`` set by hand, or a SLURM / Open MPI job with more than one task (JAX's own
+    cluster detection).  Anything else is a single-process run and nothing happens.
+    """
+    env = os.environ
+    addr = env.get("JAX_COORDINATOR_ADDRESS")
+    tasks = max(int(env.get("SLURM_NTASKS", "1") or 1), int(env.get("OMPI_COMM_WORLD_SIZE", "1") or 1))
+    if addr is None and tasks <= 1:
+        return False
+    if addr is not None:
+        missing = [k for k in ("JAX_NUM_PROCESSES", "JAX_PROCESS_ID") if k not in env]
+        if missing:
+            raise ValueError(f"JAX_COORDINATOR_ADDRESS is set but {missing} are not")
+    # CPU processes need a collectives backend for cross-process all-reduces (GPUs use NCCL).
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    if addr is not None:
+        jax.distributed.initialize(addr, int(env["JAX_NUM_PROCESSES"]), int(env["JAX_PROCESS_ID"]))
+    else:
+        jax.distributed.initialize()
+    return True
+
+
+def is_primary() -> bool:
+    """Process 0 of the run: the one that writes logs and exported files."""
+    return jax.process_index() == 0
 
 
 def data_mesh(num_devices: int | None = None) -> Mesh:

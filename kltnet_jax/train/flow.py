@@ -20,6 +20,7 @@ from kltnet_jax.models import CoarseFlowConfig, init_coarse_flow
 from kltnet_jax.train._augment import AugmentConfig, augment_pair
 from kltnet_jax.train._config import LoopConfig, OptimConfig
 from kltnet_jax.train._loop import fit
+from kltnet_jax.train._parallel import is_primary
 from kltnet_jax.train._precision import ComputeDtype, mixed_apply
 
 
@@ -161,5 +162,6 @@ def train_flow(cfg: FlowTrainConfig):
         "data_manifest_seed": source.ds.manifest.get("seed"),
         "train_wall_time_s": result.wall_time_s,
     }
-    save_params(Path(cfg.workdir) / "coarse_flow.msgpack", result.params, meta)
+    if is_primary():
+        save_params(Path(cfg.workdir) / "coarse_flow.msgpack", result.params, meta)
     return result

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from pathlib import Path
 from typing import Literal
 
@@ -36,6 +37,7 @@ from kltnet_jax.models import RefinerConfig, TriPatchRefiner, init_refiner, refi
 from kltnet_jax.ops import to_gray
 from kltnet_jax.train._config import LoopConfig, OptimConfig
 from kltnet_jax.train._loop import fit
+from kltnet_jax.train._parallel import is_primary
 from kltnet_jax.train._precision import ComputeDtype, mixed_apply
 
 Strategy = Literal["fixed", "nll_iso", "nll_aniso", "tri_iso", "tri_aniso"]
@@ -218,7 +220,7 @@ class SequenceSource:
             except (ValueError, OSError):
                 path.unlink()  # a torn cache file is recomputed, never trusted
         flows = np.stack([np.asarray(self.flow_fn(frames_gray[j], frames_gray[j + 1])) for j in range(len(frames_gray) - 1)])
-        tmp = path.with_name(path.name + ".tmp.npy")
+        tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npy")  # processes sharing the cache never collide
         np.save(tmp, flows)
         tmp.replace(path)
         return flows
@@ -304,6 +306,7 @@ def train_refiner(cfg: RefinerTrainConfig, flow_fn=None, flow_id: str = "custom"
         "flow_weights_sha256": flow_meta.get("sha256"),
         "train_wall_time_s": result.wall_time_s,
     }
-    save_params(Path(cfg.workdir) / "refiner.msgpack", result.params, meta)
-    (Path(cfg.workdir) / "median_scale.json").write_text(json.dumps({"median_scale": med}))
+    if is_primary():
+        save_params(Path(cfg.workdir) / "refiner.msgpack", result.params, meta)
+        (Path(cfg.workdir) / "median_scale.json").write_text(json.dumps({"median_scale": med}))
     return result

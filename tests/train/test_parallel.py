@@ -13,7 +13,8 @@ import jax
 import numpy as np
 import pytest
 
-from kltnet_jax.train._parallel import check_batch, data_mesh, shard_batch
+from kltnet_jax.train import LoopConfig, OptimConfig, fit, read_metrics
+from kltnet_jax.train._parallel import check_batch, data_mesh, initialize_distributed, shard_batch
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -64,3 +65,55 @@ def test_bad_batches_fail_clearly():
         check_batch({"a": np.zeros((4, 1)), "b": np.zeros((3, 1))}, mesh)
     with pytest.raises(ValueError, match="num_devices must be in"):
         data_mesh(jax.device_count() + 1)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_two_processes_match_one_device(tiny, tmp_path):
+    """Two processes x two host devices through jax.distributed (gloo on CPU): one metrics file
+    written once, and the same losses and parameters as a single-device run."""
+    port = _free_port()
+    procs = []
+    for pid in range(2):
+        env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu",
+                   PYTHONPATH=str(REPO), JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2",
+                   JAX_PROCESS_ID=str(pid))
+        procs.append(subprocess.Popen(
+            [sys.executable, str(Path(__file__).with_name("_multi_process_fit.py")), str(tmp_path / "multi")],
+            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        ))
+    outs = []
+    for p in procs:
+        out, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err[-4000:]
+        outs.append(json.loads(next(l for l in out.splitlines() if l.startswith("RESULT "))[len("RESULT "):]))
+    assert sorted(o["process"] for o in outs) == [0, 1]
+    assert all(o["processes"] == 2 and o["devices"] == 4 and o["num_compiles"] == 1 for o in outs)
+
+    ref = fit(tiny.loss_fn, tiny.init_params(), tiny.batch_fn, tmp_path / "single",
+              optim=OptimConfig(total_steps=6, lr=3e-2, warmup_steps=0),
+              loop=LoopConfig(seed=7, progress=False, checkpoint_every=3, num_devices=1))
+    multi, single = read_metrics(tmp_path / "multi"), read_metrics(tmp_path / "single")
+    assert [m["step"] for m in multi] == list(range(1, 7))  # process 1 wrote nothing
+    for a, b in zip(multi, single):
+        np.testing.assert_allclose(a["loss"], b["loss"], rtol=1e-5)
+    assert single[-1]["loss"] < single[0]["loss"]
+    for o in outs:
+        for got, want in zip(o["params"], jax.tree.leaves(ref.params)):
+            np.testing.assert_allclose(np.asarray(got), np.asarray(want).ravel(), rtol=1e-4, atol=1e-6)
+
+
+def test_initialize_distributed_is_a_no_op_when_not_launched(monkeypatch):
+    for k in ("JAX_COORDINATOR_ADDRESS", "SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE"):
+        monkeypatch.delenv(k, raising=False)
+    assert initialize_distributed() is False
+    monkeypatch.setenv("JAX_COORDINATOR_ADDRESS", "127.0.0.1:1")
+    monkeypatch.delenv("JAX_PROCESS_ID", raising=False)
+    with pytest.raises(ValueError, match="JAX_PROCESS_ID"):
+        initialize_distributed()

@@ -135,11 +135,15 @@ def test_resume_after_crash_reproduces_uninterrupted_run(tiny, optim, loop, tmp_
     _assert_trees_equal(again.params, ref.params)
 
 
+@pytest.mark.parametrize("prefetch", [0, 2])
 @pytest.mark.parametrize("how", ["exception", "signal"])
-def test_interrupt_saves_last_step_and_resumes(tiny, optim, loop, tmp_path, how):
-    """Ctrl-C: a KeyboardInterrupt raised in batch_fn(6) saves step 6 (the last completed update);
-    a real SIGINT during batch_fn(6) lets update 7 finish first and saves step 7. Either way the
-    resumed run equals the uninterrupted one."""
+def test_interrupt_saves_last_step_and_resumes(tiny, optim, loop, tmp_path, how, prefetch):
+    """Ctrl-C: a KeyboardInterrupt raised in batch_fn(6) saves step 6 (the last completed update),
+    with or without prefetching (the exception is delivered at the step it belongs to).  A real
+    SIGINT during batch_fn(6) lets the update in flight finish first: update 7 without
+    prefetching; with it, batch 6 is built while an earlier update runs, so an earlier step.
+    Either way the resumed run equals the uninterrupted one."""
+    loop = dataclasses.replace(loop, prefetch=prefetch)
     ref = _run(tiny, tmp_path / "ref", optim, loop)
 
     def interrupting(step):
@@ -151,9 +155,13 @@ def test_interrupt_saves_last_step_and_resumes(tiny, optim, loop, tmp_path, how)
 
     with pytest.raises(KeyboardInterrupt):
         _run(tiny, tmp_path / "run", optim, loop, batch_fn=interrupting)
-    expected = 6 if how == "exception" else 7
     with RunCheckpoints(tmp_path / "run", read_only=True) as ck:
-        assert ck.latest_step() == expected
+        if how == "exception" or prefetch == 0:
+            expected = 6 if how == "exception" else 7
+            assert ck.latest_step() == expected
+        else:
+            expected = ck.latest_step()
+            assert 6 - prefetch <= expected <= 7
     res = _run(tiny, tmp_path / "run", optim, loop)
     assert res.resumed_from == expected
     assert (tmp_path / "run" / "metrics.jsonl").read_text() == (tmp_path / "ref" / "metrics.jsonl").read_text()
@@ -234,3 +242,21 @@ def test_configs_make_a_flat_command_line():
     assert cfg.augment.crop_size == (32, 48) and not cfg.augment.photometric.enabled
     with pytest.raises(ValueError, match="warmup_steps"):
         OptimConfig(total_steps=10, warmup_steps=20)
+
+
+def test_prefetch_changes_nothing_and_keeps_errors_in_order(tiny, optim, loop, tmp_path):
+    """Building batches ahead in a thread gives the same metrics and parameters, bit for bit, and a
+    data error at batch_fn(5) still surfaces after exactly five completed updates."""
+    runs = {d: _run(tiny, tmp_path / f"p{d}", optim, dataclasses.replace(loop, prefetch=d)) for d in (0, 3)}
+    assert (tmp_path / "p0" / "metrics.jsonl").read_text() == (tmp_path / "p3" / "metrics.jsonl").read_text()
+    _assert_trees_equal(runs[0].params, runs[3].params)
+
+    def failing(step):
+        if step == 5:
+            raise OSError("bad file")
+        return tiny.batch_fn(step)
+
+    with pytest.raises(OSError, match="bad file"):
+        _run(tiny, tmp_path / "fail", optim, dataclasses.replace(loop, prefetch=3), batch_fn=failing)
+    assert [r["step"] for r in read_metrics(tmp_path / "fail")] == [1, 2, 3, 4, 5]
+

@@ -1,0 +1,183 @@
+"""`kltnet bench training`: stage-1 and stage-2 training throughput and memory.
+
+Both stages run their real loss (``train.flow`` / ``train.refiner``) through the same jitted,
+data-parallel step ``fit`` uses, on a freshly generated data_gen dataset at the configs' default
+sizes (stage 1: 4 pairs, 256x320 crops of 640x480 frames; stage 2: 2 sequences x 32 tracks x 24
+frames at 640x480).  Rows:
+
+- device step time (batch already on the devices) and the resulting pairs/s or tracks/s, float32
+  and bfloat16 compute (``compute_dtype``), the bf16 rows as ratios to float32;
+- peak memory: XLA's buffer assignment of the compiled step (arguments + outputs + temporaries,
+  per device; what the step needs, whatever the backend), and the allocator's peak where the
+  backend reports one (GPUs; CPUs do not);
+- stage 2 through ``fit`` itself (host batch building from the dataset included) with and without
+  the background prefetch thread, the prefetch row as a ratio to the one without.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from ._report import Row
+
+SECTION = "training"
+
+
+def _dataset(root: Path, quick: bool) -> Path:
+    import data_gen as dg
+
+    cfg = dg.preset("train", sequences=2, frames=8 if quick else 24,
+                    width=320 if quick else 640, height=240 if quick else 480)
+    dg.write_dataset(root, cfg, "train")
+    return root
+
+
+def _peak_bytes(compiled) -> int | None:
+    try:
+        m = compiled.memory_analysis()
+    except Exception:  # not every backend implements it
+        return None
+    if m is None:
+        return None
+    return int(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes - m.alias_size_in_bytes)
+
+
+def _allocator_peak() -> int | None:
+    stats = jax.devices()[0].memory_stats()
+    return None if not stats else stats.get("peak_bytes_in_use")
+
+
+def _time_step(loss_fn, params, optim, batch_np, repeats: int) -> tuple[float, int | None]:
+    """Median seconds of one jitted training step on a batch already on the devices."""
+    from kltnet_jax.train._loop import TrainState, _compiled_step
+    from kltnet_jax.train._optim import make_optimizer
+    from kltnet_jax.train._parallel import data_mesh, replicate, shard_batch
+
+    mesh = data_mesh()
+    step, _ = _compiled_step.__wrapped__(loss_fn, optim, True, mesh)
+    params = jax.tree.map(jnp.array, params)  # a copy: the step donates its state
+    state = replicate(
+        TrainState(jnp.asarray(0, jnp.int32), params, make_optimizer(optim).init(params), jax.random.key(0)), mesh
+    )
+    batch = shard_batch(batch_np, mesh)
+    peak = _peak_bytes(step.lower(state, batch).compile())
+    state, m = step(state, batch)  # compile + warm-up
+    jax.block_until_ready(m)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        state, m = step(state, batch)
+        jax.block_until_ready(m)
+        times.append(time.perf_counter() - t0)
+    times.sort()
+    return times[len(times) // 2], peak
+
+
+def _mb(b: int | None) -> float:
+    return float("nan") if b is None else b / 2**20
+
+
+def run(quick: bool = False) -> list[Row]:
+    from kltnet_jax.models import CoarseFlowConfig, init_coarse_flow, init_refiner
+    from kltnet_jax.pretrained import SHIPPED, FlowPredictor, read_weights
+    from kltnet_jax.train import LoopConfig, OptimConfig, fit
+    from kltnet_jax.train.flow import FlowTrainConfig, PairSource
+    from kltnet_jax.train.flow import make_loss_fn as flow_loss
+    from kltnet_jax.train.refiner import RefinerTrainConfig, SequenceSource
+    from kltnet_jax.train.refiner import make_loss_fn as refiner_loss
+
+    rows: list[Row] = []
+    repeats = 2 if quick else 5
+    dev = f"{jax.device_count()} x {jax.devices()[0].platform}"
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        data = _dataset(tmp / "data", quick)
+
+        # Stage 1.
+        fcfg = FlowTrainConfig(data=data)
+        if quick:
+            fcfg = dataclasses.replace(
+                fcfg, batch_size=2, augment=dataclasses.replace(fcfg.augment, crop_size=(128, 160)),
+                model=CoarseFlowConfig(iterations=2, dw_kernel=3),
+            )
+        batch = PairSource(fcfg).batch(0)
+        B = fcfg.batch_size
+        crop = fcfg.augment.crop_size
+        ms = {}
+        for dtype in ("float32", "bfloat16"):
+            cfg = dataclasses.replace(fcfg, compute_dtype=dtype)
+            model, params = init_coarse_flow(jax.random.key(0), cfg.model, crop)
+            t, peak = _time_step(flow_loss(model, cfg), params, cfg.optim, batch, repeats)
+            name = f"stage1_step_ms_{dtype}"
+            ms[dtype] = name
+            rows.append(Row(SECTION, name, 1e3 * t, "ms", ratio_to=None if dtype == "float32" else ms["float32"],
+                            notes=f"{B} pairs, {crop[1]}x{crop[0]} crops, {dev}"))
+            rows.append(Row(SECTION, f"stage1_pairs_per_s_{dtype}", B / t, "pairs/s"))
+            rows.append(Row(SECTION, f"stage1_step_memory_MB_{dtype}", _mb(peak), "MB",
+                            notes="XLA buffer assignment of the compiled step, per device"))
+
+        # Stage 2 (the shipped CoarseFlowNet makes the coarse flows, as in training).
+        rcfg = RefinerTrainConfig(data=data, workdir=tmp / "refiner", median_sequences=1)
+        if quick:
+            rcfg = dataclasses.replace(rcfg, seq_len=8, tracks_per_sequence=16, min_parallax_deg=0.3)
+        flow_path = SHIPPED["coarse_flow"] if SHIPPED["coarse_flow"].exists() else None
+        if flow_path is not None:
+            flow_fn, flow_id = FlowPredictor.load(flow_path).pair_flow, read_weights(flow_path)[1]["sha256"][:16]
+        else:
+            fm, fp = init_coarse_flow(jax.random.key(0), CoarseFlowConfig(), (64, 64))
+            flow_fn, flow_id = FlowPredictor(fm, fp).pair_flow, "random"
+        src = SequenceSource(rcfg, flow_fn, flow_id)
+        batch = src.batch(0)
+        n_tracks = rcfg.sequences_per_step * rcfg.tracks_per_sequence
+        what = f"{rcfg.sequences_per_step} seqs x {rcfg.tracks_per_sequence} tracks x {rcfg.seq_len} frames"
+        ms = {}
+        for dtype in ("float32", "bfloat16"):
+            cfg = dataclasses.replace(rcfg, compute_dtype=dtype)
+            model, params = init_refiner(jax.random.key(0), cfg.model_config)
+            t, peak = _time_step(refiner_loss(model, cfg), params, cfg.optim, batch, repeats)
+            name = f"stage2_step_ms_{dtype}"
+            ms[dtype] = name
+            rows.append(Row(SECTION, name, 1e3 * t, "ms", ratio_to=None if dtype == "float32" else ms["float32"],
+                            notes=f"{what}, {dev}"))
+            rows.append(Row(SECTION, f"stage2_tracks_per_s_{dtype}", n_tracks / t, "tracks/s",
+                            notes=f"{n_tracks * (rcfg.seq_len - 1) / t:.0f} observations/s"))
+            rows.append(Row(SECTION, f"stage2_step_memory_MB_{dtype}", _mb(peak), "MB",
+                            notes="XLA buffer assignment of the compiled step, per device"))
+
+        # Stage 2 through fit: host batch building (frames, tracks, cached flows) included.
+        from kltnet_jax.train._loop import TrainState, _compiled_step
+        from kltnet_jax.train._optim import make_optimizer
+        from kltnet_jax.train._parallel import data_mesh, replicate, shard_batch
+
+        model, params = init_refiner(jax.random.key(0), rcfg.model_config)
+        loss = refiner_loss(model, rcfg)
+        steps = 3 if quick else 8
+        optim = OptimConfig(total_steps=steps, warmup_steps=0)
+        # Compile fit's own (cached) step first, so the timed runs measure steps only.
+        mesh = data_mesh()
+        step, _ = _compiled_step(loss, optim, True, mesh)
+        own = jax.tree.map(jnp.array, params)  # a copy: the warm-up step donates its state
+        warm = replicate(TrainState(jnp.asarray(0, jnp.int32), own, make_optimizer(optim).init(own),
+                                    jax.random.key(0)), mesh)
+        jax.block_until_ready(step(warm, shard_batch(batch, mesh))[1])
+        base = None
+        for depth in (0, 2):
+            loop = LoopConfig(prefetch=depth, progress=False, checkpoint_every=10**6, log_every=10**6)
+            t0 = time.perf_counter()
+            res = fit(loss, params, src.batch, tmp / f"fit{depth}", optim=optim, loop=loop)
+            dt = (time.perf_counter() - t0) / res.steps_run
+            assert res.num_compiles == 0
+            name = f"stage2_fit_ms_per_step_prefetch{depth}"
+            rows.append(Row(SECTION, name, 1e3 * dt, "ms", ratio_to=base,
+                            notes=f"fit() incl. batch building from disk and one checkpoint, {steps} steps"))
+            base = base or name
+        peak = _allocator_peak()
+        if peak is not None:
+            rows.append(Row(SECTION, "allocator_peak_MB", _mb(peak), "MB", notes="device allocator, whole section"))
+    return rows

@@ -21,3 +21,23 @@ def test_bench_triangulation_quick_writes_json(tmp_path, capsys):
 def test_bench_unknown_section_exits(tmp_path):
     with pytest.raises(SystemExit):
         main(["bench", "nope", "--out", str(tmp_path / "b.json")])
+
+
+def test_bench_all_other_sections_quick(tmp_path, capsys):
+    """Every section besides triangulation (above) runs at its quick size, into one table and one
+    JSON file whose rows name the device, and whose ratios compare rows of the same run."""
+    out = tmp_path / "bench.json"
+    main(["bench", "tracker", "flow", "data_gen", "training", "profile", "--quick", "--out", str(out)])
+    payload = json.loads(out.read_text())
+    rows = {(r["section"], r["name"]): r for r in payload["rows"]}
+    assert {r["section"] for r in payload["rows"]} == {"tracker", "flow", "data_gen", "training", "profile"}
+    assert all(r["device"] and r["backend"] == payload["info"]["backend"] for r in payload["rows"])
+    for key in [("tracker", "kltnet_ms_per_frame"), ("tracker", "refiner_ms"), ("flow", "tracker_pair_ms"),
+                ("training", "stage1_pairs_per_s_float32"), ("training", "stage2_tracks_per_s_float32"),
+                ("training", "stage2_step_memory_MB_float32"), ("training", "stage2_fit_ms_per_step_prefetch2"),
+                ("profile", "tracker_device_step"), ("profile", "stage2_loss_forward_backward")]:
+        assert rows[key]["value"] > 0, key
+    r = rows[("training", "stage2_fit_ms_per_step_prefetch2")]
+    assert r["ratio"] == pytest.approx(r["value"] / rows[("training", "stage2_fit_ms_per_step_prefetch0")]["value"])
+    text = capsys.readouterr().out
+    assert "stage2_tracks_per_s_float32" in text and "tracker_redetect_host" in text

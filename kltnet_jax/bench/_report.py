@@ -102,7 +102,9 @@ def write_report(rows: list[Row], path: Path | None) -> str:
         payload = {
             "info": info,
             "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            "rows": [dataclasses.asdict(r) for r in rows],
+            # Each row names where it ran, so rows pasted elsewhere keep their context.
+            "rows": [{**dataclasses.asdict(r), "device": info["device"], "backend": info["backend"],
+                      "device_count": info["device_count"]} for r in rows],
         }
         tmp = path.with_suffix(path.suffix + ".tmp")
         tmp.write_text(json.dumps(payload, indent=2))

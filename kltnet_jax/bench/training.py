@@ -60,7 +60,7 @@ def _time_step(loss_fn, params, optim, batch_np, repeats: int) -> tuple[float, i
     from kltnet_jax.train._parallel import data_mesh, replicate, shard_batch
 
     mesh = data_mesh()
-    step, _ = _compiled_step.__wrapped__(loss_fn, optim, True, mesh)
+    step, _ = _compiled_step(loss_fn, optim, True, mesh)  # fit's own cached step
     params = jax.tree.map(jnp.array, params)  # a copy: the step donates its state
     state = replicate(
         TrainState(jnp.asarray(0, jnp.int32), params, make_optimizer(optim).init(params), jax.random.key(0)), mesh
@@ -94,6 +94,8 @@ def run(quick: bool = False) -> list[Row]:
 
     rows: list[Row] = []
     repeats = 2 if quick else 5
+    # quick (tests, smoke runs) skips bfloat16: tests/train/test_precision.py covers that path.
+    dtypes = ("float32",) if quick else ("float32", "bfloat16")
     dev = f"{jax.device_count()} x {jax.devices()[0].platform}"
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -110,7 +112,7 @@ def run(quick: bool = False) -> list[Row]:
         B = fcfg.batch_size
         crop = fcfg.augment.crop_size
         ms = {}
-        for dtype in ("float32", "bfloat16"):
+        for dtype in dtypes:
             cfg = dataclasses.replace(fcfg, compute_dtype=dtype)
             model, params = init_coarse_flow(jax.random.key(0), cfg.model, crop)
             t, peak = _time_step(flow_loss(model, cfg), params, cfg.optim, batch, repeats)
@@ -137,10 +139,14 @@ def run(quick: bool = False) -> list[Row]:
         n_tracks = rcfg.sequences_per_step * rcfg.tracks_per_sequence
         what = f"{rcfg.sequences_per_step} seqs x {rcfg.tracks_per_sequence} tracks x {rcfg.seq_len} frames"
         ms = {}
-        for dtype in ("float32", "bfloat16"):
+        steps = 3 if quick else 8
+        optim = OptimConfig(total_steps=steps, warmup_steps=0)
+        losses = {}
+        for dtype in dtypes:
             cfg = dataclasses.replace(rcfg, compute_dtype=dtype)
             model, params = init_refiner(jax.random.key(0), cfg.model_config)
-            t, peak = _time_step(refiner_loss(model, cfg), params, cfg.optim, batch, repeats)
+            losses[dtype] = refiner_loss(model, cfg)
+            t, peak = _time_step(losses[dtype], params, optim, batch, repeats)
             name = f"stage2_step_ms_{dtype}"
             ms[dtype] = name
             rows.append(Row(SECTION, name, 1e3 * t, "ms", ratio_to=None if dtype == "float32" else ms["float32"],
@@ -151,21 +157,9 @@ def run(quick: bool = False) -> list[Row]:
                             notes="XLA buffer assignment of the compiled step, per device"))
 
         # Stage 2 through fit: host batch building (frames, tracks, cached flows) included.
-        from kltnet_jax.train._loop import TrainState, _compiled_step
-        from kltnet_jax.train._optim import make_optimizer
-        from kltnet_jax.train._parallel import data_mesh, replicate, shard_batch
-
+        # The float32 step above compiled fit's own cached step: the timed runs measure steps only.
         model, params = init_refiner(jax.random.key(0), rcfg.model_config)
-        loss = refiner_loss(model, rcfg)
-        steps = 3 if quick else 8
-        optim = OptimConfig(total_steps=steps, warmup_steps=0)
-        # Compile fit's own (cached) step first, so the timed runs measure steps only.
-        mesh = data_mesh()
-        step, _ = _compiled_step(loss, optim, True, mesh)
-        own = jax.tree.map(jnp.array, params)  # a copy: the warm-up step donates its state
-        warm = replicate(TrainState(jnp.asarray(0, jnp.int32), own, make_optimizer(optim).init(own),
-                                    jax.random.key(0)), mesh)
-        jax.block_until_ready(step(warm, shard_batch(batch, mesh))[1])
+        loss = losses["float32"]
         base = None
         for depth in (0, 2):
             loop = LoopConfig(prefetch=depth, progress=False, checkpoint_every=10**6, log_every=10**6)

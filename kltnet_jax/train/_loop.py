@@ -4,6 +4,11 @@ automatic resumption, and a hard stop on a non-finite loss or gradient.
 A run is reproducible step by step: the batch of update ``s`` is ``batch_fn(s)`` and its PRNG key
 is ``fold_in(key(seed), s)``, so a run resumed from a checkpoint sees the same data and randomness
 as one that never stopped, and ``metrics.jsonl`` ends up identical.
+
+Data parallel on every launch (``train._parallel``): the state is replicated over a 1-D mesh of
+all devices (``LoopConfig.num_devices``), each batch is split along its leading axis, and the
+step is one jitted SPMD program whose gradient all-reduce XLA inserts; one device is the same code.
+Batches are built ahead in a background thread (``LoopConfig.prefetch``, ``train._prefetch``).
 """
 
 from __future__ import annotations

@@ -73,6 +73,7 @@ def _tracker_rows(quick: bool) -> list[Row]:
     alive_h, pos_h = jax.device_get((state.alive, state.positions))
     gray_u8 = cv2.cvtColor(frames[2], cv2.COLOR_RGB2GRAY)
     n_free = int((~alive_h).sum()) or C // 10
+    spawn_pos, spawn_mask = jax.device_put((pos_h, ~alive_h))
 
     stages = {
         "tracker_device_step": lambda: jax.block_until_ready(tracker._step(*step_args)),
@@ -82,6 +83,9 @@ def _tracker_rows(quick: bool) -> list[Row]:
             sp(rp, flow_q, state.gray, gray, state.x0, state.positions, state.prev_positions)),
         "tracker_fetch_outputs": lambda: jax.device_get((outs[0][7], outs[0][4], outs[0][8], outs[1])),
         "tracker_redetect_host": lambda: tracker._detect(gray_u8, pos_h, alive_h, max(n_free, 1)),
+        # Starting new tracks: reference patches cut for every slot (masked), one jitted call.
+        "tracker_spawn": lambda: jax.block_until_ready(tracker._spawn(
+            state.gray, state.x0, state.positions, state.prev_positions, state.alive, spawn_pos, spawn_mask)),
     }
     frames_rest = frames[2:]
 

@@ -112,11 +112,18 @@ def run(quick: bool = False) -> list[Row]:
         )[0]
     if not quick:
         # The same derivative through optimistix's RecursiveCheckpointAdjoint (while loop with
-        # checkpoints) instead of the written-out loop of adjoint="unrolled".
+        # checkpoints) instead of the written-out loop of adjoint="unrolled".  At 20,000 tracks
+        # its first call never returned here (0% CPU after 20 min, jax/jaxlib 0.10.2 on CPU), so
+        # it runs on 2,000 tracks beside a hand-loop baseline of the same size.
+        small = 2_000
+        sx, sR, st, sW, sm = _problem(small, VIEWS)
+        sargs = (sx, sW, sR, st, sm)
+        ssize = f"{small}x{VIEWS} f32"
+        rows += _measure(f"forward_grad.hand_loop@{small}", _loss_grad(_ref_point), sargs, small, repeats, None, ssize)[0]
         fn = _functions(SOLVERS["qr"](), adjoint="checkpointed")
         rows += _measure(
-            "forward_grad.optx[qr,checkpointed]", _loss_grad(fn), grad_args, tracks, repeats,
-            "forward_grad.hand_loop", size,
+            f"forward_grad.optx[qr,checkpointed]@{small}", _loss_grad(fn), sargs, small, repeats,
+            f"forward_grad.hand_loop@{small}", ssize,
         )[0]
     # Agreement of the two paths on this problem (float32), so a fast wrong answer cannot pass.
     diff = np.abs(np.asarray(compiled_fwd["qr"](*fwd_args) - ref_fwd(*fwd_args))).max(-1)

@@ -12,14 +12,17 @@ import optax
 import pytest
 
 import data_gen as dg
-from kltnet_jax.models import init_coarse_flow, init_refiner
+from kltnet_jax.models import CoarseFlowConfig, init_coarse_flow, init_refiner
 from kltnet_jax.train._precision import cast_floating, mixed_apply
 from kltnet_jax.train.flow import FlowTrainConfig, PairSource
 from kltnet_jax.train.flow import make_loss_fn as flow_loss_fn
 from kltnet_jax.train.refiner import RefinerTrainConfig, SequenceSource
 from kltnet_jax.train.refiner import make_loss_fn as refiner_loss_fn
-from tests.train._multi_device_fit import TINY_FLOW
 
+TINY_FLOW = CoarseFlowConfig(
+    feature_dim=16, encoder_channels=(8, 16), context_channels=(8, 16), hidden_dim=16, context_dim=16,
+    motion_dim=16, head_dim=16, iterations=2, dw_kernel=3,
+)
 
 
 @pytest.fixture(scope="module")

@@ -9,6 +9,10 @@ Rows (``ROW_NAMES``), grouped into the tables the runner writes (``TABLES``):
   the short (first fifth of the frames) and long (last fifth) interval medians.
 - ``solver``: R6 trained with the implicit adjoint (``S-implicit``), with 1 or 5 Gauss-Newton
   updates (``S-gn1``, ``S-gn5``) and with damping 0.01 or 1 (``S-damp0.01``, ``S-damp1``).
+- ``nll``: R3/R4 with the reprojection-NLL term weighted 10x lower (``R3-nll0.005``,
+  ``R4-nll0.005``, lambda_nll 0.005 instead of 0.05), beside R3, R4 and R6: whether the NLL rows
+  fail because the strategy is weak or because its term crowds the offset loss out of the clipped
+  update.
 - ``tracks`` (paper R7-R9): the estimator proxy of R6 from its first 150/100/50/25 evaluated tracks
   per sequence (``N150`` ... ``N25``); tracking itself is shared with R6 (the offline tracker
   treats every track on its own).
@@ -135,6 +139,8 @@ def make_rows(base: RefinerTrainConfig) -> dict[str, Row]:
         kl("R2", "+ refiner, W = I (fixed)", strategy="fixed"),
         kl("R3", "isotropic W, reprojection NLL", strategy="nll_iso"),
         kl("R4", "anisotropic W, reprojection NLL", strategy="nll_aniso"),
+        kl("R3-nll0.005", "R3 with lambda_nll 0.005", strategy="nll_iso", lambda_nll=0.005),
+        kl("R4-nll0.005", "R4 with lambda_nll 0.005", strategy="nll_aniso", lambda_nll=0.005),
         kl("R5", "isotropic W, triangulation", strategy="tri_iso"),
         kl("R6", "anisotropic W, triangulation (KLTNet)", strategy="tri_aniso"),
         kl("P-two", "two patches (no X0), as R6", refiner=r(base.refiner, patches="two")),
@@ -158,6 +164,7 @@ TABLES: dict[str, tuple[str, ...]] = {
     "patches": ("P-two", "R6"),
     "solver": ("R6", "S-implicit", "S-gn1", "S-gn5", "S-damp0.01", "S-damp1"),
     "tracks": ("R6", "N150", "N100", "N50", "N25"),
+    "nll": ("R3", "R4", "R3-nll0.005", "R4-nll0.005", "R6"),
     "baselines": ("KLT", "KLT-FB", "DIS", "R1", "R6"),
 }
 """Tables and their rows; a row may appear in several (R6 is every ablation's reference)."""

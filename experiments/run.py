@@ -232,8 +232,8 @@ class Args:
     """Run directory (resumed when it exists)."""
     only: str | None = None
     """Comma-separated rows to run instead of the preset's (e.g. ``R1,R6,KLT``); all rows:
-    ``R1 R2 R3 R4 R5 R6 P-two S-implicit S-gn1 S-gn5 S-damp0.01 S-damp1 N150 N100 N50 N25 KLT
-    KLT-FB DIS``."""
+    ``R1 R2 R3 R4 R3-nll0.005 R4-nll0.005 R5 R6 P-two S-implicit S-gn1 S-gn5 S-damp0.01 S-damp1
+    N150 N100 N50 N25 KLT KLT-FB DIS``."""
     train_data: Path | None = None
     """data_gen training dataset (required by cpu/paper; smoke renders its own)."""
     eval_data: Path | None = None

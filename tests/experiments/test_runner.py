@@ -120,7 +120,8 @@ def test_rows_are_variants_of_the_base():
     assert tuple(rows) == configs.ROW_NAMES
     assert all(n in rows for names in configs.TABLES.values() for n in names)
     expect = {
-        "R2": {"strategy"}, "R3": {"strategy"}, "R4": {"strategy"}, "R5": {"strategy"}, "R6": set(),
+        "R2": {"strategy"}, "R3": {"strategy"}, "R4": {"strategy"},
+        "R3-nll0.005": {"strategy", "lambda_nll"}, "R4-nll0.005": {"strategy", "lambda_nll"}, "R5": {"strategy"}, "R6": set(),
         "P-two": {"refiner"}, "S-implicit": {"adjoint"}, "S-gn1": {"tri_iterations"},
         "S-gn5": {"tri_iterations"}, "S-damp0.01": {"damping"}, "S-damp1": {"damping"},
     }

@@ -16,6 +16,11 @@ is in **full-resolution pixels**.
 - ``epe_quarter``: both prediction and GT reduced to the 1/4 grid by 4x4 block means (a block is
   valid when all 16 GT pixels are, as in training), reported times 4 -- comparable to the
   ``epe`` in stage-1 training metrics; for CoarseFlowNet this is its raw output.
+- ``gt_quarter`` (a row, not a method): the GT flow itself reduced to the 1/4 grid (mean of each
+  4x4 block's valid pixels; blocks without any take the nearest block's value) and upsampled by
+  the rule above.  It is the error a 1/4-resolution flow would have if every one of its values
+  were exact: a floor under CoarseFlowNet's ``epe_all`` and ``epe_corners`` that no training can
+  remove, and what a comparison with full-resolution DIS has to be read against.
 - ``ms_per_pair``: wall time from the two uint8 RGB frames to the method's native output, after
   one untimed warm-up call per image size (CoarseFlowNet: jit-compiled, float grayscale in, 1/4
   output, host transfers included; OpenCV: uint8 grayscale in, full resolution out).  Upsampling
@@ -138,6 +143,34 @@ def block_flow(
     from kltnet_jax.train.flow import quarter_flow
 
     return quarter_flow(flow, valid, scale)
+
+
+def quarter_floor_flow(
+    flow: Float[np.ndarray, "H W 2"], valid: Bool[np.ndarray, "H W"], scale: int = 4
+) -> Float[np.ndarray, "h w 2"]:
+    """The best 1/``scale`` grid for ``flow`` (in 1/``scale`` pixels): each block's mean over its
+    valid pixels; blocks with none take the value of the nearest block that has some (the
+    upsampler interpolates across them, so they must not be left at 0).  The grid covers
+    ``ceil(H / scale) x ceil(W / scale)`` blocks, as a frame padded to a multiple of ``scale``."""
+    from scipy import ndimage
+
+    H, W = valid.shape
+    h, w = -(-H // scale), -(-W // scale)
+    f = np.zeros((h * scale, w * scale, 2), np.float64)
+    v = np.zeros((h * scale, w * scale), np.float64)
+    ok = valid & np.all(np.isfinite(flow), axis=-1)
+    f[:H, :W] = np.where(ok[..., None], flow, 0.0)
+    v[:H, :W] = ok
+    sums = f.reshape(h, scale, w, scale, 2).sum(axis=(1, 3))
+    counts = v.reshape(h, scale, w, scale).sum(axis=(1, 3))
+    q = sums / np.maximum(counts, 1)[..., None] / scale
+    empty = counts == 0
+    if empty.all():
+        return np.zeros((h, w, 2), np.float32)
+    if empty.any():
+        _, (iy, ix) = ndimage.distance_transform_edt(empty, return_indices=True)
+        q = q[iy, ix]
+    return q.astype(np.float32)
 
 
 def gftt_corners(gray: UInt8[np.ndarray, "H W"], cfg: CornerConfig = CornerConfig()) -> Float[np.ndarray, "P 2"]:
@@ -303,8 +336,10 @@ class _Tally:
 
 def evaluate_pairs(methods: dict[str, Method], pairs, corner_cfg: CornerConfig) -> dict[str, Any]:
     """``pairs`` yields (frame0, frame1, flow_gt full-res px, valid); one warm-up call per method
-    and image size is made and not timed."""
+    and image size is made and not timed.  Besides ``methods`` the result holds ``gt_quarter``,
+    the 1/4-resolution floor (module docstring; no time)."""
     tallies = {name: _Tally() for name in methods}
+    floor = _Tally()
     warmed: set[tuple[str, tuple[int, ...]]] = set()
     n_pairs = n_pixels = n_corners = 0
     max_gt = gt_sum = 0.0
@@ -342,6 +377,18 @@ def evaluate_pairs(methods: dict[str, Method], pairs, corner_cfg: CornerConfig) 
                 "epe_all": float(e_all.mean()) if e_all.size else float("nan"),
                 "epe_corners": float(e_c.mean()) if e_c.size else float("nan"),
             })
+        gq = quarter_floor_flow(gt, valid)
+        up = upsample_flow(gq, (H, W), 4)
+        e_all = endpoint_errors(up, gt, valid)
+        e_c = corner_errors(up, gt, valid, corners)
+        e_q = endpoint_errors(gq[: H // 4, : W // 4], gt_q, valid_q) * 4
+        floor.all_sum, floor.all_n = floor.all_sum + float(e_all.sum()), floor.all_n + e_all.size
+        floor.q_sum, floor.q_n = floor.q_sum + float(e_q.sum()), floor.q_n + e_q.size
+        floor.corner_errors.append(e_c)
+        floor.per_pair.append({
+            "epe_all": float(e_all.mean()) if e_all.size else float("nan"),
+            "epe_corners": float(e_c.mean()) if e_c.size else float("nan"),
+        })
     return {
         "pairs": n_pairs,
         "valid_pixels": n_pixels,
@@ -350,6 +397,7 @@ def evaluate_pairs(methods: dict[str, Method], pairs, corner_cfg: CornerConfig) 
         # The EPE of predicting zero flow: how much there is to get right.
         "mean_gt_flow": gt_sum / n_pixels if n_pixels else float("nan"),
         "methods": {name: t.summary() for name, t in tallies.items()},
+        "gt_quarter": floor.summary(),
     }
 
 
@@ -382,7 +430,10 @@ _COLUMNS = [
     ("epe_quarter", "EPE 1/4 grid"),
     ("ms_per_pair", "ms/pair"),
 ]
-_LABELS = {"kltnet": "CoarseFlowNet", "dis": "OpenCV DIS", "farneback": "Farneback"}
+_LABELS = {
+    "kltnet": "CoarseFlowNet", "dis": "OpenCV DIS", "farneback": "Farneback",
+    "gt_quarter": "GT at 1/4 res. (floor of any 1/4 output)",
+}
 
 
 def format_markdown(result: dict[str, Any]) -> str:
@@ -408,7 +459,10 @@ def format_markdown(result: dict[str, Any]) -> str:
     for key, title in (("synthetic", "synthetic"), ("motorcycle", "motorcycle")):
         if key not in result:
             continue
-        for name, m in result[key]["methods"].items():
+        rows = dict(result[key]["methods"])
+        if "gt_quarter" in result[key]:
+            rows["gt_quarter"] = result[key]["gt_quarter"]
+        for name, m in rows.items():
             cells = []
             for col, _ in _COLUMNS:
                 v = m[col]
@@ -416,8 +470,10 @@ def format_markdown(result: dict[str, Any]) -> str:
                     cells.append("n/a")
                 elif col == "corners_within_1px":
                     cells.append(f"{100 * v:.0f}%")
-                else:
-                    cells.append(f"{v:.1f}" if col == "ms_per_pair" else f"{v:.2f}")
+                elif col == "ms_per_pair":
+                    cells.append(f"{v:.1f}")
+                else:  # the 1/4 floor can be ~0.001 px: keep it distinguishable from exact 0
+                    cells.append(f"{v:.2f}" if v >= 0.01 or v == 0 else f"{v:.1e}")
             lines.append(f"| {title} | {_LABELS.get(name, name)} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -442,7 +498,8 @@ def evaluate_flow(cfg: FlowEvalConfig, *, predictor=None) -> dict[str, Any]:
     ``mean_gt_flow`` (over valid pixels: the EPE of zero flow) and ``methods`` ->
     ``kltnet`` / ``dis`` / ``farneback`` -> ``epe_all``, ``epe_corners``, ``epe_corners_median``,
     ``corners_within_1px``, ``epe_quarter`` (full-resolution pixels; see the module docstring),
-    ``ms_per_pair`` and ``per_pair`` (``epe_all``, ``epe_corners`` per pair).  ``predictor``
+    ``ms_per_pair`` and ``per_pair`` (``epe_all``, ``epe_corners`` per pair), and ``gt_quarter``
+    with the same keys (the 1/4-resolution floor; ``ms_per_pair`` None).  ``predictor``
     overrides ``cfg.weights`` (tests pass a randomly initialised model).
     """
     import data_gen

@@ -35,7 +35,7 @@ def test_cli_report_has_every_method_and_both_epe_kinds(tiny_dataset, tmp_path, 
     cli.main(["eval-flow", "--data", str(tiny_dataset), "--weights", str(weights), "--max-pairs", "3",
               "--out", str(out)])
     res = json.loads(out.read_text())
-    assert out.with_suffix(".md").read_text().count("| synthetic |") == 3
+    assert out.with_suffix(".md").read_text().count("| synthetic |") == 4  # 3 methods + the 1/4 floor
     assert res["weights"]["source"] == "export"
     assert res["synthetic"]["pairs"] == 3 and res["synthetic"]["size"] == [120, 160]
     assert res["motorcycle"]["size"] == [496, 736]
@@ -45,6 +45,9 @@ def test_cli_report_has_every_method_and_both_epe_kinds(tiny_dataset, tmp_path, 
             entry = res[part]["methods"][m]
             for k in EPE_KEYS:
                 assert entry[k] is not None and np.isfinite(entry[k]) and entry[k] >= 0, (part, m, k)
+        floor = res[part]["gt_quarter"]
+        assert all(np.isfinite(floor[k]) and floor[k] >= 0 for k in EPE_KEYS if k != "ms_per_pair")
+        assert floor["ms_per_pair"] is None
     # The debug camera moves slowly (GT flow ~1 px): classical flow must be accurate there.
     assert res["synthetic"]["max_gt_flow"] < 5
     assert res["synthetic"]["methods"]["dis"]["epe_all"] < 1.0
@@ -106,3 +109,34 @@ def test_motorcycle_gt_sign_convention():
     e_opposite = fe.endpoint_errors(flow, flipped, valid)
     assert np.median(e_chosen) < 1.0 and e_chosen.mean() < 5.0
     assert e_opposite.mean() > 10 * e_chosen.mean()
+
+
+def test_quarter_floor_is_exact_for_affine_flow_away_from_the_border():
+    """Analytic oracle: the mean of an affine field over a 4x4 block is its value at the block
+    centre, and bilinear interpolation reproduces an affine field exactly between the outer
+    centres; beyond them the upsampler replicates the edge, so the floor is not zero there."""
+    H, W = 64, 96
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
+    gt = np.stack([0.5 + 0.03 * xs - 0.02 * ys, -1.0 + 0.01 * xs + 0.04 * ys], -1).astype(np.float32)
+    valid = np.ones((H, W), bool)
+    q = fe.quarter_floor_flow(gt, valid)
+    assert q.shape == (16, 24, 2)
+    err = np.linalg.norm(fe.upsample_flow(q, (H, W), 4) - gt, axis=-1)
+    assert err[2:-2, 2:-2].max() < 1e-4
+    assert err[0].max() > 1e-3 and err[:, -1].max() > 1e-3
+
+
+def test_quarter_floor_fills_empty_blocks_from_their_neighbours():
+    """A constant flow with an invalid 8x8 hole (two whole blocks empty): filling the hole with 0
+    would bend the interpolation around it; the nearest-block fill keeps the floor exactly 0."""
+    H, W = 32, 48
+    gt = np.broadcast_to(np.float32([2.5, -1.25]), (H, W, 2)).copy()
+    valid = np.ones((H, W), bool)
+    valid[8:16, 16:24] = False
+    gt[~valid] = np.nan
+    q = fe.quarter_floor_flow(gt, valid)
+    np.testing.assert_allclose(q, np.broadcast_to(np.float32([2.5, -1.25]) / 4, q.shape), rtol=1e-6)
+    e = fe.endpoint_errors(fe.upsample_flow(q, (H, W), 4), gt, valid)
+    assert e.max() < 1e-5
+    # Odd sizes: the grid covers the padded frame.
+    assert fe.quarter_floor_flow(gt[:30, :45], valid[:30, :45]).shape == (8, 12, 2)

@@ -232,8 +232,8 @@ class Tracker:
     def _fill(self, state: TrackerState, host: dict[str, np.ndarray], frame_u8: np.ndarray) -> tuple[TrackerState, dict[str, np.ndarray], np.ndarray]:
         """Detect features in the free slots (GFTT on the host) and start them on the device.
 
-        ``host`` holds this frame's ``alive``, ``positions`` and ``ids`` already fetched; it is
-        updated in place, so the caller's outputs need no second device-to-host copy."""
+        ``host`` holds this frame's ``alive``, ``positions`` and ``ids`` already fetched; updated
+        copies come back with the state, so the caller's outputs need no second device-to-host copy."""
         alive, positions, ids = host["alive"].copy(), host["positions"].copy(), host["ids"].copy()
         gray_u8 = cv2.cvtColor(frame_u8, cv2.COLOR_RGB2GRAY) if frame_u8.ndim == 3 else frame_u8
         free = np.flatnonzero(~alive)

@@ -36,7 +36,7 @@ from ._checkpoint import RunCheckpoints
 from ._config import LoopConfig, OptimConfig
 from ._metrics import METRICS_FILE, MetricsWriter
 from ._optim import make_optimizer, make_schedule
-from ._parallel import data_mesh, replicate, replicated, shard_batch
+from ._parallel import data_mesh, is_primary, replicate, replicated, shard_batch
 from ._prefetch import Prefetcher
 
 CONFIG_FILE = "config.json"
@@ -285,7 +285,7 @@ def fit(
     record = {"optim": _jsonable(optim), "loop": _jsonable(loop), "experiment": _jsonable(config)}
     # In a multi-process run every process reads the same workdir; only the first one writes the
     # config, the metrics and the progress bar (orbax coordinates the checkpoints itself).
-    primary = jax.process_index() == 0
+    primary = is_primary()
     if primary:
         _check_and_write_config(workdir, record, loop.allow_config_change)
 

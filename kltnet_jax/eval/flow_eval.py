@@ -18,9 +18,9 @@ is in **full-resolution pixels**.
   ``epe`` in stage-1 training metrics; for CoarseFlowNet this is its raw output.
 - ``gt_quarter`` (a row, not a method): the GT flow itself reduced to the 1/4 grid (mean of each
   4x4 block's valid pixels; blocks without any take the nearest block's value) and upsampled by
-  the rule above.  It is the error a 1/4-resolution flow would have if every one of its values
-  were exact: a floor under CoarseFlowNet's ``epe_all`` and ``epe_corners`` that no training can
-  remove, and what a comparison with full-resolution DIS has to be read against.
+  the rule above: the error of a 1/4-resolution output equal to its block-averaged target.  Not a
+  strict lower bound (another 1/4 grid could upsample slightly better), but it shows how close a
+  1/4 output can get, which a comparison with full-resolution DIS has to be read against.
 - ``ms_per_pair``: wall time from the two uint8 RGB frames to the method's native output, after
   one untimed warm-up call per image size (CoarseFlowNet: jit-compiled, float grayscale in, 1/4
   output, host transfers included; OpenCV: uint8 grayscale in, full resolution out).  Upsampling
@@ -148,8 +148,8 @@ def block_flow(
 def quarter_floor_flow(
     flow: Float[np.ndarray, "H W 2"], valid: Bool[np.ndarray, "H W"], scale: int = 4
 ) -> Float[np.ndarray, "h w 2"]:
-    """The best 1/``scale`` grid for ``flow`` (in 1/``scale`` pixels): each block's mean over its
-    valid pixels; blocks with none take the value of the nearest block that has some (the
+    """A 1/``scale`` grid for ``flow`` (in 1/``scale`` pixels): each block's mean over its valid
+    pixels; blocks with none take the value of the nearest block that has some (the
     upsampler interpolates across them, so they must not be left at 0).  The grid covers
     ``ceil(H / scale) x ceil(W / scale)`` blocks, as a frame padded to a multiple of ``scale``."""
     from scipy import ndimage
@@ -320,6 +320,18 @@ class _Tally:
         self.seconds: list[float] = []
         self.per_pair: list[dict[str, float]] = []
 
+    def add(self, e_all: np.ndarray, e_quarter: np.ndarray, e_corners: np.ndarray, seconds: float | None = None):
+        """One pair's errors (full-resolution px) and, for a timed method, its wall time."""
+        self.all_sum, self.all_n = self.all_sum + float(e_all.sum()), self.all_n + e_all.size
+        self.q_sum, self.q_n = self.q_sum + float(e_quarter.sum()), self.q_n + e_quarter.size
+        self.corner_errors.append(e_corners)
+        if seconds is not None:
+            self.seconds.append(seconds)
+        self.per_pair.append({
+            "epe_all": float(e_all.mean()) if e_all.size else float("nan"),
+            "epe_corners": float(e_corners.mean()) if e_corners.size else float("nan"),
+        })
+
     def summary(self) -> dict[str, Any]:
         ce = np.concatenate(self.corner_errors) if self.corner_errors else np.zeros(0)
         nan = float("nan")
@@ -337,7 +349,7 @@ class _Tally:
 def evaluate_pairs(methods: dict[str, Method], pairs, corner_cfg: CornerConfig) -> dict[str, Any]:
     """``pairs`` yields (frame0, frame1, flow_gt full-res px, valid); one warm-up call per method
     and image size is made and not timed.  Besides ``methods`` the result holds ``gt_quarter``,
-    the 1/4-resolution floor (module docstring; no time)."""
+    the block-averaged GT scored as a 1/4 output (module docstring; no time)."""
     tallies = {name: _Tally() for name in methods}
     floor = _Tally()
     warmed: set[tuple[str, tuple[int, ...]]] = set()
@@ -363,32 +375,19 @@ def evaluate_pairs(methods: dict[str, Method], pairs, corner_cfg: CornerConfig) 
             full = flow if scale == 1 else upsample_flow(flow, (H, W), scale)
             # A 1/4-resolution method is scored on its own grid, not on a re-blocked upsampling.
             q = flow[: H // 4, : W // 4] if scale == 4 else block_flow(full, np.ones((H, W), bool))[0]
-            e_all = endpoint_errors(full, gt, valid)
-            e_q = endpoint_errors(q, gt_q, valid_q[: q.shape[0], : q.shape[1]]) * 4
-            e_c = corner_errors(full, gt, valid, corners)
-            t = tallies[name]
-            t.all_sum += float(e_all.sum())
-            t.all_n += e_all.size
-            t.q_sum += float(e_q.sum())
-            t.q_n += e_q.size
-            t.corner_errors.append(e_c)
-            t.seconds.append(dt)
-            t.per_pair.append({
-                "epe_all": float(e_all.mean()) if e_all.size else float("nan"),
-                "epe_corners": float(e_c.mean()) if e_c.size else float("nan"),
-            })
+            tallies[name].add(
+                endpoint_errors(full, gt, valid),
+                endpoint_errors(q, gt_q, valid_q[: q.shape[0], : q.shape[1]]) * 4,
+                corner_errors(full, gt, valid, corners),
+                dt,
+            )
         gq = quarter_floor_flow(gt, valid)
         up = upsample_flow(gq, (H, W), 4)
-        e_all = endpoint_errors(up, gt, valid)
-        e_c = corner_errors(up, gt, valid, corners)
-        e_q = endpoint_errors(gq[: H // 4, : W // 4], gt_q, valid_q) * 4
-        floor.all_sum, floor.all_n = floor.all_sum + float(e_all.sum()), floor.all_n + e_all.size
-        floor.q_sum, floor.q_n = floor.q_sum + float(e_q.sum()), floor.q_n + e_q.size
-        floor.corner_errors.append(e_c)
-        floor.per_pair.append({
-            "epe_all": float(e_all.mean()) if e_all.size else float("nan"),
-            "epe_corners": float(e_c.mean()) if e_c.size else float("nan"),
-        })
+        floor.add(
+            endpoint_errors(up, gt, valid),
+            endpoint_errors(gq[: H // 4, : W // 4], gt_q, valid_q) * 4,
+            corner_errors(up, gt, valid, corners),
+        )
     return {
         "pairs": n_pairs,
         "valid_pixels": n_pixels,
@@ -432,7 +431,7 @@ _COLUMNS = [
 ]
 _LABELS = {
     "kltnet": "CoarseFlowNet", "dis": "OpenCV DIS", "farneback": "Farneback",
-    "gt_quarter": "GT at 1/4 res. (floor of any 1/4 output)",
+    "gt_quarter": "GT block means at 1/4 res., upsampled",
 }
 
 
@@ -499,7 +498,7 @@ def evaluate_flow(cfg: FlowEvalConfig, *, predictor=None) -> dict[str, Any]:
     ``kltnet`` / ``dis`` / ``farneback`` -> ``epe_all``, ``epe_corners``, ``epe_corners_median``,
     ``corners_within_1px``, ``epe_quarter`` (full-resolution pixels; see the module docstring),
     ``ms_per_pair`` and ``per_pair`` (``epe_all``, ``epe_corners`` per pair), and ``gt_quarter``
-    with the same keys (the 1/4-resolution floor; ``ms_per_pair`` None).  ``predictor``
+    with the same keys (the block-averaged GT as a 1/4 output; ``ms_per_pair`` None).  ``predictor``
     overrides ``cfg.weights`` (tests pass a randomly initialised model).
     """
     import data_gen

@@ -35,7 +35,7 @@ def test_cli_report_has_every_method_and_both_epe_kinds(tiny_dataset, tmp_path, 
     cli.main(["eval-flow", "--data", str(tiny_dataset), "--weights", str(weights), "--max-pairs", "3",
               "--out", str(out)])
     res = json.loads(out.read_text())
-    assert out.with_suffix(".md").read_text().count("| synthetic |") == 4  # 3 methods + the 1/4 floor
+    assert out.with_suffix(".md").read_text().count("| synthetic |") == 4  # 3 methods + the block-averaged GT
     assert res["weights"]["source"] == "export"
     assert res["synthetic"]["pairs"] == 3 and res["synthetic"]["size"] == [120, 160]
     assert res["motorcycle"]["size"] == [496, 736]

@@ -95,6 +95,15 @@ class FlowPredictor:
 
         return f
 
+    def with_iterations(self, iterations: int) -> "FlowPredictor":
+        """The same weights run with ``iterations`` recurrent updates.  The update shares its
+        parameters across iterations (CoarseFlowNet.decode), so any count is valid; RAFT-style nets
+        are often evaluated with more updates than they were trained with."""
+        if not isinstance(iterations, int) or iterations < 1:
+            raise ValueError(f"iterations must be a positive int, got {iterations!r}")
+        config = dataclasses.replace(self.model.config, iterations=iterations)
+        return FlowPredictor(CoarseFlowNet(config), self.params)
+
     def pair_flow(self, gray0: np.ndarray, gray1: np.ndarray) -> jax.Array:
         return self._pair(self.params, jnp.asarray(gray0, jnp.float32), jnp.asarray(gray1, jnp.float32))
 

@@ -102,6 +102,8 @@ class FlowEvalConfig:
     weights: Path | None = None
     """CoarseFlowNet weights: an exported ``.msgpack``, or a run directory (its latest checkpoint,
     model config from its ``config.json``); None = the shipped weights."""
+    iterations: int | None = None
+    """Recurrent updates at test time; None = as trained (the weights' config)."""
     max_pairs: int = 60
     """Flow pairs evaluated (at most)."""
     pair_stride: int | None = None
@@ -440,7 +442,8 @@ def format_markdown(result: dict[str, Any]) -> str:
     w = result["weights"]
     src = f"checkpoint step {w['step']} of {w['path']}" if w["source"] == "checkpoint" else w["path"]
     lines = [
-        f"CoarseFlowNet weights: {src}; DIS preset {result['config']['dis_preset']}. "
+        f"CoarseFlowNet weights: {src}, {w['iterations']} update iterations; "
+        f"DIS preset {result['config']['dis_preset']}. "
         "EPE in full-resolution pixels (corners: GFTT on frame 0, valid GT).",
         "",
     ]
@@ -508,6 +511,9 @@ def evaluate_flow(cfg: FlowEvalConfig, *, predictor=None) -> dict[str, Any]:
         predictor, wdesc = load_flow_predictor(cfg.weights)
     else:
         wdesc = {"source": "given", "path": "<FlowPredictor passed in>"}
+    if cfg.iterations is not None:
+        predictor = predictor.with_iterations(cfg.iterations)
+    wdesc["iterations"] = predictor.model.config.iterations
     methods = make_methods(cfg, predictor)
     result: dict[str, Any] = {
         "config": dataclasses.asdict(cfg),

@@ -33,8 +33,9 @@ def test_cli_report_has_every_method_and_both_epe_kinds(tiny_dataset, tmp_path, 
     save_params(weights, params, {"model_config": dataclasses.asdict(CoarseFlowConfig())})
     out = tmp_path / "report" / "flow.json"
     cli.main(["eval-flow", "--data", str(tiny_dataset), "--weights", str(weights), "--max-pairs", "3",
-              "--out", str(out)])
+              "--iterations", "3", "--out", str(out)])
     res = json.loads(out.read_text())
+    assert res["weights"]["iterations"] == 3 and "3 update iterations" in out.with_suffix(".md").read_text()
     assert out.with_suffix(".md").read_text().count("| synthetic |") == 4  # 3 methods + the block-averaged GT
     assert res["weights"]["source"] == "export"
     assert res["synthetic"]["pairs"] == 3 and res["synthetic"]["size"] == [120, 160]
@@ -140,3 +141,24 @@ def test_quarter_floor_fills_empty_blocks_from_their_neighbours():
     assert e.max() < 1e-5
     # Odd sizes: the grid covers the padded frame.
     assert fe.quarter_floor_flow(gt[:30, :45], valid[:30, :45]).shape == (8, 12, 2)
+
+
+def test_iterations_override_reruns_the_shared_update(key):
+    """``with_iterations(n)`` must equal a model built with ``iterations=n`` on the same params
+    (the update's parameters are shared across iterations), and differ from the trained count."""
+    from kltnet_jax.models import CoarseFlowNet
+    from kltnet_jax.pretrained import FlowPredictor
+
+    cfg = CoarseFlowConfig(iterations=2)
+    model, params = init_coarse_flow(key, cfg, (64, 64))
+    rng = np.random.default_rng(0)
+    a = rng.random((64, 80), np.float32)
+    b = np.roll(a, 2, axis=1)
+    base = FlowPredictor(model, params)
+    six = base.with_iterations(6)
+    direct = FlowPredictor(CoarseFlowNet(dataclasses.replace(cfg, iterations=6)), params)
+    np.testing.assert_array_equal(np.asarray(six.pair_flow(a, b)), np.asarray(direct.pair_flow(a, b)))
+    assert six.model.config.iterations == 6 and base.model.config.iterations == 2
+    assert not np.allclose(np.asarray(six.pair_flow(a, b)), np.asarray(base.pair_flow(a, b)))
+    with pytest.raises(ValueError, match="iterations"):
+        base.with_iterations(0)

@@ -78,7 +78,8 @@ def generate_data(cfg: ExperimentConfig) -> None:
 
 
 def load_flow(cfg: ExperimentConfig, out: Path):
-    """The frozen CoarseFlowNet and an id of its weights (names its flow caches)."""
+    """The frozen CoarseFlowNet and the SHA-256 of its weights (recorded beside every refiner
+    trained on it; its first 16 hex digits name the flow caches)."""
     from kltnet_jax.pretrained import FlowPredictor
     from kltnet_jax.train import read_params_metadata, save_params
 
@@ -92,10 +93,10 @@ def load_flow(cfg: ExperimentConfig, out: Path):
         if not path.exists():
             model, params = init_coarse_flow(jax.random.key(0), CoarseFlowConfig(), (64, 64))
             save_params(path, params, {"kind": "coarse_flow", "model_config": dataclasses.asdict(model.config), "note": "random init (smoke)"})
-    return FlowPredictor.load(path), read_params_metadata(path)["sha256"][:16]
+    return FlowPredictor.load(path), read_params_metadata(path)["sha256"]
 
 
-def train_row(row: Row, cfg: ExperimentConfig, out: Path, flow, flow_id: str):
+def train_row(row: Row, cfg: ExperimentConfig, out: Path, flow, flow_sha: str):
     """Train (or resume, or reuse) the refiner of a kltnet row; returns ``(model, params, median_scale)``."""
     from kltnet_jax.pretrained import load_refiner
     from kltnet_jax.train.refiner import train_refiner
@@ -118,19 +119,19 @@ def train_row(row: Row, cfg: ExperimentConfig, out: Path, flow, flow_id: str):
         if not link.exists() and not link.is_symlink():
             link.symlink_to(shared.absolute(), target_is_directory=True)
         _log(f"{row.name}: training {wd.name} ({tcfg.optim.total_steps} steps)")
-        train_refiner(tcfg, flow_fn=flow.pair_flow, flow_id=flow_id)
+        train_refiner(tcfg, flow_fn=flow.pair_flow, flow_id=flow_sha[:16], flow_sha256=flow_sha)
     model, params, meta = load_refiner(weights)
     return model, params, float(meta.get("median_scale", 1.0)), meta
 
 
-def run_row(row: Row, cfg: ExperimentConfig, out: Path, seqs, flow, flow_id: str, flows) -> dict:
+def run_row(row: Row, cfg: ExperimentConfig, out: Path, seqs, flow, flow_sha: str, flows) -> dict:
     from .evaluate import evaluate, track_sequence
 
     t0 = time.time()
     train_info = None
     refiner = None
     if row.method == "kltnet":
-        model, params, med, meta = train_row(row, cfg, out, flow, flow_id)
+        model, params, med, meta = train_row(row, cfg, out, flow, flow_sha)
         refiner = (model, params, med)
         train_info = {"median_scale": med, "train_wall_time_s": meta.get("train_wall_time_s"), "steps": meta.get("steps")}
     t1 = time.time()
@@ -195,14 +196,14 @@ def run_experiment(cfg: ExperimentConfig, out: Path, only: tuple[str, ...] | Non
     if todo:
         if cfg.generate is not None:
             generate_data(cfg)
-        flow, flow_id = load_flow(cfg, out)
+        flow, flow_sha = load_flow(cfg, out)
         seqs = load_eval_sequences(cfg.eval_data, cfg.eval)
-        flows = EvalFlows(flow, flow_id, out / "cache" / "eval_flow")
+        flows = EvalFlows(flow, flow_sha[:16], out / "cache" / "eval_flow")
         for n in todo:
             t = time.time()
             err_path = out / "rows" / f"{n}.error.txt"
             try:
-                r = run_row(rows[n], cfg, out, seqs, flow, flow_id, flows)
+                r = run_row(rows[n], cfg, out, seqs, flow, flow_sha, flows)
             except Exception as e:  # noqa: BLE001
                 # One failed row (e.g. a diverged training) must not cost the others; it is
                 # recorded, reported, and retried on the next run.

@@ -13,6 +13,8 @@ features away from existing tracks (a min-distance mask, as VINS-Mono does).
 from __future__ import annotations
 
 import dataclasses
+import warnings
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import cv2
@@ -23,7 +25,7 @@ import numpy as np
 from kltnet_jax._track_result import TrackResult
 from kltnet_jax.models import RefinerConfig, TriPatchRefiner, refine_sequence, sparse_flow
 from kltnet_jax.ops import extract_patches, to_gray
-from kltnet_jax.pretrained import SHIPPED, FlowPredictor, load_refiner, pad_to_multiple
+from kltnet_jax.pretrained import SHIPPED, FlowPredictor, load_coarse_flow, load_refiner, pad_to_multiple
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,8 +114,20 @@ class Tracker:
 
     @classmethod
     def from_files(cls, flow_path, refiner_path, config: TrackerConfig = TrackerConfig()) -> "Tracker":
-        flow = FlowPredictor.load(flow_path)
+        """Exported weights (None = the shipped file).  Warns when the refiner's metadata names
+        other coarse-flow weights than ``flow_path``: a refiner learns the error distribution of
+        the coarse flow it was trained on, and its measured accuracy holds only with that flow."""
+        flow_path = Path(flow_path or SHIPPED["coarse_flow"])
+        fmodel, fparams, flow_meta = load_coarse_flow(flow_path)
+        flow = FlowPredictor(fmodel, fparams)
         model, params, meta = load_refiner(refiner_path)
+        want, have = meta.get("flow_weights_sha256"), flow_meta.get("sha256")
+        if want and have and want != have:
+            warnings.warn(
+                f"refiner {refiner_path or SHIPPED['refiner']} was trained on coarse-flow weights with "
+                f"SHA-256 {want[:12]}..., not on {flow_path} ({have[:12]}...)",
+                stacklevel=2,
+            )
         return cls(flow, model, params, meta.get("median_scale", 1.0), config)
 
     @property

@@ -101,3 +101,25 @@ def test_online_step_has_no_hidden_transfers(tracker, sequence):
         with jax.transfer_guard("disallow"):
             tracker._step(tracker._fparams, tracker.refiner_params, tuple(np.asarray(a) for a in state.device_arrays),
                           jax.device_put(frames[1]))
+
+
+def test_from_files_warns_when_the_refiner_names_other_flow_weights(tmp_path):
+    import dataclasses
+    import warnings
+
+    from kltnet_jax.pretrained import read_weights
+    from kltnet_jax.train import save_params
+
+    fm, fp = init_coarse_flow(jax.random.key(0), CoarseFlowConfig(), (64, 64))
+    rm, rp = init_refiner(jax.random.key(1), RefinerConfig())
+    flow_path = tmp_path / "flow.msgpack"
+    save_params(flow_path, fp, {"model_config": dataclasses.asdict(fm.config)})
+    sha = read_weights(flow_path)[1]["sha256"]
+    for name, recorded in (("same", sha), ("other", "0" * 64), ("unknown", None)):
+        path = tmp_path / f"refiner_{name}.msgpack"
+        save_params(path, rp, {"model_config": dataclasses.asdict(rm.config), "flow_weights_sha256": recorded})
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            Tracker.from_files(flow_path, path)
+        hits = [w for w in caught if "trained on coarse-flow weights" in str(w.message)]
+        assert len(hits) == (name == "other"), name

@@ -272,12 +272,14 @@ def median_scale(model, params, source: SequenceSource, n: int) -> float:
     return float(np.median(np.concatenate(scales))) if scales else 1.0
 
 
-def train_refiner(cfg: RefinerTrainConfig, flow_fn=None, flow_id: str = "custom"):
+def train_refiner(cfg: RefinerTrainConfig, flow_fn=None, flow_id: str = "custom", flow_sha256: str | None = None):
     """Train, export ``<workdir>/refiner.msgpack`` (+ metadata with the median scale), return the
     :class:`~kltnet_jax.train.FitResult`.
 
     ``flow_fn(gray0, gray1) -> (h4, w4, 2)`` overrides the CoarseFlowNet of ``cfg.flow_weights``
-    (tests use it); ``flow_id`` then names its flow cache."""
+    (tests use it); ``flow_id`` then names its flow cache and ``flow_sha256`` (the SHA-256 of the
+    weights behind ``flow_fn``, if any) is recorded in the export's metadata: a refiner is only
+    meaningful with the coarse flow it was trained on."""
     from kltnet_jax.train._checkpoint import save_params
 
     flow_meta: dict = {}
@@ -303,7 +305,7 @@ def train_refiner(cfg: RefinerTrainConfig, flow_fn=None, flow_id: str = "custom"
         "seed": cfg.seed,
         "data": str(cfg.data),
         "data_manifest_seed": source.ds.manifest.get("seed"),
-        "flow_weights_sha256": flow_meta.get("sha256"),
+        "flow_weights_sha256": flow_meta.get("sha256", flow_sha256),
         "train_wall_time_s": result.wall_time_s,
     }
     if is_primary():

@@ -102,11 +102,12 @@ def test_cached_flow_tracking_matches_tracker(smoke_run):
 
     out = smoke_run
     cfg = configs.make_experiment("smoke", out)
-    flow, flow_id = run.load_flow(cfg, out)
+    flow, flow_sha = run.load_flow(cfg, out)
     rows = configs.make_rows(cfg.base)
-    model, params, med, _ = run.train_row(rows["R6"], cfg, out, flow, flow_id)
+    model, params, med, meta = run.train_row(rows["R6"], cfg, out, flow, flow_sha)
+    assert meta["flow_weights_sha256"] == flow_sha and len(flow_sha) == 64  # the refiner names its coarse flow
     seq = load_eval_sequences(cfg.eval_data, cfg.eval)[0]
-    flows = np.load(next((out / "cache" / "eval_flow" / flow_id).glob(f"{seq.name}_*.npy")))
+    flows = np.load(next((out / "cache" / "eval_flow" / flow_sha[:16]).glob(f"{seq.name}_*.npy")))
     ours = kltnet_track(model, params, med, seq.frames, flows, seq.gt[0])
     ref = Tracker(FlowPredictor(flow.model, flow.params), model, params, med).track(seq.frames, seq.gt[0])
     np.testing.assert_array_equal(ours.valid, ref.valid)

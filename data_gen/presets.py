@@ -19,6 +19,9 @@ PRESETS: dict[str, DatasetConfig] = {
     # Handheld-like motion (the paper evaluates on Replica): at the training speeds features leave
     # the view within 20-40 frames, and the protocol scores only tracks visible in all frames.
     "eval": DatasetConfig(SequenceConfig(frames=200, scene=_EVAL_SCENE, camera=_EVAL_CAMERA), sequences=20, seed_salt=2),
+    # Held-out fast motion: the training motion mix (fast translation, rotation bursts) on eval
+    # textures, 40 frames (at these speeds most features leave the view within 20-40 frames).
+    "eval_fast": DatasetConfig(SequenceConfig(frames=40, scene=_EVAL_SCENE), sequences=12, seed_salt=6),
     # Low-texture corridors (near-uniform walls, few posters), held out like "eval".
     "lowtex": DatasetConfig(
         SequenceConfig(frames=200, scene=SceneConfig(texture_split="eval", **_LOWTEX)), sequences=10, seed_salt=3,

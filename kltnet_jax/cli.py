@@ -71,7 +71,14 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "train-flow": ("kltnet_jax.cli", "_train_flow_main", "stage 1: train CoarseFlowNet"),
     "train-refiner": ("kltnet_jax.cli", "_train_refiner_main", "stage 2: train TriPatchRefiner"),
     "eval-flow": ("kltnet_jax.cli", "_eval_flow_main", "stage 1: flow EPE vs OpenCV DIS/Farneback"),
+    "probe-refiner": ("kltnet_jax.cli", "_probe_main", "precision probes of refiner weights (identical, shifted, one step from GT)"),
 }
+
+
+def _probe_main(argv: list[str]) -> None:
+    from kltnet_jax.probe_cmd import ProbeConfig, probe_main
+
+    probe_main(tyro.cli(ProbeConfig, args=argv, prog="kltnet probe-refiner"))
 
 
 def _demo_main(argv: list[str]) -> None:

@@ -50,9 +50,23 @@ def load_coarse_flow(path: str | Path | None = None) -> tuple[CoarseFlowNet, Any
     return CoarseFlowNet(_config_from(CoarseFlowConfig, meta["model_config"])), params, meta
 
 
-def load_refiner(path: str | Path | None = None) -> tuple[TriPatchRefiner, Any, dict[str, Any]]:
+def load_refiner(
+    path: str | Path | None = None, overrides: dict[str, Any] | None = None
+) -> tuple[TriPatchRefiner, Any, dict[str, Any]]:
+    """The refiner of an export; ``overrides`` replaces parameter-free config fields (the readout,
+    e.g. ``{"lk_iterations": 5}``); a field that would change the parameters' shapes is refused."""
     params, meta = read_weights(path or SHIPPED["refiner"])
-    return TriPatchRefiner(_config_from(RefinerConfig, meta["model_config"])), params, meta
+    config = _config_from(RefinerConfig, meta["model_config"])
+    if overrides:
+        bad = sorted(set(overrides) - READOUT_FIELDS)
+        if bad:
+            raise ValueError(f"refiner overrides may only change {sorted(READOUT_FIELDS)}, got {bad}")
+        config = dataclasses.replace(config, **overrides)
+    return TriPatchRefiner(config), params, meta
+
+
+READOUT_FIELDS = frozenset({"lk_iterations", "lk_template", "lk_window", "lk_sigma", "lk_min_eig"})
+"""RefinerConfig fields that own no parameters: any trained export runs with any value of them."""
 
 
 def pad_to_multiple(image: jax.Array, m: int) -> jax.Array:

@@ -113,14 +113,18 @@ class Tracker:
         return cls.from_files(None, SHIPPED[refiner], config)
 
     @classmethod
-    def from_files(cls, flow_path, refiner_path, config: TrackerConfig = TrackerConfig()) -> "Tracker":
+    def from_files(
+        cls, flow_path, refiner_path, config: TrackerConfig = TrackerConfig(), refiner_overrides: dict | None = None,
+    ) -> "Tracker":
         """Exported weights (None = the shipped file).  Warns when the refiner's metadata names
         other coarse-flow weights than ``flow_path``: a refiner learns the error distribution of
-        the coarse flow it was trained on, and its measured accuracy holds only with that flow."""
+        the coarse flow it was trained on, and its measured accuracy holds only with that flow.
+        ``refiner_overrides`` changes the refiner's parameter-free readout fields
+        (``kltnet_jax.pretrained.READOUT_FIELDS``, e.g. ``{"lk_iterations": 5}``)."""
         flow_path = Path(flow_path or SHIPPED["coarse_flow"])
         fmodel, fparams, flow_meta = load_coarse_flow(flow_path)
         flow = FlowPredictor(fmodel, fparams)
-        model, params, meta = load_refiner(refiner_path)
+        model, params, meta = load_refiner(refiner_path, refiner_overrides)
         want, have = meta.get("flow_weights_sha256"), flow_meta.get("sha256")
         if want and have and want != have:
             warnings.warn(

@@ -29,6 +29,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from kltnet_jax.geometry import isotropic_weight_matrix, weight_matrix, weight_scale
+from kltnet_jax.ops import lk_align
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,6 +82,26 @@ class RefinerConfig:
     norm_eps: float = 1e-2
     """Contrast floor of the per-patch normalisation, in intensity units ([0, 1] images): patches
     are divided by sqrt(var + norm_eps^2), so a flat patch maps to ~0 instead of amplified noise."""
+
+    # Readout.  The paper's is FlowDec's single-shot regression (lk_iterations = 0), which has no
+    # exact zero for aligned patches; the LK variant polishes its offset by Gauss-Newton on the
+    # photometric error against a template patch (kltnet_jax.ops.lk_align), which has one.
+    lk_iterations: int = 0
+    """Lucas-Kanade iterations after FlowDec (0: the paper's readout, no polishing)."""
+
+    lk_template: Literal["previous", "reference", "previous+reference"] = "previous"
+    """Template of the LK polish: X_{j-1} (frame to frame, as KLT), X_0 (the fixed reference
+    patch: no drift, but its appearance ages), or first X_{j-1} then X_0 from that result."""
+
+    lk_window: int = 21
+    """Side of the compared central window (odd, <= patch_size - 2; KLT in VINS-Mono: 21)."""
+
+    lk_sigma: float = 0.0
+    """Gaussian window weighting, px (0: uniform, as OpenCV's LK)."""
+
+    lk_min_eig: float = 1e-3
+    """Texture test (minimum Hessian eigenvalue per window pixel, normalised intensities):
+    below it the learned offset is kept."""
 
 
 class RefinerOutput(NamedTuple):
@@ -264,6 +285,8 @@ class TriPatchRefiner(nn.Module):
         # Zero-initialised heads: an untrained refiner keeps the coarse position and predicts the
         # same W for every track (s = 1: I/2 anisotropic, I isotropic), a neutral start.
         offset = cfg.offset_scale * nn.Dense(2, kernel_init=nn.initializers.zeros, name="FlowDec_out")(hf)
+        if cfg.lk_iterations > 0:
+            offset = lk_readout(cfg, x0, x_prev, x_cur, offset)
         hc = nn.relu(nn.Dense(cfg.hidden, name="ConfDec_hidden")(z))
         raw = nn.Dense(3, kernel_init=nn.initializers.zeros, name="ConfDec_out")(hc)
 
@@ -279,6 +302,26 @@ class TriPatchRefiner(nn.Module):
 
         out = RefinerOutput(offset, raw, W, scale)
         return RefinerOutput(*(a.reshape(batch + a.shape[1:]) for a in out))
+
+
+def lk_readout(
+    cfg: RefinerConfig,
+    x0: Float[Array, "B r r"],
+    x_prev: Float[Array, "B r r"],
+    x_cur: Float[Array, "B r r"],
+    offset: Float[Array, "B 2"],
+) -> Float[Array, "B 2"]:
+    """FlowDec's offset polished by Lucas-Kanade against ``cfg.lk_template`` (px, per track)."""
+    align = jax.vmap(lambda t, x, o: lk_align(
+        t, x, o, window=cfg.lk_window, iterations=cfg.lk_iterations, sigma=cfg.lk_sigma,
+        min_eig=cfg.lk_min_eig, eps=cfg.norm_eps,
+    ).offset)
+    templates = {"previous": (x_prev,), "reference": (x0,), "previous+reference": (x_prev, x0)}
+    if cfg.lk_template not in templates:
+        raise ValueError(f"unknown lk_template {cfg.lk_template!r}; choose from {sorted(templates)}")
+    for t in templates[cfg.lk_template]:
+        offset = align(t, x_cur, offset)
+    return offset
 
 
 def init_refiner(

@@ -9,3 +9,5 @@ from ._correlation import corr_padding as corr_padding
 from ._correlation import correlation_pyramid as correlation_pyramid
 from ._correlation import lookup_pyramid as lookup_pyramid
 from ._image import to_gray as to_gray
+from ._lk import LKResult as LKResult
+from ._lk import lk_align as lk_align

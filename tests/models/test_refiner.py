@@ -208,3 +208,56 @@ def test_short_training_learns_subpixel_offsets(rng):
     print(f"offset error on unseen texture: coarse {coarse_error:.3f} px -> refined {final_error:.3f} px")
     assert np.isfinite(final_error)
     assert final_error < coarse_error / 3, (coarse_error, final_error)
+
+
+def _photo_patches(shift, n=12):
+    """Patches of a photograph at GFTT corners (template) and ``shift`` px away (current)."""
+    import skimage.data
+
+    img = skimage.data.camera()
+    mask = np.zeros(img.shape, np.uint8)
+    mask[60:-60, 60:-60] = 255
+    pts = cv2.goodFeaturesToTrack(img, n, 0.01, 20, mask=mask).reshape(-1, 2).astype(np.float32)
+    g = jnp.asarray(img.astype(np.float32) / 255)
+    t, _ = extract_patches(g, jnp.asarray(pts), R)
+    x, _ = extract_patches(g, jnp.asarray(pts + np.asarray(shift, np.float32)), R)
+    return t, x
+
+
+@pytest.mark.parametrize("template", ["previous", "reference", "previous+reference"])
+def test_lk_readout_has_an_exact_zero_and_unit_gain(template):
+    """A refiner whose random FlowDec head is far from the answer: the paper's readout is off by
+    its own error; with the LK readout, aligned patches give offset 0 and a patch cut s px away
+    gives -s, whatever FlowDec said (the readout owns no parameters: same params)."""
+    model, params, _ = _model("triplet", "anisotropic")
+    lk = type(model)(RefinerConfig(lk_iterations=6, lk_template=template))
+    t, _ = _photo_patches((0.0, 0.0))
+    z = jnp.zeros((len(t), 2), jnp.float32)
+    paper = np.asarray(model.apply(params, t, t, t, z, z).offset)
+    assert np.median(np.linalg.norm(paper, axis=-1)) > 0.05  # the head really is off
+    got = np.linalg.norm(np.asarray(lk.apply(params, t, t, t, z, z).offset), axis=-1)
+    assert np.median(got) < 1e-3 and got.max() < 0.02  # starts far off converge more slowly
+    s = np.array([0.7, -0.4], np.float32)
+    t, x = _photo_patches(s)
+    fc = jnp.broadcast_to(jnp.asarray(s), (len(t), 2))
+    got = np.asarray(lk.apply(params, t, t, x, fc, z).offset)
+    # Bilinear patches of a photograph: the shifted patch is itself interpolated, ~0.02 px bias.
+    assert np.median(np.linalg.norm(got + s, axis=-1)) < 0.05
+
+
+def test_lk_readout_off_is_the_paper_readout(rng):
+    """lk_iterations = 0 is the paper's module, output for output."""
+    model, params, apply = _model("triplet", "anisotropic")
+    other = type(model)(RefinerConfig(lk_iterations=0, lk_template="reference"))
+    a = _inputs(rng)
+    for u, v in zip(apply(params, *a), jax.jit(other.apply)(params, *a)):
+        np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+
+
+def test_unknown_lk_template_is_refused():
+    model, params, _ = _model("triplet", "anisotropic")
+    bad = type(model)(RefinerConfig(lk_iterations=2, lk_template="future"))
+    x = jnp.zeros((1, R, R), jnp.float32)
+    f = jnp.zeros((1, 2), jnp.float32)
+    with pytest.raises(ValueError, match="lk_template"):
+        bad.apply(params, x, x, x, f, f)

@@ -16,6 +16,10 @@ Rows (``ROW_NAMES``), grouped into the tables the runner writes (``TABLES``):
 - ``tracks`` (paper R7-R9): the estimator proxy of R6 from its first 150/100/50/25 evaluated tracks
   per sequence (``N150`` ... ``N25``); tracking itself is shared with R6 (the offline tracker
   treats every track on its own).
+- ``readout``: the trained R6 / R2 refiners read out by FlowDec alone (the paper) or polished by
+  Lucas-Kanade against X_{j-1} (``R6-lk-prev``), X0 (``R6-lk-ref``), first X_{j-1} then X0
+  (``R6-lk-seq``) or both jointly (``R6-lk``, ``R2-lk``; what ``Tracker.pretrained()`` runs); no
+  training of their own.
 - ``baselines``: OpenCV KLT with VINS-Mono's settings (``KLT``), with its forward-backward check
   (``KLT-FB``), OpenCV DIS dense flow sampled at the features (``DIS``), beside R1 and R6.
 
@@ -38,6 +42,8 @@ from kltnet_jax.train import LoopConfig, OptimConfig
 from kltnet_jax.train.refiner import RefinerTrainConfig
 
 Method = Literal["kltnet", "coarse", "klt", "klt_fb", "dis"]
+LK = {"lk_iterations": 5}
+"""LK iterations of the readout rows (as ``kltnet_jax.pretrained.LK_READOUT``)."""
 Preset = Literal["smoke", "cpu", "paper"]
 
 
@@ -56,6 +62,10 @@ class Row:
     """Refiner training of a ``kltnet`` row (``data`` and ``workdir`` are set by the runner)."""
     max_tracks: int | None = None
     """Estimator proxy from only the first this many evaluated tracks of each sequence (None: all)."""
+    readout: tuple[tuple[str, object], ...] = ()
+    """Readout overrides applied to the trained refiner at evaluation only (``RefinerConfig.lk_*``,
+    ``kltnet_jax.pretrained.READOUT_FIELDS``): they own no parameters, so such a row shares the
+    training of the row it modifies and differs from it only in how offsets are read out."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,6 +160,14 @@ def make_rows(base: RefinerTrainConfig) -> dict[str, Row]:
         kl("S-damp0.01", "damping 0.01, as R6", damping=0.01),
         kl("S-damp1", "damping 1, as R6", damping=1.0),
         *[dataclasses.replace(kl(f"N{n}", f"R6, first {n} tracks", strategy="tri_aniso"), max_tracks=n) for n in (150, 100, 50, 25)],
+        *[dataclasses.replace(kl(name, label, strategy=strategy), readout=tuple(LK.items()) + (("lk_template", template),))
+          for name, label, strategy, template in (
+              ("R6-lk", "R6 + LK readout (X_{j-1} and X0 jointly)", "tri_aniso", "joint"),
+              ("R6-lk-prev", "R6 + LK readout against X_{j-1}", "tri_aniso", "previous"),
+              ("R6-lk-ref", "R6 + LK readout against X0", "tri_aniso", "reference"),
+              ("R6-lk-seq", "R6 + LK readout, X_{j-1} then X0", "tri_aniso", "previous+reference"),
+              ("R2-lk", "R2 + LK readout (X_{j-1} and X0 jointly)", "fixed", "joint"),
+          )],
         Row("KLT", "OpenCV KLT (VINS-Mono settings)", "klt"),
         Row("KLT-FB", "OpenCV KLT + forward-backward check", "klt_fb"),
         Row("DIS", "OpenCV DIS dense flow at the features", "dis"),
@@ -166,6 +184,7 @@ TABLES: dict[str, tuple[str, ...]] = {
     "tracks": ("R6", "N150", "N100", "N50", "N25"),
     "nll": ("R3", "R4", "R3-nll0.005", "R4-nll0.005", "R6"),
     "baselines": ("KLT", "KLT-FB", "DIS", "R1", "R6"),
+    "readout": ("R6", "R6-lk-prev", "R6-lk-ref", "R6-lk-seq", "R6-lk", "R2", "R2-lk", "KLT"),
 }
 """Tables and their rows; a row may appear in several (R6 is every ablation's reference)."""
 

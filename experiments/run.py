@@ -132,6 +132,8 @@ def run_row(row: Row, cfg: ExperimentConfig, out: Path, seqs, flow, flow_sha: st
     refiner = None
     if row.method == "kltnet":
         model, params, med, meta = train_row(row, cfg, out, flow, flow_sha)
+        if row.readout:
+            model = type(model)(dataclasses.replace(model.config, **dict(row.readout)))
         refiner = (model, params, med)
         train_info = {"median_scale": med, "train_wall_time_s": meta.get("train_wall_time_s"), "steps": meta.get("steps")}
     t1 = time.time()
@@ -234,7 +236,7 @@ class Args:
     only: str | None = None
     """Comma-separated rows to run instead of the preset's (e.g. ``R1,R6,KLT``); all rows:
     ``R1 R2 R3 R4 R3-nll0.005 R4-nll0.005 R5 R6 P-two S-implicit S-gn1 S-gn5 S-damp0.01 S-damp1
-    N150 N100 N50 N25 KLT KLT-FB DIS``."""
+    N150 N100 N50 N25 R6-lk R6-lk-prev R6-lk-ref R6-lk-seq R2-lk KLT KLT-FB DIS``."""
     train_data: Path | None = None
     """data_gen training dataset (required by cpu/paper; smoke renders its own)."""
     eval_data: Path | None = None

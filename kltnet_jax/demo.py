@@ -35,7 +35,8 @@ class DemoConfig:
     recording: bool = True
     """Write ``demo.rrd`` (rerun) beside the figures."""
     refiner: str = "refiner"
-    """Shipped refiner: ``refiner`` (anisotropic, triangulation-supervised) or ``refiner_fixed``."""
+    """Shipped refiner (``kltnet_jax.pretrained.PRETRAINED_REFINERS``): ``refiner`` (R6 weights, LK
+    readout), ``refiner_paper`` (R6, the paper's readout), ``refiner_fixed``, ``refiner_fixed_paper``."""
 
 
 def run_demo(cfg: DemoConfig) -> dict:

@@ -26,6 +26,31 @@ SHIPPED = {
 }
 
 
+LK_READOUT: dict[str, Any] = {"lk_iterations": 5, "lk_template": "joint"}
+"""The readout the shipped trackers run by default: FlowDec's offset polished by 5 Lucas-Kanade
+iterations on the summed photometric error against X_{j-1} and X_0 (``RefinerConfig.lk_*``;
+README "Readouts")."""
+
+PRETRAINED_REFINERS: dict[str, tuple[str, dict[str, Any]]] = {
+    "refiner": ("refiner", LK_READOUT),
+    "refiner_paper": ("refiner", {}),
+    "refiner_fixed": ("refiner_fixed", LK_READOUT),
+    "refiner_fixed_paper": ("refiner_fixed", {}),
+}
+"""Shipped tracker refiners: name -> (weights in ``SHIPPED``, readout overrides).  ``refiner`` is
+the paper's R6 weights (anisotropic W, triangulation loss) with the LK readout, ``refiner_paper``
+the same weights with the paper's single-shot readout; ``refiner_fixed[_paper]`` likewise for R2
+(W = I).  The readout owns no parameters, so one weights file serves both."""
+
+
+def pretrained_refiner(name: str) -> tuple[Path, dict[str, Any]]:
+    """``(weights path, readout overrides)`` of a shipped refiner name (``PRETRAINED_REFINERS``)."""
+    if name not in PRETRAINED_REFINERS:
+        raise ValueError(f"unknown shipped refiner {name!r}; choose from {sorted(PRETRAINED_REFINERS)}")
+    weights, overrides = PRETRAINED_REFINERS[name]
+    return SHIPPED[weights], dict(overrides)
+
+
 def _config_from(cls, d: dict[str, Any]):
     fields = {f.name for f in dataclasses.fields(cls)}
     d = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in fields}

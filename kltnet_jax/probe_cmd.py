@@ -22,7 +22,8 @@ class ProbeConfig:
     """Which weights to probe, on what, and where the report goes."""
 
     refiner: str = "refiner"
-    """A shipped refiner name (``refiner``, ``refiner_fixed``) or the path of an exported ``.msgpack``."""
+    """A shipped refiner (``refiner``: R6 + LK readout, ``refiner_paper``: R6 as in the paper,
+    ``refiner_fixed``, ``refiner_fixed_paper``) or the path of an exported ``.msgpack``."""
     flow_weights: Path | None = None
     """CoarseFlowNet export (default: the shipped one)."""
     data: Path | None = None
@@ -43,23 +44,21 @@ class ProbeConfig:
     """scikit-image photographs for the shifted-image probe."""
     lk_iterations: int | None = None
     """Override the refiner's LK readout iterations (0: the paper's readout)."""
-    lk_template: Literal["previous", "reference", "previous+reference"] | None = None
+    lk_template: Literal["previous", "reference", "previous+reference", "joint"] | None = None
     """Override the LK template."""
     out: Path = Path("probe.json")
     """JSON report (a ``.md`` table is written beside it)."""
 
 
-def _refiner_path(name: str) -> Path:
-    from kltnet_jax.pretrained import SHIPPED
+def _refiner(name: str) -> tuple[Path, dict[str, Any]]:
+    from kltnet_jax.pretrained import PRETRAINED_REFINERS, pretrained_refiner
 
-    if name in SHIPPED and not name.endswith(".msgpack"):
-        if name == "coarse_flow":
-            raise ValueError("--refiner names a refiner, not the coarse flow")
-        return SHIPPED[name]
+    if name in PRETRAINED_REFINERS:
+        return pretrained_refiner(name)
     path = Path(name)
     if not path.exists():
-        raise FileNotFoundError(f"--refiner {name}: neither a shipped refiner ({[k for k in SHIPPED if k != 'coarse_flow']}) nor a file")
-    return path
+        raise FileNotFoundError(f"--refiner {name}: neither a shipped refiner ({sorted(PRETRAINED_REFINERS)}) nor a file")
+    return path, {}
 
 
 def _sequences(cfg: ProbeConfig) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -105,9 +104,10 @@ def run_probes(cfg: ProbeConfig) -> dict[str, Any]:
     from kltnet_jax.ops import extract_patches, to_gray
     from kltnet_jax.tracker import Tracker
 
-    overrides = {k: v for k, v in (("lk_iterations", cfg.lk_iterations), ("lk_template", cfg.lk_template)) if v is not None}
+    path, overrides = _refiner(cfg.refiner)
+    overrides.update({k: v for k, v in (("lk_iterations", cfg.lk_iterations), ("lk_template", cfg.lk_template)) if v is not None})
     t0 = time.perf_counter()
-    tracker = Tracker.from_files(cfg.flow_weights, _refiner_path(cfg.refiner), refiner_overrides=overrides or None)
+    tracker = Tracker.from_files(cfg.flow_weights, path, refiner_overrides=overrides or None)
     model, params = tracker.refiner, tracker.refiner_params
     refine = jax.jit(lambda *a: model.apply(params, *a))
     r = model.config.patch_size
@@ -140,7 +140,12 @@ def run_probes(cfg: ProbeConfig) -> dict[str, Any]:
     report["one_step"]["n"] = float(n.sum())
     report["one_step"]["note"] = "sequence-weighted mean of per-sequence medians"
 
-    track = lambda frames, pts: tracker.track(frames, pts).tracks[1]  # noqa: E731
+    def track(frames, pts):
+        # Padded to a fixed count: one compilation serves every shift and photograph.
+        n = len(pts)
+        padded = np.concatenate([pts, np.repeat(pts[:1], 100 - n, axis=0)]) if n < 100 else pts
+        return tracker.track(frames, padded).tracks[1][:n]
+
     report["shifted_image"] = {name: probes.shifted_image(track, _photo(name), cfg.image_shifts) for name in cfg.images}
     report["meta"] = {
         "refiner": str(cfg.refiner), "refiner_config": dataclasses.asdict(model.config),

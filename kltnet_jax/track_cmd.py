@@ -44,7 +44,8 @@ class TrackConfig:
     recording: bool = False
     """Also write ``tracks.rrd`` (rerun)."""
     refiner: str = "refiner"
-    """Shipped refiner weights to use (``refiner`` or ``refiner_fixed``)."""
+    """Shipped refiner (``refiner``: R6 + LK readout, ``refiner_paper``, ``refiner_fixed``,
+    ``refiner_fixed_paper``; ``kltnet_jax.pretrained.PRETRAINED_REFINERS``)."""
 
 
 def iter_frames(path: Path, max_frames: int | None = None) -> Iterator[tuple[np.ndarray, str]]:

@@ -25,7 +25,7 @@ import numpy as np
 from kltnet_jax._track_result import TrackResult
 from kltnet_jax.models import RefinerConfig, TriPatchRefiner, refine_sequence, sparse_flow
 from kltnet_jax.ops import extract_patches, to_gray
-from kltnet_jax.pretrained import SHIPPED, FlowPredictor, load_coarse_flow, load_refiner, pad_to_multiple
+from kltnet_jax.pretrained import SHIPPED, FlowPredictor, load_coarse_flow, load_refiner, pad_to_multiple, pretrained_refiner
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,9 +108,13 @@ class Tracker:
 
     @classmethod
     def pretrained(cls, refiner: str = "refiner", config: TrackerConfig = TrackerConfig()) -> "Tracker":
-        """The weights shipped in the package (no download): ``refiner`` is ``"refiner"`` (the
-        paper's anisotropic, triangulation-supervised model) or ``"refiner_fixed"`` (W = I)."""
-        return cls.from_files(None, SHIPPED[refiner], config)
+        """The weights shipped in the package (no download).  ``refiner`` (see
+        ``kltnet_jax.pretrained.PRETRAINED_REFINERS``): ``"refiner"`` (the paper's anisotropic,
+        triangulation-supervised R6 weights with the Lucas-Kanade readout, the default),
+        ``"refiner_paper"`` (the same weights with the paper's single-shot readout),
+        ``"refiner_fixed"`` / ``"refiner_fixed_paper"`` (R2, W = I, with either readout)."""
+        path, overrides = pretrained_refiner(refiner)
+        return cls.from_files(None, path, config, refiner_overrides=overrides or None)
 
     @classmethod
     def from_files(

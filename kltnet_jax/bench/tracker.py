@@ -79,10 +79,17 @@ def run(quick: bool = False) -> list[Row]:
     # The refiner alone for C tracks.
     from kltnet_jax.bench._report import time_fn
 
+    import dataclasses
+
     model, params, r = tracker.refiner, tracker.refiner_params, tracker.patch_size
     x = jnp.asarray(np.random.default_rng(0).uniform(size=(C, r, r)).astype(np.float32))
     f = jnp.zeros((C, 2), jnp.float32)
-    fn = jax.jit(lambda p, a: model.apply(p, a, a, a, f, f).offset)
-    ms = 1e3 * time_fn(lambda: jax.block_until_ready(fn(params, x)), repeats=3 if quick else 7)
-    rows.append(Row(SECTION, "refiner_ms", ms, "ms", notes=f"{C} tracks, forward"))
+    # The tracker's readout, then the paper's (no LK polish) on the same weights and inputs.
+    paper = type(model)(dataclasses.replace(model.config, lk_iterations=0))
+    for name, m in (("refiner_ms", model), ("refiner_paper_readout_ms", paper)):
+        fn = jax.jit(lambda p, a, m=m: m.apply(p, a, a, a, f, f).offset)
+        ms = 1e3 * time_fn(lambda: jax.block_until_ready(fn(params, x)), repeats=3 if quick else 7)
+        lk = m.config.lk_iterations
+        rows.append(Row(SECTION, name, ms, "ms", ratio_to=None if name == "refiner_ms" else "refiner_ms",
+                        notes=f"{C} tracks, forward, " + (f"LK readout {lk} it. ({m.config.lk_template})" if lk else "FlowDec readout")))
     return rows

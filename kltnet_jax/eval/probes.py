@@ -81,8 +81,8 @@ def shift_response(
                 continue
             d = np.zeros(2, np.float32)
             d[axis] = s
-            x_cur, _ = extract_patches(img, p + d, patch_size)
             fc = jnp.broadcast_to(jnp.asarray(d), p.shape)
+            x_cur, _ = extract_patches(img, p + fc, patch_size)
             off = np.asarray(refine(x_ref, x_ref, x_cur, fc, jnp.zeros_like(fc)).offset)
             out[f"{name}@{s:g}/gain"] = float(-np.median(off[:, axis]) / s)
             out[f"{name}@{s:g}/residual"] = _median_norm(off + d)

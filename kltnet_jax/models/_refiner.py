@@ -89,9 +89,10 @@ class RefinerConfig:
     lk_iterations: int = 0
     """Lucas-Kanade iterations after FlowDec (0: the paper's readout, no polishing)."""
 
-    lk_template: Literal["previous", "reference", "previous+reference"] = "previous"
+    lk_template: Literal["previous", "reference", "previous+reference", "joint"] = "previous"
     """Template of the LK polish: X_{j-1} (frame to frame, as KLT), X_0 (the fixed reference
-    patch: no drift, but its appearance ages), or first X_{j-1} then X_0 from that result."""
+    patch: no drift, but its appearance ages), first X_{j-1} then X_0 from that result, or both
+    at once (``joint``: the summed error of the two, an optimum between theirs)."""
 
     lk_window: int = 21
     """Side of the compared central window (odd, <= patch_size - 2; KLT in VINS-Mono: 21)."""
@@ -316,7 +317,8 @@ def lk_readout(
         t, x, o, window=cfg.lk_window, iterations=cfg.lk_iterations, sigma=cfg.lk_sigma,
         min_eig=cfg.lk_min_eig, eps=cfg.norm_eps,
     ).offset)
-    templates = {"previous": (x_prev,), "reference": (x0,), "previous+reference": (x_prev, x0)}
+    templates = {"previous": (x_prev,), "reference": (x0,), "previous+reference": (x_prev, x0),
+                 "joint": (jnp.stack([x_prev, x0], axis=1),)}
     if cfg.lk_template not in templates:
         raise ValueError(f"unknown lk_template {cfg.lk_template!r}; choose from {sorted(templates)}")
     for t in templates[cfg.lk_template]:

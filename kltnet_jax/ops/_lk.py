@@ -62,7 +62,7 @@ def _normalise(v: Float[Array, "w w"], g: Float[Array, "w w"], gain: bool, eps: 
 
 
 def lk_align(
-    template: Float[Array, "r r"],
+    template: Float[Array, "*k r r"],
     patch: Float[Array, "r r"],
     offset0: Float[Array, "2"],
     *,
@@ -75,43 +75,53 @@ def lk_align(
 ) -> LKResult:
     """Align ``patch`` to ``template`` by translation, starting from ``offset0``.
 
+    ``template`` is one ``(r, r)`` patch or a stack ``(k, r, r)``: then the summed squared error
+    against all of them is minimised (their Hessians and gradients add), which puts the answer
+    between the templates' own optima, each weighted by its texture.
     ``window`` (odd, at most ``r - 2``: the template gradient uses central differences) is the
     side of the compared central window; ``sigma`` > 0 weights it by a Gaussian (px), 0 uniformly.
     ``gain`` normalises each window to unit contrast (else only the mean is removed); ``eps`` is
     the contrast floor of that normalisation, in intensity units of the inputs.  ``min_eig``
-    (normalised-intensity^2 per px^2, per window pixel) is the texture test of Shi-Tomasi/KLT.
-    The offset is kept within ``+-(r - window) / 2`` so every sample stays inside ``patch``.
+    (normalised-intensity^2 per px^2, per window pixel and template) is the texture test of
+    Shi-Tomasi/KLT.  The offset is kept within ``+-(r - window) / 2`` so every sample stays inside
+    ``patch``.
     """
-    r = template.shape[-1]
-    if template.shape != (r, r) or patch.shape != (r, r):
-        raise ValueError(f"lk_align: template and patch must be (r, r), got {template.shape}, {patch.shape}")
+    r = patch.shape[-1]
+    if patch.shape != (r, r) or template.shape[-2:] != (r, r) or template.ndim not in (2, 3):
+        raise ValueError(f"lk_align: template must be (r, r) or (k, r, r) and patch (r, r), got {template.shape}, {patch.shape}")
     if window % 2 == 0 or window < 3 or window > r - 2:
         raise ValueError(f"lk_align: window must be odd, >= 3 and <= r - 2 = {r - 2}, got {window}")
+    templates = template.reshape((-1, r, r))
+    k = templates.shape[0]
     dtype = template.dtype
     h, hw = (r - 1) // 2, (window - 1) // 2
     limit = float(h - hw)
-    g = _window_weights(window, sigma, dtype)
+    g2 = _window_weights(window, sigma, dtype)
+    g = g2[None]  # broadcast over the templates
     grid = patch_offsets(window, dtype) + h  # window sample positions in patch pixels
 
-    # Template window and its central-difference gradient, normalised like the samples will be.
+    # Template windows and their central-difference gradients, normalised like the samples will be.
     lo, hi = h - hw, h + hw + 1
-    t_raw = template[lo:hi, lo:hi]
-    mean_t = jnp.sum(g * t_raw)
-    scale_t = jnp.sqrt(jnp.sum(g * (t_raw - mean_t) ** 2) + eps * eps) if gain else jnp.ones((), dtype)
+    t_raw = templates[:, lo:hi, lo:hi]
+    mean_t = jnp.sum(g * t_raw, axis=(-2, -1), keepdims=True)
+    if gain:
+        scale_t = jnp.sqrt(jnp.sum(g * (t_raw - mean_t) ** 2, axis=(-2, -1), keepdims=True) + eps * eps)
+    else:
+        scale_t = jnp.ones((k, 1, 1), dtype)
     t = (t_raw - mean_t) / scale_t
-    gx = 0.5 * (template[lo:hi, lo + 1 : hi + 1] - template[lo:hi, lo - 1 : hi - 1]) / scale_t
-    gy = 0.5 * (template[lo + 1 : hi + 1, lo:hi] - template[lo - 1 : hi - 1, lo:hi]) / scale_t
+    gx = 0.5 * (templates[:, lo:hi, lo + 1 : hi + 1] - templates[:, lo:hi, lo - 1 : hi - 1]) / scale_t
+    gy = 0.5 * (templates[:, lo + 1 : hi + 1, lo:hi] - templates[:, lo - 1 : hi - 1, lo:hi]) / scale_t
     hxx, hxy, hyy = jnp.sum(g * gx * gx), jnp.sum(g * gx * gy), jnp.sum(g * gy * gy)
     hessian = jnp.array([[hxx, hxy], [hxy, hyy]])
     det = hxx * hyy - hxy * hxy
     tr = hxx + hyy
     min_eigval = 0.5 * (tr - jnp.sqrt(jnp.maximum((hxx - hyy) ** 2 + 4 * hxy * hxy, 0.0)))
-    textured = min_eigval >= min_eig
+    textured = min_eigval >= min_eig * k
     safe_det = jnp.where(textured, det, 1.0)
 
     def residual(offset):
         s, _ = bilinear_sample(patch, grid + offset[None, None, :], mode="edge")
-        return _normalise(s, g, gain, eps) - t
+        return _normalise(s, g2, gain, eps)[None] - t
 
     def body(offset, _):
         res = residual(offset)
@@ -123,8 +133,8 @@ def lk_align(
 
     start = jnp.clip(offset0, -limit, limit)
     offset, _ = jax.lax.scan(body, start, None, length=iterations)
-    cost0 = jnp.sum(g * residual(start) ** 2)
-    cost = jnp.sum(g * residual(offset) ** 2)
+    cost0 = jnp.sum(g * residual(start) ** 2) / k
+    cost = jnp.sum(g * residual(offset) ** 2) / k
     inside = jnp.all(jnp.abs(offset0) <= limit)
     accepted = textured & inside & (cost <= cost0)
     return LKResult(

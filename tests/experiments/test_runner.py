@@ -133,5 +133,34 @@ def test_rows_are_variants_of_the_base():
     # The N rows train exactly R6's refiner, so they share its training run.
     for n in ("N150", "N100", "N50", "N25"):
         assert configs.config_hash(rows[n].train) == configs.config_hash(rows["R6"].train)
+    # The readout rows train nothing of their own: R6's / R2's training, a different readout.
+    for n, trained in (("R6-lk", "R6"), ("R6-lk-prev", "R6"), ("R6-lk-ref", "R6"), ("R6-lk-seq", "R6"), ("R2-lk", "R2")):
+        assert configs.config_hash(rows[n].train) == configs.config_hash(rows[trained].train)
+        assert dict(rows[n].readout)["lk_iterations"] > 0 and not rows[trained].readout
+        assert configs.config_hash(rows[n]) != configs.config_hash(rows[trained])
     with pytest.raises(ValueError, match="--train-data"):
         configs.make_experiment("cpu", "/tmp/unused")
+
+
+def test_readout_row_reuses_the_training_and_changes_the_tracks(smoke_run, tmp_path, monkeypatch):
+    """R6-lk on a copy of the smoke run: no training (R6's refiner is reused), a row of its own,
+    tracks that differ from R6's (the LK readout moved them)."""
+    import shutil
+
+    out = tmp_path / "run"
+    shutil.copytree(smoke_run, out, symlinks=True)
+    for link in (out / "train").glob("*/flow_cache"):  # point the copied links at the copy
+        link.unlink()
+        link.symlink_to((out / "cache" / "train_flow").absolute(), target_is_directory=True)
+
+    def no_training(*a, **k):
+        raise AssertionError("a readout row trained a refiner")
+
+    monkeypatch.setattr(refiner_training, "train_refiner", no_training)
+    cfg = configs.make_experiment("smoke", out)
+    res = run.run_experiment(cfg, out, only=("R6-lk",))
+    assert "R6-lk" in res and res["R6-lk"]["row_config"]["readout"]
+    e6 = np.load(out / "rows" / "R6_errors.npy")
+    elk = np.load(out / "rows" / "R6-lk_errors.npy")
+    assert e6.shape == elk.shape and not np.array_equal(e6, elk)
+    assert "| R6-lk |" in (out / "tables.md").read_text()

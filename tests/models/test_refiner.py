@@ -224,7 +224,7 @@ def _photo_patches(shift, n=12):
     return t, x
 
 
-@pytest.mark.parametrize("template", ["previous", "reference", "previous+reference"])
+@pytest.mark.parametrize("template", ["previous", "reference", "previous+reference", "joint"])
 def test_lk_readout_has_an_exact_zero_and_unit_gain(template):
     """A refiner whose random FlowDec head is far from the answer: the paper's readout is off by
     its own error; with the LK readout, aligned patches give offset 0 and a patch cut s px away

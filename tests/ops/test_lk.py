@@ -85,6 +85,18 @@ def _align_all(img0, img1, pts, **kw):
     return np.asarray(p + res.offset), res
 
 
+def test_joint_templates_meet_between_their_optima(x64):
+    """Two templates cut 0.6 px left and right of where the current patch is centred: alone each
+    pulls the offset to its own place (-+0.6); jointly (equal texture, symmetric) to ~0."""
+    x = jnp.asarray(analytic_patch((0.0, 0.0)))
+    left = jnp.asarray(analytic_patch((-0.6, 0.0)))
+    right = jnp.asarray(analytic_patch((0.6, 0.0)))
+    for t, want in ((left, -0.6), (right, 0.6)):
+        np.testing.assert_allclose(np.asarray(lk_align(t, x, jnp.zeros(2), iterations=10).offset), [want, 0.0], atol=0.01)
+    joint = lk_align(jnp.stack([left, right]), x, jnp.asarray([0.3, 0.1]), iterations=10)
+    assert abs(float(joint.offset[0])) < 0.1 and abs(float(joint.offset[1])) < 0.01
+
+
 def test_flat_patch_keeps_the_start():
     """No texture: the Hessian is ~0, the texture test fails and the start offset comes back."""
     flat = jnp.full((R, R), 0.4, jnp.float32)

@@ -11,6 +11,7 @@ import dataclasses
 import importlib
 import sys
 from pathlib import Path
+
 import tyro
 
 # Benchmark sections: name -> module exposing ``run(quick: bool) -> list[Row]``.
@@ -108,13 +109,9 @@ def _train_flow_main(argv: list[str]) -> None:
 
 
 def _train_refiner_main(argv: list[str]) -> None:
-    from kltnet_jax.train import initialize_distributed
-    from kltnet_jax.train.refiner import RefinerTrainConfig, train_refiner
+    from kltnet_jax.train_refiner_cmd import TrainRefinerArgs, run_train_refiner
 
-    cfg = tyro.cli(RefinerTrainConfig, args=argv, prog="kltnet train-refiner")
-    initialize_distributed()  # a no-op unless launched as several processes (README)
-    res = train_refiner(cfg)
-    print(f"trained {res.steps_run} steps in {res.wall_time_s:.0f} s; weights: {cfg.workdir / 'refiner.msgpack'}")
+    run_train_refiner(tyro.cli(TrainRefinerArgs, args=argv, prog="kltnet train-refiner"))
 
 
 def _eval_flow_main(argv: list[str]) -> None:

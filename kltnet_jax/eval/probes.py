@@ -218,3 +218,67 @@ def shifted_image(
             out[f"{name}@{s:g}/p90"] = float(np.percentile(e, 90))
         out["n"] = float(len(pts))
     return out
+
+
+ProbeSequence = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+"""``(grays (T, H, W) float32, frames_u8 (T, H, W) uint8 gray, flows_quarter (T-1, h4, w4, 2),
+gt (T, P, 2), visible (T, P))`` of one held-out sequence."""
+
+
+def load_probe_sequences(data, flow_fn, sequences: int = 2, frames: int = 24) -> list[ProbeSequence]:
+    """The first ``sequences`` sequences of a data_gen dataset, cut to ``frames``, with their
+    coarse flows from ``flow_fn(gray0, gray1) -> (h4, w4, 2)``: the fixed batch a training run probes."""
+    import data_gen
+
+    from kltnet_jax.ops import to_gray
+
+    ds = data_gen.Dataset(data)
+    if len(ds) == 0:
+        raise ValueError(f"probe data {data} holds no sequences")
+    out = []
+    for i in range(min(sequences, len(ds))):
+        rgb = ds.sequence(i).frames[:frames]
+        tr = ds.tracks(i)
+        grays = np.asarray(to_gray(rgb))
+        flows = np.stack([np.asarray(flow_fn(grays[j], grays[j + 1])) for j in range(len(grays) - 1)])
+        u8 = np.stack([cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in rgb])
+        out.append((grays, u8, flows, tr.tracks[:frames].astype(np.float32), tr.visible[:frames]))
+    return out
+
+
+def training_probe(model, sequences: list[ProbeSequence], *, flow_scale: int = 4, max_points: int = 100):
+    """``eval_fn(params, step) -> dict`` for :func:`kltnet_jax.train.fit`: the identical-triplet
+    probe on frame-0 patches of ``sequences`` and the one-step-from-GT probe on all their frames.
+
+    Keys (logged with fit's ``eval/`` prefix): ``identical_median``, ``identical_std``
+    (mean of the per-axis scatter), ``one_step_coarse``, ``one_step_refined``, ``one_step_klt``
+    (px; sequence-weighted means of per-sequence medians).
+    """
+    import jax
+
+    r = model.config.patch_size
+    patches = []
+    for grays, _, _, gt, vis in sequences:
+        H, W = grays.shape[1:]
+        p = gt[0][vis[0]]
+        m = (r - 1) // 2 + 1
+        p = p[(p[:, 0] >= m) & (p[:, 0] <= W - 1 - m) & (p[:, 1] >= m) & (p[:, 1] <= H - 1 - m)][:max_points]
+        x, _ = extract_patches(jnp.asarray(grays[0]), jnp.asarray(p, jnp.float32), r)
+        patches.append(np.asarray(x))
+    patches = np.concatenate(patches)
+    if not len(patches):
+        raise ValueError("training_probe: no GT track of frame 0 lies inside the images of the probe sequences")
+    sequences = [s for s in sequences if s[4][0].any()]
+
+    def eval_fn(params, step):
+        refine = jax.jit(lambda *a: model.apply(params, *a))
+        ident = identical_triplets(refine, patches)
+        steps = [one_step_from_gt(refine, *s, flow_scale=flow_scale, patch_size=r) for s in sequences]
+        n = np.array([s["n"] for s in steps])
+        mean = lambda k: float(np.sum([s[k] * s["n"] for s in steps]) / max(n.sum(), 1))  # noqa: E731
+        return {
+            "identical_median": ident["median"], "identical_std": 0.5 * (ident["std_x"] + ident["std_y"]),
+            "one_step_coarse": mean("coarse"), "one_step_refined": mean("refined"), "one_step_klt": mean("klt"),
+        }
+
+    return eval_fn

@@ -272,9 +272,15 @@ def median_scale(model, params, source: SequenceSource, n: int) -> float:
     return float(np.median(np.concatenate(scales))) if scales else 1.0
 
 
-def train_refiner(cfg: RefinerTrainConfig, flow_fn=None, flow_id: str = "custom", flow_sha256: str | None = None):
+def train_refiner(
+    cfg: RefinerTrainConfig, flow_fn=None, flow_id: str = "custom", flow_sha256: str | None = None, eval_fn_for=None,
+):
     """Train, export ``<workdir>/refiner.msgpack`` (+ metadata with the median scale), return the
     :class:`~kltnet_jax.train.FitResult`.
+
+    ``eval_fn_for(model) -> eval_fn(params, step) -> {name: float}`` (e.g.
+    ``kltnet_jax.eval.probes.training_probe``) is called every ``cfg.loop.eval_every`` steps and
+    logged to metrics.jsonl with an ``eval/`` prefix.
 
     ``flow_fn(gray0, gray1) -> (h4, w4, 2)`` overrides the CoarseFlowNet of ``cfg.flow_weights``
     (tests use it); ``flow_id`` then names its flow cache and ``flow_sha256`` (the SHA-256 of the
@@ -293,7 +299,8 @@ def train_refiner(cfg: RefinerTrainConfig, flow_fn=None, flow_id: str = "custom"
     source = SequenceSource(cfg, flow_fn, flow_id)
     model, params = init_refiner(jax.random.key(cfg.seed), cfg.model_config)
     result = fit(
-        make_loss_fn(model, cfg), params, source.batch, cfg.workdir, optim=cfg.optim, loop=cfg.loop, config=cfg
+        make_loss_fn(model, cfg), params, source.batch, cfg.workdir, optim=cfg.optim, loop=cfg.loop, config=cfg,
+        eval_fn=None if eval_fn_for is None else eval_fn_for(model),
     )
     med = median_scale(model, result.params, source, cfg.median_sequences)
     meta = {

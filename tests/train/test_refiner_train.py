@@ -72,3 +72,22 @@ def test_batches_depend_only_on_step(dataset, tmp_path):
     for k in ("frames", "gt", "track_mask", "R"):
         np.testing.assert_array_equal(a.batch(5)[k], b.batch(5)[k])
     assert not np.array_equal(a.batch(5)["gt"], a.batch(6)["gt"]) or len(a.indices) == 1
+
+
+def test_training_probe_is_logged_every_eval_step(dataset, tmp_path):
+    """``eval_fn_for`` = the precision probes on a fixed batch: logged at steps 2 and 4 as
+    ``eval/*``; the coarse error does not depend on the parameters (same at both), the refined
+    one does (the zero-initialised heads have moved by step 4)."""
+    from kltnet_jax.eval.probes import load_probe_sequences, training_probe
+
+    seqs = load_probe_sequences(dataset, zero_flow, sequences=2, frames=8)
+    cfg = _cfg(dataset, tmp_path, optim=OptimConfig(total_steps=4, warmup_steps=1, lr=3e-3),
+               loop=LoopConfig(checkpoint_every=4, log_every=1, eval_every=2, progress=False))
+    train_refiner(cfg, flow_fn=zero_flow, flow_id="zero", eval_fn_for=lambda m: training_probe(m, seqs))
+    ev = [ln for ln in read_metrics(cfg.workdir) if "eval/one_step_refined" in ln]
+    assert [ln["step"] for ln in ev] == [2, 4]
+    for ln in ev:
+        assert all(np.isfinite(ln[f"eval/{k}"]) for k in ("identical_median", "identical_std", "one_step_coarse", "one_step_klt"))
+    assert ev[0]["eval/one_step_coarse"] == ev[1]["eval/one_step_coarse"]
+    assert ev[0]["eval/one_step_refined"] != ev[1]["eval/one_step_refined"]
+    assert ev[1]["eval/identical_median"] > 0

@@ -120,6 +120,8 @@ def run_probes(cfg: ProbeConfig) -> dict[str, Any]:
         p = gt[0][vis[0]]
         inside = (p[:, 0] >= margin) & (p[:, 0] <= W - 1 - margin) & (p[:, 1] >= margin) & (p[:, 1] <= H - 1 - margin)
         p = p[inside][: cfg.max_points].astype(np.float32)
+        if not len(p):
+            continue  # a sequence without usable tracks has nothing to probe
         x, _ = extract_patches(jnp.asarray(grays[0]), jnp.asarray(p), r)
         patches.append(np.asarray(x))
         shift_parts.append((grays[0], p))
@@ -128,6 +130,8 @@ def run_probes(cfg: ProbeConfig) -> dict[str, Any]:
         steps.append(probes.one_step_from_gt(refine, grays, u8, flows, gt, vis,
                                              flow_scale=tracker.flow.model.config.downsample, patch_size=r))
 
+    if not patches:
+        raise ValueError("no probe sequence has a GT track of frame 0 inside the image")
     report: dict[str, Any] = {"identical": probes.identical_triplets(refine, np.concatenate(patches))}
     # The gain curve pooled over sequences: per-shift medians of all points together.
     img, pts = shift_parts[0]
@@ -135,6 +139,9 @@ def run_probes(cfg: ProbeConfig) -> dict[str, Any]:
     if len(shift_parts) > 1:
         per = [probes.shift_response(refine, im, pt, cfg.shifts, r) for im, pt in shift_parts]
         report["shift"] = {k: float(np.median([d[k] for d in per])) for k in per[0]}
+    steps = [s for s in steps if s["n"] > 0]
+    if not steps:
+        raise ValueError("no probe sequence has a GT track visible in consecutive frames")
     n = np.array([s["n"] for s in steps])
     report["one_step"] = {k: float(np.sum([s[k] * s["n"] for s in steps]) / max(n.sum(), 1)) for k in steps[0] if k != "n"}
     report["one_step"]["n"] = float(n.sum())

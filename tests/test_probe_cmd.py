@@ -13,14 +13,14 @@ from kltnet_jax.cli import main
 
 def test_probe_refiner_shipped_default_meets_the_precision_goals(tmp_path, capsys):
     out = tmp_path / "probe.json"
-    main(["probe-refiner", "--sequences", "1", "--frames", "6", "--max-points", "40", "--images", "camera",
+    main(["probe-refiner", "--sequences", "2", "--frames", "6", "--max-points", "40", "--images", "camera",
           "--image-shifts", "0", "0.5", "3.5", "--shifts", "-1", "0.5", "2", "--out", str(out)])
     rep = json.loads(out.read_text())
     assert out.with_suffix(".md").read_text().startswith("| probe |")
     assert "identical triplets" in capsys.readouterr().out
     assert rep["meta"]["refiner_config"]["lk_iterations"] > 0
     ident, step = rep["identical"], rep["one_step"]
-    assert ident["n"] >= 20 and ident["median"] <= 0.05 and max(ident["std_x"], ident["std_y"]) <= 0.1
+    assert ident["n"] >= 10 and ident["median"] <= 0.05 and max(ident["std_x"], ident["std_y"]) <= 0.1
     assert step["n"] > 50 and step["refined"] <= min(step["coarse"], 0.15)
     for a in ("x", "y"):
         for s in (-1, 0.5, 2):

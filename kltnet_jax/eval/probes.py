@@ -110,7 +110,8 @@ def one_step_from_gt(
     ``f_prev = gt_{j-1} - gt_{j-2}``.
 
     Keys: ``coarse`` / ``refined`` / ``klt`` (median error, px, of the coarse position, the refined
-    one and OpenCV LK one step from GT), ``refined_p90``, ``klt_p90``, ``n``.
+    one and OpenCV LK one step from GT), ``refined_p90``, ``klt_p90``, ``n`` (NaN errors and
+    ``n = 0`` when nothing could be scored).
     """
     g = jnp.asarray(grays, jnp.float32)
     x0_all, _ = extract_patches(g[0], jnp.asarray(gt[0], jnp.float32), patch_size)
@@ -135,6 +136,8 @@ def one_step_from_gt(
         e = np.linalg.norm(p1.reshape(-1, 2) - target, axis=-1)
         e_klt.append(np.where(st.reshape(-1).astype(bool), e, np.inf))
     ec, er, ek = (np.concatenate(a) if a else np.zeros(0) for a in (e_coarse, e_ref, e_klt))
+    if not len(er):
+        return {k: float("nan") for k in ("coarse", "refined", "klt", "refined_p90", "klt_p90")} | {"n": 0.0}
     return {
         "coarse": float(np.median(ec)), "refined": float(np.median(er)), "klt": float(np.median(ek)),
         "refined_p90": float(np.percentile(er, 90)), "klt_p90": float(np.percentile(ek, 90)), "n": float(len(er)),
@@ -274,6 +277,7 @@ def training_probe(model, sequences: list[ProbeSequence], *, flow_scale: int = 4
         refine = jax.jit(lambda *a: model.apply(params, *a))
         ident = identical_triplets(refine, patches)
         steps = [one_step_from_gt(refine, *s, flow_scale=flow_scale, patch_size=r) for s in sequences]
+        steps = [s for s in steps if s["n"] > 0]
         n = np.array([s["n"] for s in steps])
         mean = lambda k: float(np.sum([s[k] * s["n"] for s in steps]) / max(n.sum(), 1))  # noqa: E731
         return {

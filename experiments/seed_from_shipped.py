@@ -1,0 +1,55 @@
+"""Put the shipped R6 / R2 refiners where the runner's ``cpu`` preset keeps its R6 / R2 trainings,
+so readout rows (``R6-lk``, ``R2-lk``, ...) and re-evaluations on other held-out sets reuse them
+instead of retraining (~25 min each on 2 cores).
+
+The shipped files were made by exactly these rows of the ``cpu`` preset (kltnet_jax/weights/README.md;
+retraining reproduces them, experiments/results/cpu_2026-12-15/README.md), so the runner finds a
+finished training of the right step count and evaluates it::
+
+    python -m experiments.seed_from_shipped --out runs/readout_eval2
+    python -m experiments.run --preset cpu --out runs/readout_eval2 --train-data data/train \\
+        --eval-data data/eval2 --flow-weights kltnet_jax/weights/coarse_flow.msgpack --only R6,R6-lk,KLT
+
+``--train-data`` must name the same path in both commands (it is part of the training's config
+hash); the data themselves are not read when the training is found finished.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from pathlib import Path
+
+from experiments import configs
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    out: Path
+    """Run directory of the ``cpu`` preset to seed."""
+    train_data: Path = Path("data/train")
+    """The ``--train-data`` the runner will be given."""
+
+
+def seed(args: Args) -> list[Path]:
+    from kltnet_jax.pretrained import SHIPPED
+
+    cfg = configs.make_experiment("cpu", args.out, train_data=args.train_data, eval_data=Path("unused"),
+                                  flow_weights=SHIPPED["coarse_flow"])
+    rows = configs.make_rows(cfg.base)
+    made = []
+    for row, key in (("R6", "refiner"), ("R2", "refiner_fixed")):
+        t = dataclasses.replace(rows[row].train, data=cfg.train_data, workdir=Path("."))
+        wd = Path(args.out).absolute() / "train" / f"{t.strategy}-{configs.config_hash(t)}"
+        wd.mkdir(parents=True, exist_ok=True)
+        for ext in (".msgpack", ".json"):
+            shutil.copy(SHIPPED[key].with_suffix(ext), wd / ("refiner" + ext))
+        made.append(wd)
+        print(f"{row}: {wd}")
+    return made
+
+
+if __name__ == "__main__":
+    import tyro
+
+    seed(tyro.cli(Args))

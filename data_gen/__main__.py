@@ -19,7 +19,7 @@ class Args:
 
     out: Path
     """Dataset directory (created; a rerun resumes and skips finished sequences)."""
-    preset: Literal["train", "eval", "eval_fast", "lowtex", "train_lowtex", "debug"] = "train"
+    preset: Literal["train", "train_mix", "eval", "eval_fast", "lowtex", "train_lowtex", "debug"] = "train"
     """Named configuration (see data_gen/presets.py)."""
     sequences: int | None = None
     """Number of sequences (default: the preset's)."""

@@ -102,6 +102,11 @@ class PhotometricConfig:
     """Renders averaged per blurred frame (sub-exposure poses)."""
     exposure: tuple[float, float] = (0.3, 0.8)
     """Exposure as a fraction of the frame interval, for motion blur."""
+    blur_ends: Literal["clip", "shrink"] = "clip"
+    """Sub-exposures of the first and last frames: ``clip`` (the original presets) clamps their
+    times into the sequence, so those frames average one-sidedly and their blur is off-centre
+    from the GT pose; ``shrink`` narrows the exposure symmetrically there (mean time = frame
+    time).  See :func:`data_gen.sequence.exposure_times`."""
     enabled: bool = True
     """False renders clean frames (no gain, gamma, noise or blur), e.g. for photometric tests."""
 

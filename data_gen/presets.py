@@ -5,16 +5,25 @@ from __future__ import annotations
 
 import dataclasses
 
-from .config import CameraConfig, DatasetConfig, RenderConfig, SceneConfig, SequenceConfig
+from .config import CameraConfig, DatasetConfig, PhotometricConfig, RenderConfig, SceneConfig, SequenceConfig
 
 _EVAL_SCENE = SceneConfig(texture_split="eval")
 _EVAL_CAMERA = CameraConfig(motions=("smooth", "slow"), speed=(0.005, 0.015), rotation_noise=2.0, look_interval=60)
+# Training motion that spans the held-out range (handheld-slow to fast, plus rotation bursts)
+# instead of only fast motion: translation 0.5-5 cm/frame ('slow' paths 0.2-1.2 cm).
+_MIX_CAMERA = CameraConfig(motions=("smooth", "slow", "rotation_burst"), speed=(0.005, 0.05), slow_speed=(0.002, 0.012))
 _LOWTEX = dict(low_texture=True, layouts=("corridor",), n_panels=(0, 1), n_boxes=(0, 1))
 
 PRESETS: dict[str, DatasetConfig] = {
     # Stage-2 training: many short sequences (the paper trains the refiner on 24-frame clips);
     # consecutive pairs of the same sequences train the flow network.
     "train": DatasetConfig(SequenceConfig(frames=24), sequences=1000, seed_salt=1),
+    # Stage-2 training mix: the 'train' scenes with _MIX_CAMERA motion and symmetric blur at the
+    # sequence ends (the original presets keep their one-sided end frames, so they reproduce).
+    "train_mix": DatasetConfig(
+        SequenceConfig(frames=24, camera=_MIX_CAMERA, photometric=PhotometricConfig(blur_ends="shrink")),
+        sequences=600, seed_salt=7,
+    ),
     # Held-out evaluation: long sequences (the paper reports frames 0-40 and 160-200), eval textures.
     # Handheld-like motion (the paper evaluates on Replica): at the training speeds features leave
     # the view within 20-40 frames, and the protocol scores only tracks visible in all frames.

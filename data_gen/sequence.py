@@ -42,6 +42,22 @@ class Sequence:
         return len(self.depth)
 
 
+def exposure_times(j: int, frames: int, exposure: float, samples: int, ends: str = "clip") -> np.ndarray:
+    """Frame times of the ``samples`` sub-exposures averaged into blurred frame ``j`` of ``frames``.
+
+    Centred on ``j`` with spread ``exposure`` (fraction of a frame interval).  ``ends="clip"``
+    clamps them into ``[0, frames - 1]`` (one-sided at the ends); ``"shrink"`` narrows the spread
+    at the ends instead, so the mean time is always ``j`` (the GT pose's time).
+    """
+    u = np.arange(samples) / max(samples - 1, 1) - 0.5
+    if ends == "clip":
+        return np.clip(j + exposure * u, 0, frames - 1)
+    if ends == "shrink":
+        half = min(0.5 * exposure, j, frames - 1 - j)
+        return j + 2.0 * half * u
+    raise ValueError(f"blur ends must be 'clip' or 'shrink', got {ends!r}")
+
+
 def render_sequence(
     scene: Scene, K: np.ndarray, poses: "cp.CameraPath | np.ndarray", cfg: SequenceConfig, rng: np.random.Generator,
 ) -> Sequence:
@@ -60,8 +76,8 @@ def render_sequence(
         if photo.blur and isinstance(poses, cp.CameraPath) and cfg.photometric.blur_samples > 1:
             # Average sub-exposure renders around frame time j; GT stays at the frame's own pose.
             n = cfg.photometric.blur_samples
-            offsets = photo.exposure * (np.arange(n) / (n - 1) - 0.5)
-            rgb = sum(renderer.render_device(K, pose)[0] for pose in poses.poses(np.clip(j + offsets, 0, T - 1))) / n
+            times = exposure_times(j, T, photo.exposure, n, cfg.photometric.blur_ends)
+            rgb = sum(renderer.render_device(K, pose)[0] for pose in poses.poses(times)) / n
         frames[j] = apply_photometry(rgb, photo.gain[j], photo.gamma[j], photo.noise_sigma, rng)
     return Sequence(frames, depth, K, T_world_cam)
 

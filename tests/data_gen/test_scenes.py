@@ -56,3 +56,36 @@ def test_motion_blur_and_photometry_change_colour_not_geometry():
     np.testing.assert_array_equal(a.depth, b.depth)
     np.testing.assert_array_equal(a.T_world_cam, b.T_world_cam)
     assert np.abs(a.frames.astype(int) - b.frames.astype(int)).mean() > 1.0
+
+
+def test_exposure_times_shrink_is_centred_and_clip_reproduces_the_old_rule():
+    from data_gen.sequence import exposure_times
+
+    for j in range(6):
+        t = exposure_times(j, 6, 0.8, 3, "shrink")
+        assert np.isclose(t.mean(), j) and t.min() >= 0 and t.max() <= 5
+    old = [np.clip(j + 0.8 * (np.arange(3) / 2 - 0.5), 0, 5) for j in range(6)]
+    np.testing.assert_array_equal([exposure_times(j, 6, 0.8, 3, "clip") for j in range(6)], old)
+    assert not np.isclose(exposure_times(0, 6, 0.8, 3, "clip").mean(), 0)
+    np.testing.assert_array_equal(exposure_times(2, 6, 0.8, 3, "shrink"), exposure_times(2, 6, 0.8, 3, "clip"))
+
+
+def test_blurred_end_frames_are_centred_on_their_gt_pose_with_shrink():
+    """Blur with no other photometric change, against the clean render of the same seed (same
+    scene, path and GT): with ``clip`` frame 0 averages only later sub-exposures, so it is
+    displaced from the clean frame (phase correlation, px); with ``shrink`` it is not."""
+    import cv2
+
+    base = preset("train", frames=4, width=320, height=240).sequence
+    ph = dataclasses.replace(base.photometric, gain=(1.0, 1.0), gain_step=0.0, gamma=(1.0, 1.0), gamma_step=0.0,
+                             noise_sigma=(0.0, 0.0), motion_blur_prob=1.0, exposure=(0.8, 0.8))
+    clean = generate_sequence(dataclasses.replace(base, photometric=dataclasses.replace(ph, enabled=False)), 5)
+    shift = {}
+    for ends in ("clip", "shrink"):
+        seq = generate_sequence(dataclasses.replace(base, photometric=dataclasses.replace(ph, blur_ends=ends)), 5)
+        np.testing.assert_array_equal(seq.T_world_cam, clean.T_world_cam)
+        g = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY).astype(np.float64) for f in (clean.frames[0], seq.frames[0])]
+        (dx, dy), _ = cv2.phaseCorrelate(g[0], g[1])
+        shift[ends] = float(np.hypot(dx, dy))
+    assert shift["shrink"] < 0.05
+    assert shift["clip"] > 0.2

@@ -245,6 +245,15 @@ def load_sequence(seq_dir: str | Path, verify: bool = False) -> Sequence:
                     _load_npy(seq_dir / "T_world_cam.npy"))
 
 
+def load_frames(seq_dir: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(frames (T, H, W, 3) uint8, K, T_world_cam)`` of a sequence directory, without its depth
+    (what stage-2 training reads: the depth maps are 4x the size of the frames)."""
+    seq_dir = Path(seq_dir)
+    rec = _sequence_record(seq_dir)
+    frames = np.stack([_load_png(seq_dir / f"frames/{j:06d}.png") for j in range(rec["frames"])])
+    return frames, _load_npy(seq_dir / "K.npy"), _load_npy(seq_dir / "T_world_cam.npy")
+
+
 def load_tracks(seq_dir: str | Path) -> Tracks:
     """The GT tracks of a sequence directory."""
     seq_dir = Path(seq_dir)
@@ -289,6 +298,10 @@ class Dataset:
 
     def tracks(self, i: int) -> Tracks:
         return load_tracks(self.root / self.names[i])
+
+    def frames(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(frames uint8 (T, H, W, 3), K, T_world_cam)`` of sequence ``i`` (no depth)."""
+        return load_frames(self.root / self.names[i])
 
     @property
     def num_flow_pairs(self) -> int:

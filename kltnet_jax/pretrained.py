@@ -90,7 +90,7 @@ def load_refiner(
     return TriPatchRefiner(config), params, meta
 
 
-READOUT_FIELDS = frozenset({"lk_iterations", "lk_template", "lk_window", "lk_sigma", "lk_min_eig"})
+READOUT_FIELDS = frozenset({"lk_iterations", "lk_template", "lk_window", "lk_sigma", "lk_min_eig", "conv_grad"})
 """RefinerConfig fields that own no parameters: any trained export runs with any value of them."""
 
 

@@ -156,6 +156,19 @@ def run(quick: bool = False) -> list[Row]:
             rows.append(Row(SECTION, f"stage2_step_memory_MB_{dtype}", _mb(peak), "MB",
                             notes="XLA buffer assignment of the compiled step, per device"))
 
+        # The same float32 step on the earlier code paths, same run: the strided convolutions
+        # differentiated by JAX's own transpose rules (RefinerConfig.conv_grad="xla"), and that
+        # plus the vmap of per-sequence scans (unroll="per_sequence"): the program before either
+        # rewrite.
+        for tag, conv_grad, unroll in (("xla_conv_grad", "xla", "batched"), ("original", "xla", "per_sequence")):
+            cfg = dataclasses.replace(rcfg, unroll=unroll, refiner=dataclasses.replace(rcfg.refiner, conv_grad=conv_grad))
+            model, params = init_refiner(jax.random.key(0), cfg.model_config)
+            t, _ = _time_step(refiner_loss(model, cfg), params, optim, batch, repeats)
+            rows.append(Row(SECTION, f"stage2_step_ms_float32_{tag}", 1e3 * t, "ms", ratio_to=ms["float32"],
+                            notes=f"{what}, conv_grad={conv_grad}, unroll={unroll}"))
+            rows.append(Row(SECTION, f"stage2_tracks_per_s_float32_{tag}", n_tracks / t, "tracks/s",
+                            notes=f"{n_tracks * (rcfg.seq_len - 1) / t:.0f} observations/s"))
+
         # Stage 2 through fit: host batch building (frames, tracks, cached flows) included.
         # The float32 step above compiled fit's own cached step: the timed runs measure steps only.
         model, params = init_refiner(jax.random.key(0), rcfg.model_config)

@@ -11,3 +11,4 @@ from ._coarse_flow import init_coarse_flow as init_coarse_flow
 from ._coarse_flow import sparse_flow as sparse_flow
 from ._unroll import Unrolled as Unrolled
 from ._unroll import refine_sequence as refine_sequence
+from ._unroll import refine_sequences as refine_sequences

@@ -29,7 +29,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from kltnet_jax.geometry import isotropic_weight_matrix, weight_matrix, weight_scale
-from kltnet_jax.ops import lk_align
+from kltnet_jax.ops import conv2d_valid, lk_align
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,6 +99,12 @@ class RefinerConfig:
 
     lk_sigma: float = 0.0
     """Gaussian window weighting, px (0: uniform, as OpenCV's LK)."""
+
+    conv_grad: Literal["canonical", "xla"] = "canonical"
+    """How the strided 3x3 convolutions (FeatEnc/CxtEnc after the stem, CorrEnc_pool) are
+    differentiated: ``canonical`` (``kltnet_jax.ops.conv2d_valid``: gradients written as plain
+    NHWC/HWIO convolutions, which XLA:CPU keeps on its fast kernel inside ``lax.scan``) or ``xla``
+    (``flax.linen.Conv``, JAX's own transpose rules).  Same parameters, same values."""
 
     lk_min_eig: float = 1e-3
     """Texture test (minimum Hessian eigenvalue per window pixel, normalised intensities):
@@ -188,12 +194,36 @@ class _StemConv(nn.Module):
         return out
 
 
+class _StridedConv(nn.Module):
+    """``nn.Conv(features, (3, 3), strides=stride, padding="VALID")`` with the same parameters
+    (names, shapes, initialisers, hence the same values at init), computed by
+    :func:`kltnet_jax.ops.conv2d_valid` when ``grad == "canonical"``."""
+
+    features: int
+    stride: int = 2
+    grad: str = "canonical"
+
+    @nn.compact
+    def __call__(self, x):
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        if self.grad == "xla":
+            y = jax.lax.conv_general_dilated(x, kernel, (self.stride, self.stride), "VALID",
+                                             dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        elif self.grad == "canonical":
+            y = conv2d_valid(x, kernel, self.stride)
+        else:
+            raise ValueError(f"conv_grad must be 'canonical' or 'xla', got {self.grad!r}")
+        return y + bias.reshape((1,) * (y.ndim - 1) + (-1,))
+
+
 class _ConvStack(nn.Module):
     """Stride-2 VALID 3x3 convolutions of a one-channel patch, ReLU between them (and after the
     last one if ``final_relu``).  Each layer maps a side n to (n - 3) // 2 + 1: 31 -> 15 -> 7."""
 
     channels: tuple[int, ...]
     final_relu: bool = False
+    conv_grad: str = "canonical"
 
     @nn.compact
     def __call__(self, x):
@@ -201,7 +231,7 @@ class _ConvStack(nn.Module):
             if i == 0:
                 x = _StemConv(c, name="conv0")(x)
             else:
-                x = nn.Conv(c, (3, 3), strides=(2, 2), padding="VALID", name=f"conv{i}")(x)
+                x = _StridedConv(c, 2, self.conv_grad, name=f"conv{i}")(x)
             if i + 1 < len(self.channels) or self.final_relu:
                 x = nn.relu(x)
         return x
@@ -248,7 +278,7 @@ class TriPatchRefiner(nn.Module):
         # FeatEnc is shared: one pass over the stacked patches (one conv call, better batching).
         stack = (x0, x_prev, x_cur) if cfg.patches == "triplet" else (x_prev, x_cur)
         xs = normalise_patch(jnp.concatenate(stack, axis=0), cfg.norm_eps)[..., None]
-        feats = _ConvStack(cfg.feat_channels, name="FeatEnc")(xs)
+        feats = _ConvStack(cfg.feat_channels, conv_grad=cfg.conv_grad, name="FeatEnc")(xs)
         feats = jnp.split(feats, len(stack), axis=0)
         if cfg.patches == "triplet":
             f0, fp, fc = feats
@@ -262,15 +292,13 @@ class TriPatchRefiner(nn.Module):
         # cell, then a stride-2 conv pools the 7x7 reference grid (where in the patch the evidence
         # comes from still matters: the flatten keeps the 3x3 layout).
         h = nn.relu(nn.Dense(cfg.corr_channels, name="CorrEnc_mix")(vol))
-        h = nn.relu(
-            nn.Conv(cfg.corr_channels, (3, 3), strides=(2, 2), padding="VALID", name="CorrEnc_pool")(h)
-        )
+        h = nn.relu(_StridedConv(cfg.corr_channels, 2, cfg.conv_grad, name="CorrEnc_pool")(h))
         z_corr = nn.relu(nn.Dense(cfg.z_corr, name="CorrEnc_out")(h.reshape(B, -1)))
 
         # CxtEnc sees X_j normalised, plus its log contrast: texture strength is what tells the
         # confidence head whether the patch can be localised at all.
         xc = normalise_patch(x_cur, cfg.norm_eps)[..., None]
-        c = _ConvStack(cfg.cxt_channels, final_relu=True, name="CxtEnc")(xc)
+        c = _ConvStack(cfg.cxt_channels, final_relu=True, conv_grad=cfg.conv_grad, name="CxtEnc")(xc)
         log_std = jnp.log(patch_contrast(x_cur, cfg.norm_eps))[:, None]
         z_cxt = nn.relu(
             nn.Dense(cfg.z_cxt, name="CxtEnc_out")(jnp.concatenate([c.reshape(B, -1), log_std], -1))

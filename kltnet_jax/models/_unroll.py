@@ -83,3 +83,55 @@ def refine_sequence(
     # f_prev is zero at j = 1: there is no p_{-1}.
     _, ys = jax.lax.scan(step, (points0, points0), (frames[:-1], frames[1:], flows_quarter))
     return ys
+
+
+def refine_sequences(
+    refine: RefineFn,
+    frames: Float[Array, "B N H W"],
+    flows_quarter: Float[Array, "B Nm1 h4 w4 2"],
+    points0: Float[Array, "B P 2"],
+    *,
+    patch_size: int = 31,
+    flow_scale: int = 4,
+) -> Unrolled:
+    """:func:`refine_sequence` for ``B`` sequences of one length at once; every field of the
+    result is ``(B, N-1, P, ...)``.
+
+    Same recurrence, written time-major: one scan over frames whose step cuts the patches of all
+    sequences (vmapped) and calls ``refine`` once on all ``B * P`` tracks, instead of a vmap over
+    sequences of per-sequence scans (whose batching rule transposes the frame tensors inside
+    the loop and calls the refiner on ``P`` tracks at a time).
+    """
+    if frames.ndim != 4:
+        raise ValueError(f"refine_sequences: frames must be (B, N, H, W) grayscale, got {frames.shape}")
+    B, N = frames.shape[:2]
+    if flows_quarter.shape[:2] != (B, N - 1) or points0.shape[0] != B:
+        raise ValueError(
+            f"refine_sequences: need flows (B, N-1, ...) = ({B}, {N - 1}, ...) and points (B, P, 2), "
+            f"got {flows_quarter.shape} and {points0.shape}"
+        )
+    P = points0.shape[1]
+    cut = jax.vmap(lambda img, p: extract_patches(img, p, patch_size))
+    sample = jax.vmap(lambda f, p: sparse_flow(f, p, scale=flow_scale))
+    x0, _ = cut(frames[:, 0], points0)
+    flat = lambda a: a.reshape((B * P,) + a.shape[2:])  # noqa: E731
+    x0f = flat(x0)
+
+    def step(carry, inputs):
+        p_prev, p_prevprev = carry
+        img_prev, img_cur, flow_q = inputs
+        p_prev = jax.lax.stop_gradient(p_prev)
+        f_coarse = sample(flow_q, p_prev)
+        p_coarse = p_prev + f_coarse
+        x_prev, ok_prev = cut(img_prev, p_prev)
+        x_cur, ok_cur = cut(img_cur, p_coarse)
+        out = refine(x0f, flat(x_prev), flat(x_cur), flat(f_coarse), flat(p_prev - p_prevprev))
+        out = jax.tree.map(lambda a: a.reshape((B, P) + a.shape[1:]), out)
+        p = p_coarse + out.offset
+        y = Unrolled(p, p_coarse, out.offset, out.W, out.scale, out.raw, ok_prev & ok_cur)
+        return (p, p_prev), y
+
+    time_major = lambda a: jnp.swapaxes(a, 0, 1)  # noqa: E731
+    xs = (time_major(frames[:, :-1]), time_major(frames[:, 1:]), time_major(flows_quarter))
+    _, ys = jax.lax.scan(step, (points0, points0), xs)
+    return jax.tree.map(time_major, ys)

@@ -11,3 +11,4 @@ from ._correlation import lookup_pyramid as lookup_pyramid
 from ._image import to_gray as to_gray
 from ._lk import LKResult as LKResult
 from ._lk import lk_align as lk_align
+from ._conv import conv2d_valid as conv2d_valid

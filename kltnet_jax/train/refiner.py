@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kltnet_jax import geometry, losses
-from kltnet_jax.models import RefinerConfig, TriPatchRefiner, init_refiner, refine_sequence
+from kltnet_jax.models import RefinerConfig, TriPatchRefiner, Unrolled, init_refiner, refine_sequence, refine_sequences
 from kltnet_jax.ops import to_gray
 from kltnet_jax.train._config import LoopConfig, OptimConfig
 from kltnet_jax.train._loop import fit
@@ -86,6 +86,9 @@ class RefinerTrainConfig:
     """Damping lambda of the Gauss-Newton normal matrix (paper: 0.1)."""
     adjoint: Literal["unrolled", "implicit"] = "unrolled"
     """How gradients pass through the triangulation (see ``geometry.triangulate``)."""
+    unroll: Literal["batched", "per_sequence"] = "batched"
+    """How the recurrence runs over a step's sequences (``make_loss_fn``): one time-major scan for
+    all of them, or a vmap of per-sequence scans (the original program); same loss."""
     compute_dtype: ComputeDtype = "float32"
     """Dtype the refiner computes in; parameters, optimiser state, positions, triangulation and
     losses stay float32 (``train._precision``)."""
@@ -123,6 +126,12 @@ def sequence_loss(
     apply = mixed_apply(model.apply, cfg.compute_dtype)
     refine = lambda *a: apply(params, *a)  # noqa: E731
     u = refine_sequence(refine, batch["frames"], batch["flows"], batch["gt"][0], patch_size=cfg.refiner.patch_size)
+    return unrolled_loss(u, batch, cfg)
+
+
+def unrolled_loss(u: Unrolled, batch: dict[str, jax.Array], cfg: RefinerTrainConfig) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """The loss of one sequence from its unrolled recurrence ``u`` (fields ``(N-1, P, ...)``);
+    ``batch`` as in :func:`sequence_loss`."""
     gt = batch["gt"][1:]
     m = batch["track_mask"][None, :] & u.patch_valid  # (N-1, P)
     mf = m.astype(u.positions.dtype)
@@ -165,11 +174,29 @@ def sequence_loss(
 
 
 def make_loss_fn(model: TriPatchRefiner, cfg: RefinerTrainConfig):
-    """``(params, batch, key) -> (loss, aux)`` averaged over the batch's sequences."""
+    """``(params, batch, key) -> (loss, aux)`` averaged over the batch's sequences.
+
+    ``cfg.unroll = "batched"`` runs the recurrence of all sequences in one time-major scan
+    (:func:`~kltnet_jax.models.refine_sequences`, the refiner called once per frame on every
+    track of the batch); ``"per_sequence"`` vmaps :func:`sequence_loss` (the original program).
+    Same maths; the per-sequence loss is :func:`unrolled_loss` in both."""
+
+    if cfg.unroll == "per_sequence":
+        def loss_fn(params, batch, key):
+            del key
+            loss, aux = jax.vmap(lambda b: sequence_loss(model, params, b, cfg))(batch)
+            return loss.mean(), jax.tree.map(jnp.mean, aux)
+
+        return loss_fn
+    if cfg.unroll != "batched":
+        raise ValueError(f"unroll must be 'batched' or 'per_sequence', got {cfg.unroll!r}")
 
     def loss_fn(params, batch, key):
         del key
-        loss, aux = jax.vmap(lambda b: sequence_loss(model, params, b, cfg))(batch)
+        apply = mixed_apply(model.apply, cfg.compute_dtype)
+        u = refine_sequences(lambda *a: apply(params, *a), batch["frames"], batch["flows"], batch["gt"][:, 0],
+                             patch_size=cfg.refiner.patch_size)
+        loss, aux = jax.vmap(lambda uu, b: unrolled_loss(uu, b, cfg))(u, batch)
         return loss.mean(), jax.tree.map(jnp.mean, aux)
 
     return loss_fn
@@ -183,10 +210,19 @@ class SequenceSource:
     """Deterministic stage-2 batches from a data_gen dataset: ``batch(step)`` depends only on the
     step and the seed, so a resumed run sees the same data as an uninterrupted one."""
 
-    def __init__(self, cfg: RefinerTrainConfig, flow_fn, flow_id: str):
+    def __init__(self, cfg: RefinerTrainConfig, flow_fn, flow_id: str, cache_bytes: int = 2 << 30):
+        import collections
+        import threading
+
         import data_gen
 
         self.cfg = cfg
+        # Decoded grayscale clips and their GT, kept in memory up to cache_bytes (least recently
+        # used out first): PNG decoding dominated the host side of a step.  Values are what
+        # the uncached path computes, so batches do not depend on the cache.
+        self._cache: collections.OrderedDict[int, dict[str, np.ndarray]] = collections.OrderedDict()
+        self._cache_bytes, self._cached = cache_bytes, 0
+        self._lock = threading.Lock()
         self.ds = data_gen.Dataset(cfg.data)
         n = len(self.ds) if cfg.max_sequences is None else min(cfg.max_sequences, len(self.ds))
         self.flow_fn = flow_fn
@@ -225,25 +261,42 @@ class SequenceSource:
         tmp.replace(path)
         return flows
 
+    def _clip(self, k: int) -> dict[str, np.ndarray]:
+        with self._lock:
+            if k in self._cache:
+                self._cache.move_to_end(k)
+                return self._cache[k]
+        N, i = self.cfg.seq_len, self.indices[k]
+        rgb, K, T_world_cam = self.ds.frames(i)
+        frames = to_gray(rgb[:N])
+        clip = {"frames": frames, "flows": self.flows(i, frames).astype(np.float32), "tracks": self.ds.tracks(i).tracks[:N],
+                "K": K, "T_world_cam": T_world_cam[:N]}
+        size = sum(a.nbytes for a in clip.values())
+        with self._lock:
+            self._cache[k] = clip
+            self._cached += size
+            while self._cached > self._cache_bytes and len(self._cache) > 1:
+                _, old = self._cache.popitem(last=False)
+                self._cached -= sum(a.nbytes for a in old.values())
+        return clip
+
     def sequence_item(self, k: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
         cfg, N = self.cfg, self.cfg.seq_len
-        i = self.indices[k]
-        seq = self.ds.sequence(i)
-        tr = self.ds.tracks(i)
-        frames = to_gray(seq.frames[:N])
+        clip = self._clip(k)
+        frames = clip["frames"]
         cand = self.candidates[k]
         P = cfg.tracks_per_sequence
         pick = rng.choice(cand, size=min(P, len(cand)), replace=False)
         mask = np.zeros(P, bool)
         mask[: len(pick)] = True
         pick = np.concatenate([pick, np.full(P - len(pick), pick[0])])
-        T_cam_world = np.linalg.inv(seq.T_world_cam[:N])
+        T_cam_world = np.linalg.inv(clip["T_world_cam"])
         return {
             "frames": frames,
-            "flows": self.flows(i, frames).astype(np.float32),
-            "gt": tr.tracks[:N, pick].astype(np.float32),
+            "flows": clip["flows"],
+            "gt": clip["tracks"][:, pick].astype(np.float32),
             "track_mask": mask,
-            "K": seq.K.astype(np.float32),
+            "K": clip["K"].astype(np.float32),
             "R": T_cam_world[:, :3, :3].astype(np.float32),
             "t": T_cam_world[:, :3, 3].astype(np.float32),
         }

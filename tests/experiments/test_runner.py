@@ -157,7 +157,7 @@ def test_readout_row_reuses_the_training_and_changes_the_tracks(smoke_run, tmp_p
         raise AssertionError("a readout row trained a refiner")
 
     monkeypatch.setattr(refiner_training, "train_refiner", no_training)
-    cfg = configs.make_experiment("smoke", out)
+    cfg = configs.make_experiment("smoke", smoke_run)  # the copy's config.json names the original data
     res = run.run_experiment(cfg, out, only=("R6-lk",))
     assert "R6-lk" in res and res["R6-lk"]["row_config"]["readout"]
     e6 = np.load(out / "rows" / "R6_errors.npy")

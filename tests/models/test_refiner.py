@@ -261,3 +261,45 @@ def test_unknown_lk_template_is_refused():
     f = jnp.zeros((1, 2), jnp.float32)
     with pytest.raises(ValueError, match="lk_template"):
         bad.apply(params, x, x, x, f, f)
+
+
+def test_canonical_conv_gradients_equal_xla_transpose_rules(rng):
+    """conv_grad="canonical" (ops.conv2d_valid) vs "xla" (lax.conv_general_dilated's own
+    gradients), same parameters: equal values and parameter gradients, also through the
+    refine_sequence scan where XLA:CPU treats the two differently."""
+    from kltnet_jax.models import refine_sequence
+
+    model, params, _ = _model("triplet", "anisotropic")
+    xla = type(model)(RefinerConfig(conv_grad="xla"))
+    frames = jnp.asarray(rng.random((4, 64, 64)).astype(np.float32))
+    flows = jnp.asarray(rng.normal(0, 0.3, (3, 16, 16, 2)).astype(np.float32))
+    p0 = jnp.asarray(rng.uniform(20, 44, (6, 2)).astype(np.float32))
+
+    def loss(m, p):
+        u = refine_sequence(lambda *a: m.apply(p, *a), frames, flows, p0)
+        return jnp.sum(u.positions ** 2) + jnp.sum(u.raw ** 2)
+
+    (la, ga), (lb, gb) = (jax.jit(jax.value_and_grad(lambda p, m=m: loss(m, p)))(params) for m in (model, xla))
+    np.testing.assert_allclose(float(la), float(lb), rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(ga), jax.tree.leaves(gb)):
+        # float32 sums in another order: agreement relative to the leaf's largest entry.
+        a, b = np.asarray(a), np.asarray(b)
+        assert np.abs(a - b).max() <= 1e-4 * np.abs(b).max() + 1e-7
+
+
+@pytest.mark.parametrize("shape", [(3, 15, 15, 16, 16), (2, 7, 7, 32, 32), (2, 8, 9, 3, 5)])
+def test_conv2d_valid_matches_lax_and_its_gradients(rng, shape):
+    from jax import lax
+
+    from kltnet_jax.ops import conv2d_valid
+
+    N, H, W, ci, co = shape
+    x = jnp.asarray(rng.normal(size=(N, H, W, ci)).astype(np.float32))
+    w = jnp.asarray(rng.normal(size=(3, 3, ci, co)).astype(np.float32))
+    ref = lambda x, w: lax.conv_general_dilated(x, w, (2, 2), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))  # noqa: E731
+    ct = jnp.asarray(rng.normal(size=ref(x, w).shape).astype(np.float32))
+    np.testing.assert_allclose(np.asarray(conv2d_valid(x, w, 2)), np.asarray(ref(x, w)), rtol=1e-5, atol=1e-5)
+    g1 = jax.grad(lambda x, w: jnp.sum(ref(x, w) * ct), (0, 1))(x, w)
+    g2 = jax.grad(lambda x, w: jnp.sum(conv2d_valid(x, w, 2) * ct), (0, 1))(x, w)
+    for a, b in zip(g1, g2):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)

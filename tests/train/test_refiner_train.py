@@ -91,3 +91,29 @@ def test_training_probe_is_logged_every_eval_step(dataset, tmp_path):
     assert ev[0]["eval/one_step_coarse"] == ev[1]["eval/one_step_coarse"]
     assert ev[0]["eval/one_step_refined"] != ev[1]["eval/one_step_refined"]
     assert ev[1]["eval/identical_median"] > 0
+
+
+@pytest.mark.parametrize("strategy", ["tri_aniso", "nll_aniso"])
+def test_batched_unroll_equals_per_sequence(dataset, tmp_path, strategy):
+    """The time-major batched recurrence computes the same loss, aux and gradients as the vmap of
+    per-sequence scans (float32 sums in another order), with non-trivial heads."""
+    cfg = _cfg(dataset, tmp_path, strategy=strategy)
+    src = SequenceSource(cfg, zero_flow, "zero")
+    model, params = init_refiner(jax.random.key(0), cfg.model_config)
+    rng = np.random.default_rng(0)
+    params = jax.tree.map(lambda p: p + 0.05 * jnp.asarray(rng.normal(size=p.shape), p.dtype), params)
+    batch = jax.tree.map(jnp.asarray, src.batch(0))
+    out = {}
+    for unroll in ("batched", "per_sequence"):
+        fn = make_loss_fn(model, dataclasses.replace(cfg, unroll=unroll))
+        (loss, aux), g = jax.jit(jax.value_and_grad(lambda p, fn=fn: fn(p, batch, None), has_aux=True))(params)
+        out[unroll] = (loss, aux, g)
+    (la, aa, ga), (lb, ab, gb) = out["batched"], out["per_sequence"]
+    np.testing.assert_allclose(float(la), float(lb), rtol=1e-5)
+    for k in aa:
+        np.testing.assert_allclose(float(aa[k]), float(ab[k]), rtol=1e-5, atol=1e-7)
+    for a, b in zip(jax.tree.leaves(ga), jax.tree.leaves(gb)):
+        a, b = np.asarray(a), np.asarray(b)
+        assert np.abs(a - b).max() <= 1e-4 * np.abs(b).max() + 1e-7
+    with pytest.raises(ValueError, match="unroll"):
+        make_loss_fn(model, dataclasses.replace(cfg, unroll="diagonal"))

@@ -65,24 +65,10 @@ def refine_sequence(
         raise ValueError(
             f"refine_sequence: need N-1 = {frames.shape[0] - 1} flows, got {flows_quarter.shape[0]}"
         )
-    x0, _ = extract_patches(frames[0], points0, patch_size)
-
-    def step(carry, inputs):
-        p_prev, p_prevprev = carry
-        img_prev, img_cur, flow_q = inputs
-        p_prev = jax.lax.stop_gradient(p_prev)
-        f_coarse = sparse_flow(flow_q, p_prev, scale=flow_scale)
-        p_coarse = p_prev + f_coarse
-        x_prev, ok_prev = extract_patches(img_prev, p_prev, patch_size)
-        x_cur, ok_cur = extract_patches(img_cur, p_coarse, patch_size)
-        out = refine(x0, x_prev, x_cur, f_coarse, p_prev - p_prevprev)
-        p = p_coarse + out.offset
-        y = Unrolled(p, p_coarse, out.offset, out.W, out.scale, out.raw, ok_prev & ok_cur)
-        return (p, p_prev), y
-
-    # f_prev is zero at j = 1: there is no p_{-1}.
-    _, ys = jax.lax.scan(step, (points0, points0), (frames[:-1], frames[1:], flows_quarter))
-    return ys
+    # One recurrence: the batched one with a batch of one sequence.
+    u = refine_sequences(refine, frames[None], flows_quarter[None], points0[None],
+                         patch_size=patch_size, flow_scale=flow_scale)
+    return jax.tree.map(lambda a: a[0], u)
 
 
 def refine_sequences(

@@ -19,6 +19,10 @@ def test_demo_writes_every_artefact(tmp_path, capsys):
     for method in ("KLTNet", "OpenCV KLT"):
         r = meta["results"][method]
         assert r["n_tracks"] > 0 and 0.0 <= r["prec@5px"] <= 1.0
+    # Accuracy floor of the shipped tracker (R6 + LK readout) on this fixed held-out sequence:
+    # measured 80.3% within 1 px and 100% within 5 px on 2026-12-16 (the paper readout: far lower).
+    assert meta["results"]["KLTNet"]["prec@1px"] >= 0.78
+    assert meta["results"]["KLTNet"]["prec@5px"] >= 0.98
     ents = logged_entities(out / "demo.rrd")
     for suffix in ("image/rgb", "image/tracks", "image/weights", "trajectory", "points"):
         assert any(e.endswith(suffix) for e in ents), suffix

@@ -26,6 +26,9 @@ SHIPPED = {
 }
 
 
+READOUT_FIELDS = frozenset({"lk_iterations", "lk_template", "lk_window", "lk_sigma", "lk_min_eig", "conv_grad"})
+"""RefinerConfig fields that own no parameters: any trained export runs with any value of them."""
+
 LK_READOUT: dict[str, Any] = {"lk_iterations": 5, "lk_template": "joint"}
 """The readout the shipped trackers run by default: FlowDec's offset polished by 5 Lucas-Kanade
 iterations on the summed photometric error against X_{j-1} and X_0 (``RefinerConfig.lk_*``;
@@ -89,9 +92,6 @@ def load_refiner(
         config = dataclasses.replace(config, **overrides)
     return TriPatchRefiner(config), params, meta
 
-
-READOUT_FIELDS = frozenset({"lk_iterations", "lk_template", "lk_window", "lk_sigma", "lk_min_eig", "conv_grad"})
-"""RefinerConfig fields that own no parameters: any trained export runs with any value of them."""
 
 
 def pad_to_multiple(image: jax.Array, m: int) -> jax.Array:

@@ -133,12 +133,9 @@ def run_probes(cfg: ProbeConfig) -> dict[str, Any]:
     if not patches:
         raise ValueError("no probe sequence has a GT track of frame 0 inside the image")
     report: dict[str, Any] = {"identical": probes.identical_triplets(refine, np.concatenate(patches))}
-    # The gain curve pooled over sequences: per-shift medians of all points together.
-    img, pts = shift_parts[0]
-    report["shift"] = probes.shift_response(refine, img, pts, cfg.shifts, r)
-    if len(shift_parts) > 1:
-        per = [probes.shift_response(refine, im, pt, cfg.shifts, r) for im, pt in shift_parts]
-        report["shift"] = {k: float(np.median([d[k] for d in per])) for k in per[0]}
+    # The gain curve over sequences: the median of the per-sequence values.
+    per = [probes.shift_response(refine, im, pt, cfg.shifts, r) for im, pt in shift_parts]
+    report["shift"] = {k: float(np.median([d[k] for d in per])) for k in per[0]}
     steps = [s for s in steps if s["n"] > 0]
     if not steps:
         raise ValueError("no probe sequence has a GT track visible in consecutive frames")

@@ -100,15 +100,16 @@ class RefinerConfig:
     lk_sigma: float = 0.0
     """Gaussian window weighting, px (0: uniform, as OpenCV's LK)."""
 
+    lk_min_eig: float = 1e-3
+    """Texture test (minimum Hessian eigenvalue per window pixel, normalised intensities):
+    below it the learned offset is kept."""
+
     conv_grad: Literal["canonical", "xla"] = "canonical"
     """How the strided 3x3 convolutions (FeatEnc/CxtEnc after the stem, CorrEnc_pool) are
     differentiated: ``canonical`` (``kltnet_jax.ops.conv2d_valid``: gradients written as plain
     NHWC/HWIO convolutions, which XLA:CPU keeps on its fast kernel inside ``lax.scan``) or ``xla``
-    (``flax.linen.Conv``, JAX's own transpose rules).  Same parameters, same values."""
-
-    lk_min_eig: float = 1e-3
-    """Texture test (minimum Hessian eigenvalue per window pixel, normalised intensities):
-    below it the learned offset is kept."""
+    (``lax.conv_general_dilated`` with JAX's own transpose rules, what ``flax.linen.Conv`` does).
+    Same parameters, same values."""
 
 
 class RefinerOutput(NamedTuple):

@@ -23,7 +23,8 @@ from kltnet_jax._track_result import TrackResult
 from kltnet_jax.eval import baselines, metrics, proxy
 from kltnet_jax.models import RefinerConfig, TriPatchRefiner, refine_sequence
 from kltnet_jax.pretrained import FlowPredictor
-from kltnet_jax.tracker import TrackerConfig, to_gray
+from kltnet_jax.ops import to_gray
+from kltnet_jax.tracker import TrackerConfig, observation_valid
 
 from .configs import EvalConfig, Row
 
@@ -112,8 +113,8 @@ def kltnet_track(
     model: TriPatchRefiner, params, median_scale: float, frames: np.ndarray, flows: np.ndarray,
     points0: np.ndarray, tracker: TrackerConfig = TrackerConfig(),
 ) -> TrackResult:
-    """``Tracker.track`` on precomputed flows: same recurrence, validity (patches inside, normalised
-    scale >= ``tracker.min_scale``, lost for good) and weights divided by the median scale."""
+    """``Tracker.track`` on precomputed flows: same recurrence (``models.refine_step``), validity
+    (``tracker.observation_valid``, lost for good) and weights divided by the median scale."""
     T, P = len(frames), len(points0)
     tracks = np.zeros((T, P, 2), np.float32)
     valid = np.zeros((T, P), bool)
@@ -121,7 +122,7 @@ def kltnet_track(
     tracks[0], valid[0] = points0, True
     if T > 1 and P > 0:
         u = _refine_fn(model.config)(params, to_gray(frames), jnp.asarray(flows), jnp.asarray(points0, jnp.float32))
-        ok = np.asarray(u.patch_valid) & (np.asarray(u.scale) / median_scale >= tracker.min_scale)
+        ok = np.asarray(observation_valid(u, median_scale, tracker.min_scale))
         tracks[1:] = np.asarray(u.positions)
         valid[1:] = np.cumprod(ok, axis=0).astype(bool)
         weights[1:] = np.asarray(u.W) / median_scale

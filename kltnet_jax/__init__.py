@@ -5,7 +5,7 @@
 
 __version__ = "0.1.0"
 
-__all__ = ["Tracker", "TrackerConfig", "TrackResult"]
+__all__ = ["Tracker", "TrackerConfig", "TrackResult", "enable_compilation_cache"]
 
 
 def __getattr__(name):
@@ -13,6 +13,10 @@ def __getattr__(name):
         from kltnet_jax import tracker
 
         return getattr(tracker, name)
+    if name == "enable_compilation_cache":
+        from kltnet_jax._compile_cache import enable_compilation_cache
+
+        return enable_compilation_cache
     if name == "TrackResult":
         from kltnet_jax._track_result import TrackResult
 

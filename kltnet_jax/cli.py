@@ -135,6 +135,11 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(0 if argv else 2)
     args = parser.parse_args(argv[:1])
     module, func, _ = COMMANDS[args.command]
+    # Before anything compiles: JAX decides once per process whether it uses the cache.
+    from kltnet_jax._compile_cache import compile_counts, enable_compilation_cache
+
+    enable_compilation_cache()
+    compile_counts()
     getattr(importlib.import_module(module), func)(argv[1:])
 
 

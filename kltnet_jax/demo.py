@@ -42,10 +42,14 @@ class DemoConfig:
 def run_demo(cfg: DemoConfig) -> dict:
     import data_gen as dg
 
+    from kltnet_jax._compile_cache import compile_counts
     from kltnet_jax.eval import baselines, metrics
     from kltnet_jax.tracker import Tracker
     from kltnet_jax.viz import precision_curve_figure, save_figure, temporal_boxplot_figure, write_recording
 
+    if cfg.frames < 6:
+        # The temporal box plot splits the scored frames 1..T-1 into five intervals.
+        raise SystemExit(f"kltnet demo: --frames must be at least 6, got {cfg.frames}")
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -56,10 +60,12 @@ def run_demo(cfg: DemoConfig) -> dict:
     t_gen = time.perf_counter() - t0
     p0 = gt.tracks[0]
 
+    counts0 = compile_counts()
     tracker = Tracker.pretrained(cfg.refiner)
     t1 = time.perf_counter()
-    tracker.track(seq.frames, p0)  # compiles for this (T, H, W, P): kept out of the timing
+    tracker.track(seq.frames, p0)  # compiles (or loads from the cache) for this (H, W, P): kept out of the timing
     t_compile = time.perf_counter() - t1
+    counts = {k: v - counts0[k] for k, v in compile_counts().items()}
     t1 = time.perf_counter()
     res_net = tracker.track(seq.frames, p0)
     ms_net = 1e3 * (time.perf_counter() - t1) / (len(seq) - 1)
@@ -83,11 +89,12 @@ def run_demo(cfg: DemoConfig) -> dict:
         write_recording(out / "demo.rrd", seq.frames, res_net, gt=gt.tracks, gt_visible=gt.visible, K=seq.K,
                         T_world_cam=seq.T_world_cam, points_world=gt.points_world)
     meta = {"config": {k: str(v) for k, v in dataclasses.asdict(cfg).items()}, "generation_s": t_gen,
-            "compile_s": t_compile, "n_frames": len(seq), "results": results}
+            "compile_s": t_compile, "compilation": counts, "n_frames": len(seq), "results": results}
     (out / "metrics.json").write_text(json.dumps(meta, indent=2))
     print(format_table(results))
     print(f"\n{len(seq)} frames {cfg.width}x{cfg.height}, {results['KLTNet']['n_tracks']} evaluated tracks; "
-          f"generation {t_gen:.1f} s, compile {t_compile:.1f} s")
+          f"generation {t_gen:.1f} s, first call {t_compile:.1f} s ({counts['compiled']} programs compiled, "
+          f"{counts['cache_hits']} loaded from the compilation cache)")
     print(f"wrote {out}/precision_curve.png, temporal_error.png, metrics.json" + (", demo.rrd" if cfg.recording else ""))
     return meta
 

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kltnet_jax._track_result import TrackResult
-from kltnet_jax.models import RefinerConfig, TriPatchRefiner, refine_sequence, sparse_flow
+from kltnet_jax.models import RefinerConfig, TriPatchRefiner, Unrolled, refine_step
 from kltnet_jax.ops import extract_patches, to_gray
 from kltnet_jax.pretrained import SHIPPED, FlowPredictor, load_coarse_flow, load_refiner, pad_to_multiple, pretrained_refiner
 
@@ -42,6 +42,19 @@ class TrackerConfig:
     """Drop an observation whose scale s divided by the training median is below this."""
     redetect: bool = True
     """Online: fill free slots with new features each frame."""
+
+
+_SLOT_BUCKET = 32
+"""Offline tracking pads its points to a multiple of this many slots (one compilation serves
+sequences whose feature counts differ a little)."""
+
+
+def observation_valid(u: Unrolled, median_scale: float, min_scale: float) -> jax.Array:
+    """Whether each observation of a step (or of a whole unrolled sequence) is kept: both patches
+    inside their images, the patch around the refined position inside the image, and the
+    normalised scale ``s / median_scale`` at least ``min_scale``.  A track that fails once is lost
+    for good (the tracker ANDs this into its ``alive`` mask)."""
+    return u.patch_valid & u.refined_inside & (u.scale / median_scale >= min_scale)
 
 
 def _check_frames(frames: np.ndarray, single: bool = False) -> np.ndarray:
@@ -103,7 +116,6 @@ class Tracker:
         self.refiner_params = jax.device_put(refiner_params)
         self.median_scale = float(median_scale)
         self.config = config
-        self._shape: tuple[int, int] | None = None
         self._build()
 
     @classmethod
@@ -147,54 +159,33 @@ class Tracker:
 
     def _build(self):
         flow, model, r = self.flow, self.refiner, self.patch_size
-        med = self.median_scale
-        fparams = flow.params
+        med, min_scale = self.median_scale, self.config.min_scale
+        fmodel = flow.model
+        stride, downsample = fmodel.config.stride, fmodel.config.downsample
 
         def encode_ctx(params, gray):
-            feat = flow.model.apply(params, pad_to_multiple(gray, flow.model.config.stride)[None], method=type(flow.model).encode)
-            hidden, ctx = flow.model.apply(params, pad_to_multiple(gray, flow.model.config.stride)[None], method=type(flow.model).context)
+            padded = pad_to_multiple(gray, stride)[None]
+            feat = fmodel.apply(params, padded, method=type(fmodel).encode)
+            hidden, ctx = fmodel.apply(params, padded, method=type(fmodel).context)
             return feat, hidden, ctx
 
-        def flows_for(params, grays):
-            feat0, h0, c0 = encode_ctx(params, grays[0])
-
-            def body(carry, gray):
-                feat, hidden, ctx = carry
-                f1, h1, c1 = encode_ctx(params, gray)
-                out = flow.model.apply(params, feat, f1, hidden, ctx, upsample="last", method=type(flow.model).decode)
-                return (f1, h1, c1), out.flows[-1, 0]
-
-            _, flows = jax.lax.scan(body, (feat0, h0, c0), grays[1:])
-            return flows
-
-        def offline(fp, rp, frames_u8, points0):
-            grays = to_gray(frames_u8)
-            flows = flows_for(fp, grays)
-            u = refine_sequence(lambda *a: model.apply(rp, *a), grays, flows, points0, patch_size=r)
-            ok = u.patch_valid & (u.scale / med >= self.config.min_scale)
-            return u.positions, ok, u.W / med
-
-        self._offline = jax.jit(offline)
-
         def step(fp, rp, arrays: tuple[jax.Array, ...], frame_u8):
+            # The one per-frame step of both APIs: ``track`` runs it in a loop without redetection,
+            # so online and offline tracking are the same computation, compiled once per
+            # (image size, capacity) for any sequence length.
             state = TrackerState(*arrays, next_id=0, frame_index=0)
             gray = to_gray(frame_u8)
             f1, h1, c1 = encode_ctx(fp, gray)
-            out = flow.model.apply(fp, state.feat, f1, state.hidden, state.ctx, upsample="last", method=type(flow.model).decode)
-            flow_q = out.flows[-1, 0]
-            p_prev = state.positions
-            f_coarse = sparse_flow(flow_q, p_prev, scale=flow.model.config.downsample)
-            p_coarse = p_prev + f_coarse
-            x_prev, ok_prev = extract_patches(state.gray, p_prev, r)
-            x_cur, ok_cur = extract_patches(gray, p_coarse, r)
-            res = model.apply(rp, state.x0, x_prev, x_cur, f_coarse, p_prev - state.prev_positions)
-            p = p_coarse + res.offset
-            alive = state.alive & ok_prev & ok_cur & (res.scale / med >= self.config.min_scale)
-            _, inside = extract_patches(gray, p, r)
-            alive = alive & inside
+            out = fmodel.apply(fp, state.feat, f1, state.hidden, state.ctx, upsample="last", method=type(fmodel).decode)
+            u = refine_step(
+                lambda *a: model.apply(rp, *a), state.x0[None], state.positions[None], state.prev_positions[None],
+                state.gray[None], gray[None], out.flows[-1], patch_size=r, flow_scale=downsample,
+            )
+            u = jax.tree.map(lambda a: a[0], u)
+            alive = state.alive & observation_valid(u, med, min_scale)
             # Slots that died this frame lose their id before anything is born in them.
             ids = jnp.where(alive, state.ids, -1)
-            return (gray, f1, h1, c1, p, p_prev, state.x0, alive, ids), res.W / med
+            return (gray, f1, h1, c1, u.positions, state.positions, state.x0, alive, ids), u.W / med
 
         self._step = jax.jit(step)
 
@@ -210,13 +201,28 @@ class Tracker:
 
         self._spawn = jax.jit(spawn)
         self._encode = jax.jit(encode_ctx)
-        self._fparams = jax.device_put(fparams)
+        self._fparams = jax.device_put(flow.params)
+
+    def _empty_state(self, frame: np.ndarray, capacity: int) -> TrackerState:
+        gray = to_gray(jax.device_put(frame))  # a device array, like every later state.gray (one jit cache entry)
+        feat, hidden, ctx = self._encode(self._fparams, gray)
+        C, r = capacity, self.patch_size
+        return TrackerState(
+            gray, feat, hidden, ctx,
+            jnp.zeros((C, 2), jnp.float32), jnp.zeros((C, 2), jnp.float32),
+            jnp.zeros((C, r, r), jnp.float32), jnp.zeros((C,), bool),
+            jnp.full((C,), -1, jnp.int32), 0, 0,
+        )
 
     # -----------------------------------------------------------------------------------------
     # offline
 
     def track(self, frames: np.ndarray, points0: np.ndarray) -> TrackResult:
-        """Track ``points0 (P, 2)`` through ``frames (T, H, W[, 3]) uint8`` without redetection."""
+        """Track ``points0 (P, 2)`` through ``frames (T, H, W[, 3]) uint8`` without redetection.
+
+        Runs the online per-frame step in a loop: the same tracks as ``init``/``step`` with
+        redetection off, one compilation per image size and ``ceil(P / 32)`` (the points are padded
+        to a multiple of 32 slots), whatever ``T``."""
         frames = _check_frames(frames)
         points0 = np.asarray(points0, np.float32)
         if points0.ndim != 2 or points0.shape[1] != 2:
@@ -230,10 +236,20 @@ class Tracker:
         weights = np.broadcast_to(np.eye(2, dtype=np.float32), (T, P, 2, 2)).copy()
         tracks[0], valid[0] = points0, True
         if T > 1 and P > 0:
-            pos, ok, Wn = self._offline(self._fparams, self.refiner_params, jnp.asarray(frames), jnp.asarray(points0))
-            tracks[1:] = np.asarray(pos)
-            valid[1:] = np.cumprod(np.asarray(ok), axis=0).astype(bool)
-            weights[1:] = np.asarray(Wn)
+            C = -(-P // _SLOT_BUCKET) * _SLOT_BUCKET
+            state = self._empty_state(frames[0], C)
+            pos0 = np.full((C, 2), [(W - 1) / 2, (H - 1) / 2], np.float32)  # padding slots: never alive
+            pos0[:P] = points0
+            mask = np.arange(C) < P
+            x0, pos, prev, alive = self._spawn(state.gray, state.x0, state.positions, state.prev_positions, state.alive,
+                                               *jax.device_put((pos0, mask)))
+            arrays = state._replace(x0=x0, positions=pos, prev_positions=prev, alive=alive).device_arrays
+            outs = []
+            for frame in frames[1:]:  # dispatched asynchronously: one fetch at the end
+                arrays, Wn = self._step(self._fparams, self.refiner_params, arrays, jax.device_put(frame))
+                outs.append((arrays[4], arrays[7], Wn))
+            pos, ok, Wn = (np.stack(x)[:, :P] for x in zip(*jax.device_get(outs)))
+            tracks[1:], valid[1:], weights[1:] = pos, ok, Wn
         return TrackResult(tracks=tracks, valid=valid, weights=weights)
 
     # -----------------------------------------------------------------------------------------
@@ -273,10 +289,12 @@ class Tracker:
         state = state._replace(x0=x0, positions=pos, prev_positions=prev, alive=alive_j, ids=ids_d, next_id=state.next_id + len(slots))
         return state, {"alive": alive, "positions": positions, "ids": ids}, new_mask
 
-    def _check_online_frame(self, frame) -> np.ndarray:
+    @staticmethod
+    def _check_online_frame(state: TrackerState, frame) -> np.ndarray:
         frame = _check_frames(frame, single=True)
-        if self._shape is not None and frame.shape[:2] != self._shape:
-            raise ValueError(f"frame size {frame.shape[1]}x{frame.shape[0]} differs from the sequence's {self._shape[1]}x{self._shape[0]}")
+        H, W = state.gray.shape
+        if frame.shape[:2] != (H, W):
+            raise ValueError(f"frame size {frame.shape[1]}x{frame.shape[0]} differs from the sequence's {W}x{H}")
         return frame
 
     def _output(self, host: dict[str, np.ndarray], W: np.ndarray, new: np.ndarray) -> TrackerOutput:
@@ -286,18 +304,9 @@ class Tracker:
 
     def init(self, frame: np.ndarray) -> tuple[TrackerState, TrackerOutput]:
         """Start a sequence on its first frame: detect up to ``capacity`` features."""
-        self._shape = None
-        frame = self._check_online_frame(frame)
-        self._shape = frame.shape[:2]
-        gray = to_gray(jax.device_put(frame))  # a device array, like every later state.gray (one jit cache entry)
-        feat, hidden, ctx = self._encode(self._fparams, gray)
-        C, r = self.config.capacity, self.patch_size
-        state = TrackerState(
-            gray, feat, hidden, ctx,
-            jnp.zeros((C, 2), jnp.float32), jnp.zeros((C, 2), jnp.float32),
-            jnp.zeros((C, r, r), jnp.float32), jnp.zeros((C,), bool),
-            jnp.full((C,), -1, jnp.int32), 0, 0,
-        )
+        frame = _check_frames(frame, single=True)
+        C = self.config.capacity
+        state = self._empty_state(frame, C)
         host = {"alive": np.zeros(C, bool), "positions": np.zeros((C, 2), np.float32), "ids": np.full(C, -1, np.int32)}
         state, host, new = self._fill(state, host, frame)
         W = np.broadcast_to(np.eye(2, dtype=np.float32), (C, 2, 2))
@@ -305,7 +314,7 @@ class Tracker:
 
     def step(self, state: TrackerState, frame: np.ndarray) -> tuple[TrackerState, TrackerOutput]:
         """Track every live slot into ``frame``; then (if enabled) refill free slots."""
-        frame = self._check_online_frame(frame)
+        frame = self._check_online_frame(state, frame)
         # The only transfers of a frame: the image in, one fetch of the per-slot outputs (which
         # redetection needs on the host anyway), and the new detections back in.
         arrays, W = self._step(self._fparams, self.refiner_params, state.device_arrays, jax.device_put(frame))

@@ -6,6 +6,10 @@ import os
 
 # Keep the suite from oversubscribing the two cores when XLA and OpenCV both spawn threads.
 os.environ.setdefault("OMP_NUM_THREADS", "2")
+# Commands called in-process must not read or fill the user's persistent compilation cache:
+# compile counts and timings in tests would depend on earlier runs (tests/test_compile_cache.py
+# turns it on in subprocesses with their own folder).
+os.environ.setdefault("KLTNET_JAX_CACHE_DIR", "off")
 
 import jax
 import numpy as np

@@ -19,11 +19,113 @@ def sequence():
     return dg.generate_sequence(cfg, seed=3)
 
 
+def _random_tracker(median_scale: float = 1.0, **config) -> Tracker:
+    fm, fp = init_coarse_flow(jax.random.key(0), CoarseFlowConfig(), (64, 64))
+    # Non-zero heads: a zero-initialised offset head would make refinement invisible.
+    rm, rp = init_refiner(jax.random.key(1), RefinerConfig())
+    rp = jax.tree.map(lambda a: a + 0.05 * jax.random.normal(jax.random.key(2), a.shape, a.dtype), rp)
+    cfg = TrackerConfig(**{"capacity": 24, "min_distance": 10, **config})
+    return Tracker(FlowPredictor(fm, fp), rm, rp, median_scale=median_scale, config=cfg)
+
+
 @pytest.fixture(scope="module")
 def tracker():
-    fm, fp = init_coarse_flow(jax.random.key(0), CoarseFlowConfig(), (64, 64))
-    rm, rp = init_refiner(jax.random.key(1), RefinerConfig())
-    return Tracker(FlowPredictor(fm, fp), rm, rp, median_scale=1.0, config=TrackerConfig(capacity=24, min_distance=10))
+    return _random_tracker()
+
+
+@pytest.fixture(scope="module")
+def long_sequence():
+    cfg = dg.preset("debug", frames=48).sequence
+    return dg.generate_sequence(cfg, seed=4)
+
+
+class _CompileCounter:
+    """Counts XLA backend compilations (every jit cache miss that reaches the compiler)."""
+
+    def __init__(self):
+        self.n = 0
+        jax.monitoring.register_event_duration_secs_listener(self._on)
+
+    def _on(self, event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            self.n += 1
+
+
+_COMPILES = _CompileCounter()
+
+
+def test_offline_track_compiles_once_for_every_length(long_sequence):
+    tracker = _random_tracker()
+    p0 = np.array([[40.0, 40.0], [80.0, 60.0], [120.0, 80.0]], np.float32)
+    tracker.track(long_sequence.frames[:5], p0)
+    before = _COMPILES.n
+    for T in (17, 48):
+        res = tracker.track(long_sequence.frames[:T], p0)
+        assert res.tracks.shape == (T, 3, 2)
+    assert _COMPILES.n == before, f"{_COMPILES.n - before} compilations for new sequence lengths"
+    assert tracker._step._cache_size() == 1
+    # A few more points fill the same 32-slot bucket: still no compilation.
+    tracker.track(long_sequence.frames[:5], np.concatenate([p0, p0 + 3.0]))
+    assert _COMPILES.n == before
+
+
+def test_online_without_redetection_equals_offline(long_sequence):
+    """One recurrence: ``init``/``step`` with redetection off give ``track``'s tracks (the two differ
+    only in their slot counts: capacity 24 online, 32 padded slots offline)."""
+    frames = long_sequence.frames
+    # Random networks move little, so no patch leaves the image: set the median scale so that
+    # the min-scale test drops tracks at various frames (trace W = s / median for anisotropic W).
+    probe = _random_tracker().track(frames, np.array([[40.0, 40.0], [80.0, 60.0], [100.0, 50.0]], np.float32))
+    s = np.trace(probe.weights[1:], axis1=-2, axis2=-1)
+    tracker = _random_tracker(median_scale=float(np.quantile(s, 0.02)) / TrackerConfig().min_scale, redetect=False)
+    state, out = tracker.init(frames[0])
+    ids = out.ids[out.valid]
+    assert len(ids) > 5
+    online_pos, online_valid = [out.positions[out.valid]], [out.valid[out.valid]]
+    online_W = [out.weights[out.valid]]
+    slots = np.flatnonzero(out.valid)
+    for f in frames[1:]:
+        state, out = tracker.step(state, f)
+        assert not out.new.any()
+        online_pos.append(out.positions[slots])
+        online_valid.append(out.valid[slots])
+        online_W.append(out.weights[slots])
+    res = tracker.track(frames, online_pos[0])
+    np.testing.assert_array_equal(np.stack(online_valid), res.valid)
+    assert res.valid[-1].any() and not res.valid[-1].all()  # some tracks are lost on the way: validity is tested
+    v = res.valid
+    np.testing.assert_allclose(np.stack(online_pos)[v], res.tracks[v], atol=1e-4)
+    np.testing.assert_allclose(np.stack(online_W)[v], res.weights[v], rtol=1e-4, atol=1e-6)
+    # Refinement is visible: the refined positions are not the coarse flow's alone (non-zero heads).
+    assert np.abs(res.tracks[1] - res.tracks[0]).max() > 0
+
+
+def test_min_scale_drops_observations(sequence):
+    p0 = np.array([[40.0, 40.0], [80.0, 60.0], [120.0, 80.0]], np.float32)
+    frames = sequence.frames
+    kept = _random_tracker(median_scale=1e-6).track(frames, p0)
+    assert kept.valid[1:].all()
+    dropped = _random_tracker(median_scale=1e9).track(frames, p0)
+    assert not dropped.valid[1:].any()
+    # The weights are divided by the median scale.
+    np.testing.assert_allclose(kept.weights[1] * 1e-6, dropped.weights[1] * 1e9, rtol=1e-4)
+
+
+def test_redetection_respects_min_distance(long_sequence):
+    tracker = _random_tracker(capacity=40, min_distance=12)
+    frames = long_sequence.frames
+    state, out = tracker.init(frames[0])
+    born = 0
+    for f in frames[1:12]:
+        state, out = tracker.step(state, f)
+        old = out.valid & ~out.new
+        for p in out.positions[out.new]:
+            d = np.linalg.norm(out.positions[old] - p, axis=1)
+            assert d.size == 0 or d.min() >= 12 - 1, d.min()
+        born += out.new.sum()
+        # New detections start at their GFTT position with W = I.
+        np.testing.assert_array_equal(out.weights[out.new], np.broadcast_to(np.eye(2), (out.new.sum(), 2, 2)))
+    assert born > 0, "nothing was redetected: the test would not see the mask"
 
 
 def test_offline_track_shapes_and_validity(tracker, sequence):
@@ -69,7 +171,7 @@ def test_online_ids_stable_and_single_compile(tracker, sequence):
         assert not (seen_dead & alive_now), "a dropped track came back"
         if j == 1:
             cache0 = tracker._step._cache_size()
-    assert tracker._step._cache_size() == cache0 == 1, "the per-frame step recompiled"
+    assert tracker._step._cache_size() == cache0, "the per-frame step recompiled"
 
 
 def test_bad_input(tracker, sequence):

@@ -1,15 +1,27 @@
-"""`kltnet bench tracker`: online tracker ms per frame at 640x480 with 150 tracks (coarse flow +
-patch refinement + bookkeeping, jit, after warm-up) beside OpenCV KLT (VINS-Mono settings) on the
-same frames, plus the refiner alone for 150 tracks.
+"""`kltnet bench tracker`: the tracker the way users compare trackers.
+
+- Warm ms/frame and frames/s of the online tracker (coarse flow + patch refinement + bookkeeping +
+  GFTT redetection every frame) at 640x480 for 25/50/100/150 tracks (the paper's track-count
+  figure), beside OpenCV KLT (VINS-Mono settings, with the same redetection) on the same frames in
+  the same run; the online tracker without redetection and the offline ``track`` at 150.
+- First-call latency in a fresh process (``Tracker.pretrained()`` + ``init`` + one ``step``):
+  cold (empty compilation cache) and warm (the cache the cold run filled), and the peak resident
+  memory of that process.
+- The refiner alone for 150 tracks, with the shipped LK readout and with the paper's.
 
 Frames come from a data_gen sequence (a textured scene with real motion), so GFTT finds a full set
 of features.  Weights: the shipped ones when present, otherwise randomly initialised networks
-(speed does not depend on the values; the row notes say which).  Redetection runs every frame, as
-the online API does; the "no redetect" row isolates the device step.
+(speed does not depend on the values; the row notes say which).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import tempfile
 import time
 
 import cv2
@@ -17,9 +29,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kltnet_jax.bench._report import Row
+from kltnet_jax.bench._report import Row, time_fn
 
 SECTION = "tracker"
+TRACK_COUNTS = (25, 50, 100, 150)
+_KLT = dict(winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
 
 
 def _tracker(capacity: int, redetect: bool):
@@ -52,38 +66,109 @@ def _time_online(tracker, frames) -> float:
     return 1e3 * (time.perf_counter() - t0) / (len(frames) - 2)
 
 
-def _time_klt(frames, n: int) -> float:
+def _time_offline(tracker, frames, n: int) -> float:
+    gray = cv2.cvtColor(frames[0], cv2.COLOR_RGB2GRAY)
+    margin = tracker.patch_size // 2 + 1
+    mask = np.zeros_like(gray)
+    mask[margin:-margin, margin:-margin] = 255
+    p0 = cv2.goodFeaturesToTrack(gray, n, 0.01, 30, mask=mask).reshape(-1, 2)
+    tracker.track(frames[:3], p0)  # compile (any length: one program)
+    t0 = time.perf_counter()
+    tracker.track(frames, p0)
+    return 1e3 * (time.perf_counter() - t0) / (len(frames) - 1)
+
+
+def _time_klt(frames, n: int, min_distance: int = 30) -> float:
+    """OpenCV pyramidal LK between consecutive frames, with VINS-Mono's front-end loop: track,
+    drop lost points, refill to ``n`` with GFTT away from the survivors."""
     gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]
-    p = cv2.goodFeaturesToTrack(gray[0], n, 0.01, 30).astype(np.float32)
-    lk = dict(winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+    p = cv2.goodFeaturesToTrack(gray[0], n, 0.01, min_distance).reshape(-1, 2).astype(np.float32)
     t0 = time.perf_counter()
     for a, b in zip(gray[1:-1], gray[2:]):
-        p1, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p, None, **lk)
-        p = p1
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p.reshape(-1, 1, 2), None, **_KLT)
+        h, w = b.shape
+        p1 = p1.reshape(-1, 2)
+        keep = (st.ravel() == 1) & (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
+        p = p1[keep]
+        if len(p) < n:
+            mask = np.full(b.shape, 255, np.uint8)
+            for x, y in p:
+                cv2.circle(mask, (int(round(x)), int(round(y))), min_distance, 0, -1)
+            new = cv2.goodFeaturesToTrack(b, n - len(p), 0.01, min_distance, mask=mask)
+            if new is not None:
+                p = np.concatenate([p, new.reshape(-1, 2).astype(np.float32)])
     return 1e3 * (time.perf_counter() - t0) / (len(frames) - 2)
 
 
+_FIRST_CALL = r"""
+import json, resource, sys, time
+t0 = time.perf_counter()
+import numpy as np
+from kltnet_jax._compile_cache import compile_counts, enable_compilation_cache
+enable_compilation_cache()
+compile_counts()
+from kltnet_jax.tracker import Tracker, TrackerConfig
+frames = np.load(sys.argv[1])
+t_import = time.perf_counter() - t0
+tracker = Tracker.pretrained(config=TrackerConfig(capacity=int(sys.argv[2])))
+state, _ = tracker.init(frames[0])
+state, out = tracker.step(state, frames[1])
+t = time.perf_counter() - t0
+print(json.dumps({**compile_counts(), "first_call_s": t, "import_s": t_import, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+
+
+def _first_call(frames: np.ndarray, capacity: int, cache_dir: str) -> dict:
+    """A fresh process: import, load the shipped weights, ``init`` and one ``step``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "frames.npy")
+        np.save(path, frames[:2])
+        env = {**os.environ, "KLTNET_JAX_CACHE_DIR": cache_dir}
+        res = subprocess.run([sys.executable, "-c", _FIRST_CALL, path, str(capacity)], env=env, check=True,
+                             capture_output=True, text=True, timeout=900)
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
 def run(quick: bool = False) -> list[Row]:
-    H, W, T, C = (240, 320, 6, 50) if quick else (480, 640, 40, 150)
+    H, W, T = (240, 320, 6) if quick else (480, 640, 40)
+    counts = TRACK_COUNTS[:2] if quick else TRACK_COUNTS
     frames = _frames(H, W, T)
+    size = f"{W}x{H}"
     rows = []
-    klt = _time_klt(frames, C)
-    rows.append(Row(SECTION, "opencv_klt_ms_per_frame", klt, "ms", notes=f"{W}x{H}, up to {C} GFTT features, 21x21, 3 levels"))
-    for redetect in (True, False):
-        tracker, which = _tracker(C, redetect)
+    which = ""
+    for n in counts:
+        klt = _time_klt(frames, n)
+        rows.append(Row(SECTION, f"opencv_klt_ms_per_frame_{n}", klt, "ms",
+                        notes=f"{size}, up to {n} GFTT features, 21x21, 3 levels, redetection"))
+        tracker, which = _tracker(n, True)
         ms = _time_online(tracker, frames)
-        name = "kltnet_ms_per_frame" + ("" if redetect else "_no_redetect")
-        rows.append(Row(SECTION, name, ms, "ms", ratio_to="opencv_klt_ms_per_frame", notes=f"{W}x{H}, capacity {C}, {which}"))
-    rows.append(Row(SECTION, "kltnet_frames_per_s", 1e3 / rows[1].value, "frames/s", notes="with redetection"))
+        rows.append(Row(SECTION, f"kltnet_ms_per_frame_{n}", ms, "ms", ratio_to=f"opencv_klt_ms_per_frame_{n}",
+                        notes=f"{size}, online, capacity {n}, redetection, {which}"))
+        rows.append(Row(SECTION, f"kltnet_frames_per_s_{n}", 1e3 / ms, "frames/s", notes="online, with redetection"))
+        rows.append(Row(SECTION, f"opencv_klt_frames_per_s_{n}", 1e3 / klt, "frames/s", notes="with redetection"))
+    n = counts[-1]
+    tracker, which = _tracker(n, False)
+    rows.append(Row(SECTION, f"kltnet_ms_per_frame_{n}_no_redetect", _time_online(tracker, frames), "ms",
+                    ratio_to=f"kltnet_ms_per_frame_{n}", notes=f"{size}, online, the device step alone"))
+    rows.append(Row(SECTION, f"kltnet_offline_ms_per_frame_{n}", _time_offline(tracker, frames, n), "ms",
+                    ratio_to=f"kltnet_ms_per_frame_{n}", notes=f"{size}, Tracker.track, {T} frames"))
 
-    # The refiner alone for C tracks.
-    from kltnet_jax.bench._report import time_fn
+    # First call in a fresh process: an empty compilation cache, then the one it filled.
+    with tempfile.TemporaryDirectory() as cache:
+        cold = _first_call(frames, n, cache)
+        warm = _first_call(frames, n, cache)
+    for name, r in (("cold", cold), ("warm", warm)):
+        rows.append(Row(SECTION, f"first_call_s_{name}", r["first_call_s"], "s",
+                        ratio_to=None if name == "cold" else "first_call_s_cold",
+                        notes=f"fresh process to the first step's output, capacity {n}: {r['compiled']} programs "
+                              f"compiled, {r['cache_hits']} loaded in {r['seconds']:.1f} s; imports {r['import_s']:.1f} s"))
+    rows.append(Row(SECTION, "first_call_compiled_warm", warm["compiled"], "programs", notes="with a filled cache"))
+    rows.append(Row(SECTION, "peak_rss_mb", cold["peak_rss_mb"], "MB", notes="the cold first-call process"))
 
-    import dataclasses
-
+    # The refiner alone for n tracks.
     model, params, r = tracker.refiner, tracker.refiner_params, tracker.patch_size
-    x = jnp.asarray(np.random.default_rng(0).uniform(size=(C, r, r)).astype(np.float32))
-    f = jnp.zeros((C, 2), jnp.float32)
+    x = jnp.asarray(np.random.default_rng(0).uniform(size=(n, r, r)).astype(np.float32))
+    f = jnp.zeros((n, 2), jnp.float32)
     # The tracker's readout, then the paper's (no LK polish) on the same weights and inputs.
     paper = type(model)(dataclasses.replace(model.config, lk_iterations=0))
     for name, m in (("refiner_ms", model), ("refiner_paper_readout_ms", paper)):
@@ -91,5 +176,5 @@ def run(quick: bool = False) -> list[Row]:
         ms = 1e3 * time_fn(lambda: jax.block_until_ready(fn(params, x)), repeats=3 if quick else 7)
         lk = m.config.lk_iterations
         rows.append(Row(SECTION, name, ms, "ms", ratio_to=None if name == "refiner_ms" else "refiner_ms",
-                        notes=f"{C} tracks, forward, " + (f"LK readout {lk} it. ({m.config.lk_template})" if lk else "FlowDec readout")))
+                        notes=f"{n} tracks, forward, " + (f"LK readout {lk} it. ({m.config.lk_template})" if lk else "FlowDec readout")))
     return rows

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from kltnet_jax.ops import extract_patches
+from kltnet_jax.ops import extract_patches, patch_inside
 
 from ._coarse_flow import sparse_flow
 from ._refiner import RefinerOutput
@@ -43,6 +43,9 @@ class Unrolled(NamedTuple):
     raw: Float[Array, "Nm1 P 3"]
     patch_valid: Bool[Array, "Nm1 P"]
     """Both X_{j-1} and X_j lie inside their images."""
+    refined_inside: Bool[Array, "Nm1 P"]
+    """The patch around the refined position p_j lies inside frame j (else the observation is
+    outside or at the edge of the image, and the next step's X_{j-1} would not be valid)."""
 
 
 def refine_sequence(
@@ -96,28 +99,53 @@ def refine_sequences(
             f"refine_sequences: need flows (B, N-1, ...) = ({B}, {N - 1}, ...) and points (B, P, 2), "
             f"got {flows_quarter.shape} and {points0.shape}"
         )
-    P = points0.shape[1]
-    cut = jax.vmap(lambda img, p: extract_patches(img, p, patch_size))
-    sample = jax.vmap(lambda f, p: sparse_flow(f, p, scale=flow_scale))
-    x0, _ = cut(frames[:, 0], points0)
-    flat = lambda a: a.reshape((B * P,) + a.shape[2:])  # noqa: E731
-    x0f = flat(x0)
+    x0, _ = jax.vmap(lambda img, p: extract_patches(img, p, patch_size))(frames[:, 0], points0)
 
     def step(carry, inputs):
         p_prev, p_prevprev = carry
         img_prev, img_cur, flow_q = inputs
-        p_prev = jax.lax.stop_gradient(p_prev)
-        f_coarse = sample(flow_q, p_prev)
-        p_coarse = p_prev + f_coarse
-        x_prev, ok_prev = cut(img_prev, p_prev)
-        x_cur, ok_cur = cut(img_cur, p_coarse)
-        out = refine(x0f, flat(x_prev), flat(x_cur), flat(f_coarse), flat(p_prev - p_prevprev))
-        out = jax.tree.map(lambda a: a.reshape((B, P) + a.shape[1:]), out)
-        p = p_coarse + out.offset
-        y = Unrolled(p, p_coarse, out.offset, out.W, out.scale, out.raw, ok_prev & ok_cur)
-        return (p, p_prev), y
+        y = refine_step(refine, x0, p_prev, p_prevprev, img_prev, img_cur, flow_q,
+                        patch_size=patch_size, flow_scale=flow_scale)
+        return (y.positions, jax.lax.stop_gradient(p_prev)), y
 
     time_major = lambda a: jnp.swapaxes(a, 0, 1)  # noqa: E731
     xs = (time_major(frames[:, :-1]), time_major(frames[:, 1:]), time_major(flows_quarter))
     _, ys = jax.lax.scan(step, (points0, points0), xs)
     return jax.tree.map(time_major, ys)
+
+
+def refine_step(
+    refine: RefineFn,
+    x0: Float[Array, "B P r r"],
+    p_prev: Float[Array, "B P 2"],
+    p_prevprev: Float[Array, "B P 2"],
+    img_prev: Float[Array, "B H W"],
+    img_cur: Float[Array, "B H W"],
+    flow_quarter: Float[Array, "B h4 w4 2"],
+    *,
+    patch_size: int = 31,
+    flow_scale: int = 4,
+) -> Unrolled:
+    """One step ``j`` of the recurrence for ``B`` images of ``P`` tracks each; the fields of the
+    result are ``(B, P, ...)`` (no time axis).
+
+    The only implementation of the step: the ``lax.scan`` of :func:`refine_sequences` (stage-2
+    training, offline evaluation) and the tracker's per-frame step (online and offline) both call
+    it, so they cannot drift apart.  ``p_prev`` is detached; ``refine`` is called once on all
+    ``B * P`` tracks.
+    """
+    B, P = p_prev.shape[:2]
+    cut = jax.vmap(lambda img, p: extract_patches(img, p, patch_size))
+    sample = jax.vmap(lambda f, p: sparse_flow(f, p, scale=flow_scale))
+    flat = lambda a: a.reshape((B * P,) + a.shape[2:])  # noqa: E731
+    p_prev = jax.lax.stop_gradient(p_prev)
+    f_coarse = sample(flow_quarter, p_prev)
+    p_coarse = p_prev + f_coarse
+    x_prev, ok_prev = cut(img_prev, p_prev)
+    x_cur, ok_cur = cut(img_cur, p_coarse)
+    out = refine(flat(x0), flat(x_prev), flat(x_cur), flat(f_coarse), flat(p_prev - p_prevprev))
+    out = jax.tree.map(lambda a: a.reshape((B, P) + a.shape[1:]), out)
+    p = p_coarse + out.offset
+    H, W = img_cur.shape[-2:]
+    inside = patch_inside(jax.lax.stop_gradient(p), H, W, patch_size)
+    return Unrolled(p, p_coarse, out.offset, out.W, out.scale, out.raw, ok_prev & ok_cur, inside)

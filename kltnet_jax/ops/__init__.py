@@ -2,6 +2,7 @@
 
 from ._sampling import bilinear_sample as bilinear_sample
 from ._patches import extract_patches as extract_patches
+from ._patches import patch_inside as patch_inside
 from ._conv import depthwise_conv2d as depthwise_conv2d
 from ._correlation import all_pairs_correlation as all_pairs_correlation
 from ._correlation import avg_pool2 as avg_pool2

@@ -52,10 +52,14 @@ def extract_patches(
     offsets = patch_offsets(size, centres.dtype)
     points = centres[:, None, None, :] + offsets[None]
     patches, _ = bilinear_sample(image, points, mode="edge")
+    return patches, patch_inside(centres, *image.shape, size)
+
+
+def patch_inside(centres: Float[Array, "*P 2"], height: int, width: int, size: int = 31) -> Bool[Array, "*P"]:
+    """Whether the ``size x size`` patch around each centre lies inside ``[0, W-1] x [0, H-1]``
+    (``extract_patches``'s ``valid``, without cutting the patch)."""
     # Validity of the whole patch follows from its two extreme corners; cheaper than reducing
     # the per-sample mask and also False for NaN centres (every comparison with NaN is False).
-    H, W = image.shape
     h = (size - 1) / 2
-    x, y = centres[:, 0], centres[:, 1]
-    valid = (x - h >= 0) & (x + h <= W - 1) & (y - h >= 0) & (y + h <= H - 1)
-    return patches, valid
+    x, y = centres[..., 0], centres[..., 1]
+    return (x - h >= 0) & (x + h <= width - 1) & (y - h >= 0) & (y + h <= height - 1)

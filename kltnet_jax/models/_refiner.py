@@ -29,7 +29,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from kltnet_jax.geometry import isotropic_weight_matrix, weight_matrix, weight_scale
-from kltnet_jax.ops import conv2d_valid, lk_align
+from kltnet_jax.ops import conv2d_valid, lk_align_batch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -342,11 +342,11 @@ def lk_readout(
     offset: Float[Array, "B 2"],
 ) -> Float[Array, "B 2"]:
     """FlowDec's offset polished by Lucas-Kanade against ``cfg.lk_template`` (px, per track)."""
-    align = jax.vmap(lambda t, x, o: lk_align(
+    align = lambda t, x, o: lk_align_batch(  # noqa: E731
         t, x, o, window=cfg.lk_window, iterations=cfg.lk_iterations, sigma=cfg.lk_sigma,
         min_eig=cfg.lk_min_eig, eps=cfg.norm_eps,
-    ).offset)
-    templates = {"previous": (x_prev,), "reference": (x0,), "previous+reference": (x_prev, x0),
+    ).offset
+    templates = {"previous": (x_prev[:, None],), "reference": (x0[:, None],), "previous+reference": (x_prev[:, None], x0[:, None]),
                  "joint": (jnp.stack([x_prev, x0], axis=1),)}
     if cfg.lk_template not in templates:
         raise ValueError(f"unknown lk_template {cfg.lk_template!r}; choose from {sorted(templates)}")

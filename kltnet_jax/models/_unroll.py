@@ -149,3 +149,4 @@ def refine_step(
     H, W = img_cur.shape[-2:]
     inside = patch_inside(jax.lax.stop_gradient(p), H, W, patch_size)
     return Unrolled(p, p_coarse, out.offset, out.W, out.scale, out.raw, ok_prev & ok_cur, inside)
+

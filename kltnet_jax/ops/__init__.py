@@ -12,4 +12,6 @@ from ._correlation import lookup_pyramid as lookup_pyramid
 from ._image import to_gray as to_gray
 from ._lk import LKResult as LKResult
 from ._lk import lk_align as lk_align
+from ._lk import lk_align_batch as lk_align_batch
+from ._lk import shifted_window as shifted_window
 from ._conv import conv2d_valid as conv2d_valid

@@ -14,7 +14,7 @@ correction to add to that position.
 
 Inverse compositional form (Baker & Matthews 2004): the template's gradient and Hessian are
 computed once, each iteration samples the current patch at ``offset + grid`` bilinearly (inside
-the patch: no image access), and ``offset <- offset - H^-1 J^T r``.  Bias (and optionally gain)
+the patch: no image access; :func:`shifted_window`), and ``offset <- offset - H^-1 J^T r``.  Bias (and optionally gain)
 is removed per window, as in normalised cross-correlation, since frames differ in exposure.
 """
 
@@ -27,11 +27,10 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from ._patches import patch_offsets
-from ._sampling import bilinear_sample
 
 
 class LKResult(NamedTuple):
-    """Result of :func:`lk_align` for one patch."""
+    """Result of :func:`lk_align_batch` (leading batch axis) or :func:`lk_align` (one patch)."""
 
     offset: Float[Array, "2"]
     """Refined ``(x, y)`` offset of the template's centre from the current patch's centre, px."""
@@ -54,17 +53,46 @@ def _window_weights(window: int, sigma: float, dtype) -> Float[Array, "w w"]:
     return g / jnp.sum(g)
 
 
-def _normalise(v: Float[Array, "w w"], g: Float[Array, "w w"], gain: bool, eps: float) -> Float[Array, "w w"]:
-    v = v - jnp.sum(g * v)
-    if gain:
-        v = v / jnp.sqrt(jnp.sum(g * v * v) + eps * eps)
-    return v
-
-
 def lk_align(
     template: Float[Array, "*k r r"],
     patch: Float[Array, "r r"],
     offset0: Float[Array, "2"],
+    **kwargs,
+) -> LKResult:
+    """:func:`lk_align_batch` for one patch: ``template`` is ``(r, r)`` or a stack ``(k, r, r)``."""
+    r = patch.shape[-1]
+    if patch.shape != (r, r) or template.shape[-2:] != (r, r) or template.ndim not in (2, 3):
+        raise ValueError(f"lk_align: template must be (r, r) or (k, r, r) and patch (r, r), got {template.shape}, {patch.shape}")
+    res = lk_align_batch(template.reshape((1, -1, r, r)), patch[None], offset0[None], **kwargs)
+    return jax.tree.map(lambda a: a[0], res)
+
+
+def shifted_window(
+    patch: Float[Array, "B r r"], offset: Float[Array, "B 2"], window: int,
+) -> Float[Array, "B w w"]:
+    """The central ``window x window`` grid of each patch, shifted by ``offset`` (x, y) px and
+    sampled bilinearly: ``bilinear_sample(patch, grid + offset)`` for ``|offset| <= (r - window) / 2``.
+
+    A translation moves every sample by the same sub-pixel amount, so the four bilinear taps are
+    four slices of one ``(window + 1)^2`` block per patch: one contiguous-block gather instead of
+    ``4 * window^2`` scattered ones (5x faster for the tracker's 150 patches on XLA:CPU)."""
+    r = patch.shape[-1]
+    lo = (r - window) // 2
+    floor = jnp.clip(jnp.floor(offset), -lo, lo - 1)  # the upper edge takes weight 1 on the +1 tap
+    frac = offset - floor
+    start = (floor + lo).astype(jnp.int32)
+    block = jax.vmap(lambda p, sy, sx: jax.lax.dynamic_slice(p, (sy, sx), (window + 1, window + 1)))(
+        patch, start[:, 1], start[:, 0])
+    fx, fy = frac[:, 0, None, None], frac[:, 1, None, None]
+    top = block[:, :-1, :-1] * (1 - fx) + block[:, :-1, 1:] * fx
+    bottom = block[:, 1:, :-1] * (1 - fx) + block[:, 1:, 1:] * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def lk_align_batch(
+    template: Float[Array, "B k r r"],
+    patch: Float[Array, "B r r"],
+    offset0: Float[Array, "B 2"],
     *,
     window: int = 21,
     iterations: int = 5,
@@ -73,72 +101,82 @@ def lk_align(
     min_eig: float = 1e-3,
     eps: float = 1e-2,
 ) -> LKResult:
-    """Align ``patch`` to ``template`` by translation, starting from ``offset0``.
+    """Align each ``patch`` to its ``k`` templates by translation, starting from ``offset0``;
+    every field of the result has the leading batch axis ``B``.
 
-    ``template`` is one ``(r, r)`` patch or a stack ``(k, r, r)``: then the summed squared error
-    against all of them is minimised (their Hessians and gradients add), which puts the answer
-    between the templates' own optima, each weighted by its texture.
-    ``window`` (odd, at most ``r - 2``: the template gradient uses central differences) is the
-    side of the compared central window; ``sigma`` > 0 weights it by a Gaussian (px), 0 uniformly.
-    ``gain`` normalises each window to unit contrast (else only the mean is removed); ``eps`` is
-    the contrast floor of that normalisation, in intensity units of the inputs.  ``min_eig``
-    (normalised-intensity^2 per px^2, per window pixel and template) is the texture test of
-    Shi-Tomasi/KLT.  The offset is kept within ``+-(r - window) / 2`` so every sample stays inside
-    ``patch``.
+    With ``k > 1`` the summed squared error against all templates is minimised (their Hessians
+    and gradients add), which puts the answer between the templates' own optima, each weighted by
+    its texture.  ``window`` (odd, at most ``r - 2``: the template gradient uses central
+    differences) is the side of the compared central window; ``sigma`` > 0 weights it by a
+    Gaussian (px), 0 uniformly.  ``gain`` normalises each window to unit contrast (else only the
+    mean is removed); ``eps`` is the contrast floor of that normalisation, in intensity units of
+    the inputs.  ``min_eig`` (normalised-intensity^2 per px^2, per window pixel and template) is
+    the texture test of Shi-Tomasi/KLT.  The offset is kept within ``+-(r - window) / 2`` so every
+    sample stays inside ``patch``.
+
+    Written on whole batches (no vmap of a per-patch loop): the per-patch form ran ~5x slower on
+    XLA:CPU for the tracker's 150 tracks.
     """
+    if patch.ndim != 3 or template.ndim != 4 or template.shape[0] != patch.shape[0] or \
+            template.shape[-2:] != patch.shape[-2:] or patch.shape[-1] != patch.shape[-2]:
+        raise ValueError(f"lk_align_batch: template must be (B, k, r, r) and patch (B, r, r), got {template.shape}, {patch.shape}")
     r = patch.shape[-1]
-    if patch.shape != (r, r) or template.shape[-2:] != (r, r) or template.ndim not in (2, 3):
-        raise ValueError(f"lk_align: template must be (r, r) or (k, r, r) and patch (r, r), got {template.shape}, {patch.shape}")
     if window % 2 == 0 or window < 3 or window > r - 2:
         raise ValueError(f"lk_align: window must be odd, >= 3 and <= r - 2 = {r - 2}, got {window}")
-    templates = template.reshape((-1, r, r))
-    k = templates.shape[0]
+    k = template.shape[1]
     dtype = template.dtype
-    h, hw = (r - 1) // 2, (window - 1) // 2
-    limit = float(h - hw)
-    g2 = _window_weights(window, sigma, dtype)
-    g = g2[None]  # broadcast over the templates
-    grid = patch_offsets(window, dtype) + h  # window sample positions in patch pixels
+    lo = (r - window) // 2
+    limit = float(lo)
+    g = _window_weights(window, sigma, dtype)
+    def wsum(v):  # weighted sum over the window
+        return jnp.sum(g.reshape((1,) * (v.ndim - 2) + g.shape) * v, axis=(-2, -1))
 
     # Template windows and their central-difference gradients, normalised like the samples will be.
-    lo, hi = h - hw, h + hw + 1
-    t_raw = templates[:, lo:hi, lo:hi]
-    mean_t = jnp.sum(g * t_raw, axis=(-2, -1), keepdims=True)
+    c, c_left, c_right = slice(lo, lo + window), slice(lo - 1, lo + window - 1), slice(lo + 1, lo + window + 1)
+    t_raw = template[:, :, c, c]
+    mean_t = wsum(t_raw)[..., None, None]
     if gain:
-        scale_t = jnp.sqrt(jnp.sum(g * (t_raw - mean_t) ** 2, axis=(-2, -1), keepdims=True) + eps * eps)
+        scale_t = jnp.sqrt(wsum((t_raw - mean_t) ** 2) + eps * eps)[..., None, None]
     else:
-        scale_t = jnp.ones((k, 1, 1), dtype)
+        scale_t = jnp.ones_like(mean_t)
     t = (t_raw - mean_t) / scale_t
-    gx = 0.5 * (templates[:, lo:hi, lo + 1 : hi + 1] - templates[:, lo:hi, lo - 1 : hi - 1]) / scale_t
-    gy = 0.5 * (templates[:, lo + 1 : hi + 1, lo:hi] - templates[:, lo - 1 : hi - 1, lo:hi]) / scale_t
-    hxx, hxy, hyy = jnp.sum(g * gx * gx), jnp.sum(g * gx * gy), jnp.sum(g * gy * gy)
-    hessian = jnp.array([[hxx, hxy], [hxy, hyy]])
+    gx = 0.5 * (template[:, :, c, c_right] - template[:, :, c, c_left]) / scale_t
+    gy = 0.5 * (template[:, :, c_right, c] - template[:, :, c_left, c]) / scale_t
+    hxx, hxy, hyy = (wsum(a * b).sum(1) for a, b in ((gx, gx), (gx, gy), (gy, gy)))
     det = hxx * hyy - hxy * hxy
-    tr = hxx + hyy
-    min_eigval = 0.5 * (tr - jnp.sqrt(jnp.maximum((hxx - hyy) ** 2 + 4 * hxy * hxy, 0.0)))
+    min_eigval = 0.5 * (hxx + hyy - jnp.sqrt(jnp.maximum((hxx - hyy) ** 2 + 4 * hxy * hxy, 0.0)))
     textured = min_eigval >= min_eig * k
     safe_det = jnp.where(textured, det, 1.0)
+    wgx, wgy = g[None, None] * gx, g[None, None] * gy
 
     def residual(offset):
-        s, _ = bilinear_sample(patch, grid + offset[None, None, :], mode="edge")
-        return _normalise(s, g2, gain, eps)[None] - t
+        s = shifted_window(patch, offset, window)
+        s = s - wsum(s)[:, None, None]
+        if gain:
+            s = s / jnp.sqrt(wsum(s * s) + eps * eps)[:, None, None]
+        return s[:, None] - t
 
-    def body(offset, _):
+    cost_of = lambda res: wsum(res * res).sum(1) / k  # noqa: E731
+    start = jnp.clip(offset0, -limit, limit)
+    offset, cost0 = start, None
+    # A Python loop: a handful of iterations, and XLA fuses across them (a scan did not help).
+    for _ in range(iterations):
         res = residual(offset)
-        bx, by = jnp.sum(g * gx * res), jnp.sum(g * gy * res)
+        if cost0 is None:
+            cost0 = cost_of(res)
+        bx, by = jnp.sum(wgx * res, axis=(1, 2, 3)), jnp.sum(wgy * res, axis=(1, 2, 3))
         # 2x2 solve in closed form (the Hessian is fixed: inverse compositional).
         dx = (hyy * bx - hxy * by) / safe_det
         dy = (hxx * by - hxy * bx) / safe_det
-        return jnp.clip(offset - jnp.stack([dx, dy]), -limit, limit), None
-
-    start = jnp.clip(offset0, -limit, limit)
-    offset, _ = jax.lax.scan(body, start, None, length=iterations)
-    cost0 = jnp.sum(g * residual(start) ** 2) / k
-    cost = jnp.sum(g * residual(offset) ** 2) / k
-    inside = jnp.all(jnp.abs(offset0) <= limit)
+        offset = jnp.clip(offset - jnp.stack([dx, dy], -1), -limit, limit)
+    cost = cost_of(residual(offset))
+    if cost0 is None:
+        cost0 = cost
+    inside = jnp.all(jnp.abs(offset0) <= limit, axis=-1)
     accepted = textured & inside & (cost <= cost0)
+    hessian = jnp.stack([jnp.stack([hxx, hxy], -1), jnp.stack([hxy, hyy], -1)], -2)
     return LKResult(
-        offset=jnp.where(accepted, offset, offset0),
+        offset=jnp.where(accepted[:, None], offset, offset0),
         hessian=hessian,
         cost=jnp.where(accepted, cost, cost0),
         accepted=accepted,

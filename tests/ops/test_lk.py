@@ -142,3 +142,22 @@ def test_bad_window_is_refused(window):
     t = jnp.zeros((R, R), jnp.float32)
     with pytest.raises(ValueError, match="window"):
         lk_align(t, t, jnp.zeros(2), window=window)
+
+
+def test_shifted_window_is_bilinear_sampling(rng):
+    """The block-slice sampler of the LK loop equals ``bilinear_sample`` on the shifted grid,
+    including offsets at the edges of its range (where the upper tap takes weight 1)."""
+    from kltnet_jax.ops import bilinear_sample, shifted_window
+    from kltnet_jax.ops._patches import patch_offsets
+
+    r, w = 31, 21
+    lo = (r - w) // 2
+    patches = jnp.asarray(rng.uniform(size=(9, r, r)).astype(np.float32))
+    offsets = jnp.asarray(np.concatenate([
+        rng.uniform(-lo, lo, size=(5, 2)), [[lo, lo], [-lo, -lo], [lo, -lo], [0.0, 0.0]],
+    ]).astype(np.float32))
+    got = shifted_window(patches, offsets, w)
+    grid = patch_offsets(w) + (r - 1) // 2
+    want = jnp.stack([bilinear_sample(p, grid + o[None, None], mode="edge")[0] for p, o in zip(patches, offsets)])
+    np.testing.assert_allclose(got, want, atol=2e-6)
+    np.testing.assert_array_equal(got[-1], patches[-1][lo:lo + w, lo:lo + w])  # zero shift: the window itself

@@ -32,11 +32,17 @@ def test_bench_all_other_sections_quick(tmp_path, capsys):
     rows = {(r["section"], r["name"]): r for r in payload["rows"]}
     assert {r["section"] for r in payload["rows"]} == {"tracker", "flow", "data_gen", "training", "profile"}
     assert all(r["device"] and r["backend"] == payload["info"]["backend"] for r in payload["rows"])
-    for key in [("tracker", "kltnet_ms_per_frame"), ("tracker", "refiner_ms"), ("flow", "tracker_pair_ms"),
+    for key in [("tracker", "kltnet_ms_per_frame_25"), ("tracker", "kltnet_ms_per_frame_50"),
+                ("tracker", "opencv_klt_ms_per_frame_50"), ("tracker", "first_call_s_cold"), ("tracker", "peak_rss_mb"),
+                ("tracker", "refiner_ms"), ("flow", "tracker_pair_ms"),
                 ("training", "stage1_pairs_per_s_float32"), ("training", "stage2_tracks_per_s_float32"),
                 ("training", "stage2_step_memory_MB_float32"), ("training", "stage2_fit_ms_per_step_prefetch2"),
                 ("profile", "tracker_device_step"), ("profile", "stage2_loss_forward_backward")]:
         assert rows[key]["value"] > 0, key
+    # A second fresh process loads every program of the first call from the cache the first filled.
+    assert rows[("tracker", "first_call_compiled_warm")]["value"] == 0
+    r = rows[("tracker", "kltnet_ms_per_frame_50")]
+    assert r["ratio"] == pytest.approx(r["value"] / rows[("tracker", "opencv_klt_ms_per_frame_50")]["value"])
     r = rows[("training", "stage2_fit_ms_per_step_prefetch2")]
     assert r["ratio"] == pytest.approx(r["value"] / rows[("training", "stage2_fit_ms_per_step_prefetch0")]["value"])
     text = capsys.readouterr().out

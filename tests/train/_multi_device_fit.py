@@ -41,19 +41,25 @@ def main(root: Path) -> None:
     data = root / "data"
     dg.write_dataset(data, dg.preset("debug", sequences=2, frames=8), "debug")
     steps = 3
+    # Adam's eps above the float noise of the gradients: with the default 1e-8, a parameter whose
+    # true gradient is ~0 (pure reduction-order noise, ~1e-8) gets a full-size update of random
+    # size and sign, and the 1- and 4-device parameters differ by O(lr) there for no fault of
+    # the data-parallel step (seen on one CI host: 5.5e-5 vs 1.7e-5).  Real gradients (>> 1e-4)
+    # still move their parameters by ~lr per step.
+    optim = OptimConfig(total_steps=steps, lr=1e-3, warmup_steps=0, eps=1e-4)
     out = {"device_count": jax.device_count()}
     for n in (1, jax.device_count()):
         loop = LoopConfig(num_devices=n, progress=False, checkpoint_every=steps)
         flow = FlowTrainConfig(
             data=data, workdir=root / f"flow_{n}", model=TINY_FLOW, batch_size=4,
             augment=dataclasses.replace(FlowTrainConfig().augment, crop_size=(64, 96)),
-            optim=OptimConfig(total_steps=steps, lr=1e-3, warmup_steps=0), loop=loop,
+            optim=optim, loop=loop,
         )
         out[f"flow_{n}"] = summary(train_flow(flow), flow.workdir)
         ref = RefinerTrainConfig(
             data=data, workdir=root / f"refiner_{n}", seq_len=8, tracks_per_sequence=8, sequences_per_step=4,
             min_parallax_deg=0.3, median_sequences=1,
-            optim=OptimConfig(total_steps=steps, lr=1e-3, warmup_steps=0), loop=loop,
+            optim=optim, loop=loop,
         )
         out[f"refiner_{n}"] = summary(train_refiner(ref, flow_fn=zero_flow, flow_id="zero"), ref.workdir)
     print("RESULT " + json.dumps(out))

@@ -86,7 +86,12 @@ def test_refiner_trains_in_bfloat16(dataset, tmp_path):
         assert np.all(np.isfinite(losses)), dtype
         assert losses[-5:].mean() < 0.6 * losses[:3].mean(), (dtype, losses[:3], losses[-5:])
     # bf16 learns about as well as float32 on the same batch.
-    assert results["bfloat16"][-5:].mean() < 1.5 * results["float32"][-5:].mean()
+    # bf16 computes the same training steps: the two loss curves agree while rounding has not yet
+    # compounded (measured within 6% over the first five steps on an AMD EPYC host).  Later the
+    # curves decorrelate (Adam overfitting one batch is chaotic): after 40 steps bf16 ended at 1.1x
+    # the float32 loss on one machine and 2.2x (0.46 vs 0.21, from 171) on another, so their end
+    # values are no test of the compute path; both must still converge (above).
+    np.testing.assert_allclose(results["bfloat16"][:5], results["float32"][:5], rtol=0.1)
 
 
 def test_flow_trains_in_bfloat16(dataset):
@@ -102,4 +107,9 @@ def test_flow_trains_in_bfloat16(dataset):
     for dtype, losses in results.items():
         assert np.all(np.isfinite(losses)), dtype
         assert losses[-5:].mean() < 0.7 * losses[:3].mean(), (dtype, losses[:3], losses[-5:])
-    assert results["bfloat16"][-5:].mean() < 1.5 * results["float32"][-5:].mean()
+    # bf16 computes the same training steps: the two loss curves agree while rounding has not yet
+    # compounded (measured within 6% over the first five steps on an AMD EPYC host).  Later the
+    # curves decorrelate (Adam overfitting one batch is chaotic): after 40 steps bf16 ended at 1.1x
+    # the float32 loss on one machine and 2.2x (0.46 vs 0.21, from 171) on another, so their end
+    # values are no test of the compute path; both must still converge (above).
+    np.testing.assert_allclose(results["bfloat16"][:5], results["float32"][:5], rtol=0.1)

@@ -57,6 +57,24 @@ def observation_valid(u: Unrolled, median_scale: float, min_scale: float) -> jax
     return u.patch_valid & u.refined_inside & (u.scale / median_scale >= min_scale)
 
 
+def detect_features(
+    gray_u8: np.ndarray, existing: np.ndarray, n: int, *, min_distance: int = 30, quality_level: float = 0.01,
+    margin: int = 0,
+) -> np.ndarray:
+    """Up to ``n`` GFTT features ``(M, 2)`` at least ``min_distance`` px from the ``existing``
+    points ``(K, 2)`` and ``margin`` px from the border (VINS-Mono's refill: a mask of discs)."""
+    if n <= 0:
+        return np.zeros((0, 2), np.float32)
+    H, W = gray_u8.shape
+    mask = np.full((H, W), 255, np.uint8)
+    if margin > 0:
+        mask[:margin], mask[-margin:], mask[:, :margin], mask[:, -margin:] = 0, 0, 0, 0
+    for x, y in existing:
+        cv2.circle(mask, (int(round(x)), int(round(y))), min_distance, 0, -1)
+    pts = cv2.goodFeaturesToTrack(gray_u8, n, quality_level, min_distance, mask=mask)
+    return np.zeros((0, 2), np.float32) if pts is None else pts.reshape(-1, 2).astype(np.float32)
+
+
 def _check_frames(frames: np.ndarray, single: bool = False) -> np.ndarray:
     frames = np.asarray(frames)
     if frames.dtype != np.uint8:
@@ -247,7 +265,8 @@ class Tracker:
             outs = []
             for frame in frames[1:]:  # dispatched asynchronously: one fetch at the end
                 arrays, Wn = self._step(self._fparams, self.refiner_params, arrays, jax.device_put(frame))
-                outs.append((arrays[4], arrays[7], Wn))
+                st = TrackerState(*arrays, next_id=0, frame_index=0)
+                outs.append((st.positions, st.alive, Wn))
             pos, ok, Wn = (np.stack(x)[:, :P] for x in zip(*jax.device_get(outs)))
             tracks[1:], valid[1:], weights[1:] = pos, ok, Wn
         return TrackResult(tracks=tracks, valid=valid, weights=weights)
@@ -256,16 +275,8 @@ class Tracker:
     # online
 
     def _detect(self, gray_u8: np.ndarray, positions: np.ndarray, alive: np.ndarray, n: int) -> np.ndarray:
-        if n <= 0:
-            return np.zeros((0, 2), np.float32)
-        H, W = gray_u8.shape
-        mask = np.full((H, W), 255, np.uint8)
-        margin = (self.patch_size - 1) // 2 + 1
-        mask[:margin], mask[-margin:], mask[:, :margin], mask[:, -margin:] = 0, 0, 0, 0
-        for x, y in positions[alive]:
-            cv2.circle(mask, (int(round(x)), int(round(y))), self.config.min_distance, 0, -1)
-        pts = cv2.goodFeaturesToTrack(gray_u8, n, self.config.quality_level, self.config.min_distance, mask=mask)
-        return np.zeros((0, 2), np.float32) if pts is None else pts.reshape(-1, 2).astype(np.float32)
+        return detect_features(gray_u8, positions[alive], n, min_distance=self.config.min_distance,
+                               quality_level=self.config.quality_level, margin=(self.patch_size - 1) // 2 + 1)
 
     def _fill(self, state: TrackerState, host: dict[str, np.ndarray], frame_u8: np.ndarray) -> tuple[TrackerState, dict[str, np.ndarray], np.ndarray]:
         """Detect features in the free slots (GFTT on the host) and start them on the device.

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import data_gen as dg
+from kltnet_jax._compile_cache import compile_counts
 from kltnet_jax.models import CoarseFlowConfig, RefinerConfig, init_coarse_flow, init_refiner
 from kltnet_jax.pretrained import FlowPredictor
 from kltnet_jax.tracker import Tracker, TrackerConfig
@@ -39,34 +40,27 @@ def long_sequence():
     return dg.generate_sequence(cfg, seed=4)
 
 
-class _CompileCounter:
-    """Counts XLA backend compilations (every jit cache miss that reaches the compiler)."""
-
-    def __init__(self):
-        self.n = 0
-        jax.monitoring.register_event_duration_secs_listener(self._on)
-
-    def _on(self, event, duration, **kw):
-        if event == "/jax/core/compile/backend_compile_duration":
-            self.n += 1
+def _compiled() -> int:
+    # XLA compilations so far (the suite runs with the persistent cache off: every one is real).
+    return compile_counts()["compiled"]
 
 
-_COMPILES = _CompileCounter()
+_compiled()  # start counting at import
 
 
 def test_offline_track_compiles_once_for_every_length(long_sequence):
     tracker = _random_tracker()
     p0 = np.array([[40.0, 40.0], [80.0, 60.0], [120.0, 80.0]], np.float32)
     tracker.track(long_sequence.frames[:5], p0)
-    before = _COMPILES.n
+    before = _compiled()
     for T in (17, 48):
         res = tracker.track(long_sequence.frames[:T], p0)
         assert res.tracks.shape == (T, 3, 2)
-    assert _COMPILES.n == before, f"{_COMPILES.n - before} compilations for new sequence lengths"
+    assert _compiled() == before, f"{_compiled() - before} compilations for new sequence lengths"
     assert tracker._step._cache_size() == 1
     # A few more points fill the same 32-slot bucket: still no compilation.
     tracker.track(long_sequence.frames[:5], np.concatenate([p0, p0 + 3.0]))
-    assert _COMPILES.n == before
+    assert _compiled() == before
 
 
 def test_online_without_redetection_equals_offline(long_sequence):

@@ -80,7 +80,10 @@ def _time_offline(tracker, frames, n: int) -> float:
 
 def _time_klt(frames, n: int, min_distance: int = 30) -> float:
     """OpenCV pyramidal LK between consecutive frames, with VINS-Mono's front-end loop: track,
-    drop lost points, refill to ``n`` with GFTT away from the survivors."""
+    drop lost points, refill to ``n`` with GFTT away from the survivors (the tracker's own
+    ``detect_features``)."""
+    from kltnet_jax.tracker import detect_features
+
     gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]
     p = cv2.goodFeaturesToTrack(gray[0], n, 0.01, min_distance).reshape(-1, 2).astype(np.float32)
     t0 = time.perf_counter()
@@ -91,12 +94,7 @@ def _time_klt(frames, n: int, min_distance: int = 30) -> float:
         keep = (st.ravel() == 1) & (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
         p = p1[keep]
         if len(p) < n:
-            mask = np.full(b.shape, 255, np.uint8)
-            for x, y in p:
-                cv2.circle(mask, (int(round(x)), int(round(y))), min_distance, 0, -1)
-            new = cv2.goodFeaturesToTrack(b, n - len(p), 0.01, min_distance, mask=mask)
-            if new is not None:
-                p = np.concatenate([p, new.reshape(-1, 2).astype(np.float32)])
+            p = np.concatenate([p, detect_features(b, p, n - len(p), min_distance=min_distance)])
     return 1e3 * (time.perf_counter() - t0) / (len(frames) - 2)
 
 

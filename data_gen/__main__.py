@@ -1,4 +1,4 @@
-"""``python -m data_gen --out DIR --sequences N --frames T --seed S [--preset P] [--verify]``."""
+"""``python -m data_gen --out DIR --sequences N --frames T --seed S [--preset P] [--format F] [--verify]``."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ from typing import Literal
 
 import tyro
 
+from .euroc_write import write_euroc_dataset
 from .presets import preset
 from .storage import DatasetError, verify_dataset, write_dataset
 
@@ -19,8 +20,13 @@ class Args:
 
     out: Path
     """Dataset directory (created; a rerun resumes and skips finished sequences)."""
-    preset: Literal["train", "train_mix", "eval", "eval_fast", "lowtex", "train_lowtex", "debug"] = "train"
+    preset: Literal["train", "train_mix", "eval", "eval_fast", "lowtex", "train_lowtex", "vio", "vio_fast",
+                    "vio_lowtex", "debug"] = "train"
     """Named configuration (see data_gen/presets.py)."""
+    format: Literal["native", "euroc"] = "native"
+    """On-disk layout: ``native`` (data_gen/storage.py) or ``euroc`` (EuRoC ASL ``mav0/`` with a simulated
+    IMU per sequence, plus depth and GT tracks in ``kltnet_extra/``; presets without an IMU get the
+    default ImuConfig)."""
     sequences: int | None = None
     """Number of sequences (default: the preset's)."""
     frames: int | None = None
@@ -52,7 +58,8 @@ def main(argv: list[str] | None = None) -> int:
             bar.update(done - bar.n)
 
         try:
-            write_dataset(args.out, cfg, preset=args.preset, progress=progress)
+            write = write_euroc_dataset if args.format == "euroc" else write_dataset
+            write(args.out, cfg, preset=args.preset, progress=progress)
         except DatasetError as e:
             print(f"error: {e}", file=sys.stderr)
             return 1

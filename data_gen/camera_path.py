@@ -91,6 +91,56 @@ class CameraPath:
         return make_pose(R, self.positions(tau))
 
 
+def limit_speed(
+    dense: np.ndarray, arc: np.ndarray, per_frame: np.ndarray, max_accel: float
+) -> np.ndarray:
+    """Per-frame travel ``(T,)`` no faster than ``per_frame`` whose accelerations stay below ``max_accel``.
+
+    ``dense (M, 3)`` is the path with cumulative arc length ``arc (M,)``.  The speed limit along the
+    arc is ``min(nominal, sqrt(max_accel / curvature))`` (centripetal bound), then a backward and a
+    forward pass bound the change of ``v^2`` between samples by ``2 max_accel ds`` (along-path
+    bound); integrating ``ds / v`` gives the arc length reached at every frame.  Units are metres
+    and frames.  No randomness is drawn.
+    """
+    seg = np.diff(dense, axis=0)
+    length = np.linalg.norm(seg, axis=1)
+    unit = seg / np.maximum(length, 1e-12)[:, None]
+    turn = np.arccos(np.clip(np.einsum("ij,ij->i", unit[:-1], unit[1:]), -1.0, 1.0))
+    curvature = np.zeros(len(dense))
+    curvature[1:-1] = turn / np.maximum(0.5 * (length[:-1] + length[1:]), 1e-12)
+    frames = len(per_frame)
+    travelled = np.concatenate([[0.0], np.cumsum(per_frame[:-1])])
+    v = np.minimum(np.interp(arc, travelled, per_frame), np.sqrt(max_accel / np.maximum(curvature, 1e-12)))
+    ds = np.diff(arc)
+    for i in range(len(v) - 2, -1, -1):
+        v[i] = min(v[i], np.sqrt(v[i + 1] ** 2 + 2 * max_accel * ds[i]))
+    for i in range(len(v) - 1):
+        v[i + 1] = min(v[i + 1], np.sqrt(v[i] ** 2 + 2 * max_accel * ds[i]))
+    # Time (frames) to reach each arc sample at the trapezoid-average speed; the camera stops at the
+    # end of the arc if it would get there early.
+    t = np.concatenate([[0.0], np.cumsum(ds / np.maximum(0.5 * (v[:-1] + v[1:]), 1e-9))])
+    s = np.interp(np.arange(frames, dtype=np.float64), t, arc)
+    return np.append(np.diff(s), s[-1] - s[-2] if frames > 1 else 0.0)
+
+
+def limit_yaw_steps(dirs: np.ndarray, max_turn: float) -> np.ndarray:
+    """Viewing directions ``(K, 3)`` whose yaw changes by at most ``max_turn`` (radians) per knot.
+
+    Each knot's yaw is pulled towards the (already limited) previous knot's; horizontal length and
+    height of every direction are kept.
+    """
+    out = dirs.copy()
+    for k in range(1, len(out)):
+        prev = np.arctan2(out[k - 1, 1], out[k - 1, 0])
+        yaw = np.arctan2(out[k, 1], out[k, 0])
+        step = (yaw - prev + np.pi) % (2 * np.pi) - np.pi
+        if abs(step) > max_turn:
+            yaw = prev + np.sign(step) * max_turn
+            horiz = np.linalg.norm(out[k, :2])
+            out[k, :2] = horiz * np.array([np.cos(yaw), np.sin(yaw)])
+    return out
+
+
 def random_path(
     cfg: CameraConfig, frames: int, motion: str, lo: np.ndarray, hi: np.ndarray, rng: np.random.Generator
 ) -> CameraPath:
@@ -118,6 +168,8 @@ def random_path(
         ctrl.append(nxt)
     dense = np.clip(catmull_rom(np.asarray(ctrl), 50), lo, hi)
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
+    if cfg.max_accel is not None:
+        per_frame = limit_speed(dense, arc, per_frame, cfg.max_accel)
 
     n_knots = 3 if slow else max(3, frames // cfg.look_interval + 2)
     travelled = np.concatenate([[0.0], np.cumsum(per_frame[:-1])])
@@ -135,6 +187,8 @@ def random_path(
         d[2] = np.clip(d[2], -0.45 * horiz, 0.45 * horiz)  # pitch within about +-24 degrees
         dirs.append(d / np.linalg.norm(d))
     dirs = np.asarray(dirs)
+    if cfg.max_view_turn_deg is not None:
+        dirs = limit_yaw_steps(dirs, np.deg2rad(cfg.max_view_turn_deg))
 
     amp = np.deg2rad(cfg.rotation_noise) * (0.3 if slow else 1.0) * rng.uniform(0.3, 1.0, 3)
     amp[2] *= 0.5  # roll stays smaller than pitch/yaw, as for a hand-held or robot camera

@@ -1,4 +1,4 @@
-"""Frozen configuration dataclasses for scenes, camera paths, photometry, rendering and GT tracks.
+"""Frozen configuration dataclasses for scenes, camera paths, photometry, rendering, IMU and GT tracks.
 
 Every quantity that shapes the generated data lives here (no magic numbers in the generators), so a
 dataset is fully described by its :class:`DatasetConfig` plus a seed; the manifest stores both.
@@ -80,6 +80,15 @@ class CameraConfig:
     """Length of a rapid-rotation burst (frames)."""
     wall_margin: float = 0.6
     """Minimum distance of the camera from the enclosing walls."""
+    max_accel: float | None = None
+    """If set, the speed along the path is lowered where it curves so that neither the centripetal
+    nor the along-path acceleration exceeds this (metres per frame^2; 0.005 = 2 m/s^2 at 20 Hz):
+    the camera slows into sharp turns and cusps instead of reversing at full speed, as a carried
+    camera does.  None keeps the original constant-wobble speed (and the original presets' data)."""
+    max_view_turn_deg: float | None = None
+    """If set, consecutive viewing-direction knots differ by at most this yaw angle (degrees), so the
+    interpolated direction never swings through the vertical (a near-instant half turn).  None
+    keeps the original knots."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,6 +137,51 @@ class RenderConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class ImuConfig:
+    """A simulated IMU rigidly attached to the camera, and the C2 trajectory it needs.
+
+    With an ImuConfig the sequence's camera poses come from a C2 spline through the random camera
+    path (:mod:`data_gen.trajectory`) instead of the path itself, so images, depth, GT tracks and the
+    IMU samples all describe one motion.  The IMU (body) frame is the camera frame turned by a small
+    mounting rotation and shifted by a few centimetres (``T_imu_cam`` below): its axes are nearly the
+    camera's (x right, y down, z forward), so a level camera at rest reads an accelerometer
+    specific force of about ``(0, -9.81, 0)``.  Camera and IMU clocks agree (time offset 0).
+    Noise densities default to EuRoC's ADIS16448 values (continuous time).
+    """
+
+    camera_rate_hz: float = 20.0
+    """Camera frame rate; the frame period is rounded to whole nanoseconds."""
+    rate_hz: float = 200.0
+    """IMU sample rate; the sample period is rounded to whole nanoseconds."""
+    knot_spacing: float = 0.05
+    """Target spacing (seconds) of the spline's knots (adjusted so knots hit the first and last
+    frame); the camera path is sampled there for the control poses."""
+    cam_rotvec_deg: tuple[float, float, float] = (1.0, -2.0, 0.5)
+    """Rotation of ``T_imu_cam`` (camera-to-IMU) as a rotation vector in degrees: a mounting error."""
+    cam_translation: tuple[float, float, float] = (0.05, -0.01, 0.02)
+    """Translation of ``T_imu_cam``: the camera centre in the IMU frame (metres)."""
+    gravity: float = 9.81
+    """Magnitude of gravity (m/s^2); it points along world -z (the world is z-up)."""
+    gyro_noise_density: float = 1.7e-4
+    """Gyroscope white noise (rad/s/sqrt(Hz)); discrete std ``density * sqrt(rate_hz)``."""
+    accel_noise_density: float = 2.0e-3
+    """Accelerometer white noise (m/s^2/sqrt(Hz)); discrete std ``density * sqrt(rate_hz)``."""
+    gyro_random_walk: float = 1.9e-5
+    """Gyroscope bias random walk (rad/s^2/sqrt(Hz)); per-sample step std ``walk / sqrt(rate_hz)``."""
+    accel_random_walk: float = 3.0e-3
+    """Accelerometer bias random walk (m/s^3/sqrt(Hz)); per-sample step std ``walk / sqrt(rate_hz)``."""
+    gyro_bias_sigma: float = 5e-3
+    """Standard deviation (rad/s, per axis) of the gyroscope bias at the first sample."""
+    accel_bias_sigma: float = 5e-2
+    """Standard deviation (m/s^2, per axis) of the accelerometer bias at the first sample."""
+    noise_seed: int = 0
+    """Selects the noise and bias draws, independently of the scene seed: changing it redraws the
+    IMU noise of a sequence and leaves its images untouched."""
+    start_time_ns: int = 1_600_000_000_000_000_000
+    """Timestamp of the first frame and IMU sample (nanoseconds, EuRoC-style epoch time)."""
+
+
+@dataclasses.dataclass(frozen=True)
 class SequenceConfig:
     """One rendered RGB-D + pose sequence."""
 
@@ -141,6 +195,9 @@ class SequenceConfig:
     """Illumination, noise and blur settings."""
     render: RenderConfig = RenderConfig()
     """Resolution and anti-aliasing."""
+    imu: ImuConfig | None = None
+    """A simulated IMU (and the C2 spline trajectory it implies); None renders along the camera path
+    itself, as every preset made before the IMU existed does (their data stay bit-identical)."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import dataclasses
 
-from .config import CameraConfig, DatasetConfig, PhotometricConfig, RenderConfig, SceneConfig, SequenceConfig
+from .config import (
+    CameraConfig, DatasetConfig, ImuConfig, PhotometricConfig, RenderConfig, SceneConfig, SequenceConfig,
+)
 
 _EVAL_SCENE = SceneConfig(texture_split="eval")
 _EVAL_CAMERA = CameraConfig(motions=("smooth", "slow"), speed=(0.005, 0.015), rotation_noise=2.0, look_interval=60)
@@ -13,6 +15,15 @@ _EVAL_CAMERA = CameraConfig(motions=("smooth", "slow"), speed=(0.005, 0.015), ro
 # instead of only fast motion: translation 0.5-5 cm/frame ('slow' paths 0.2-1.2 cm).
 _MIX_CAMERA = CameraConfig(motions=("smooth", "slow", "rotation_burst"), speed=(0.005, 0.05), slow_speed=(0.002, 0.012))
 _LOWTEX = dict(low_texture=True, layouts=("corridor",), n_panels=(0, 1), n_boxes=(0, 1))
+# Visual-inertial: handheld walking (0.3-0.8 m/s at 20 Hz, a new viewing direction every 1.5 s),
+# slowing into turns (max_accel 0.005 m/frame^2 = 2 m/s^2 at 20 Hz) and never whipping through the
+# vertical (max_view_turn_deg); at these limits the IMU sees peaks of about 3 m/s^2 and 1.5 rad/s.
+_VIO_CAMERA = CameraConfig(motions=("smooth",), speed=(0.015, 0.04), look_interval=30, max_accel=0.005,
+                           max_view_turn_deg=60.0)
+# Fast: the training speeds (0.4-1.6 m/s) with rapid-rotation bursts (peaks of 5-7 m/s^2 and 3-5 rad/s).
+_VIO_FAST_CAMERA = CameraConfig(motions=("rotation_burst",), max_accel=0.0125, max_view_turn_deg=60.0)
+# 20 Hz camera, 200 Hz IMU, 19.95 s per sequence; blur centred on every frame's time, ends included.
+_VIO = dict(frames=400, imu=ImuConfig(), photometric=PhotometricConfig(blur_ends="shrink"))
 
 PRESETS: dict[str, DatasetConfig] = {
     # Stage-2 training: many short sequences (the paper trains the refiner on 24-frame clips);
@@ -38,6 +49,18 @@ PRESETS: dict[str, DatasetConfig] = {
     # Low-texture corridors for training (training textures).
     "train_lowtex": DatasetConfig(
         SequenceConfig(frames=24, scene=SceneConfig(**_LOWTEX)), sequences=200, seed_salt=4,
+    ),
+    # Visual-inertial evaluation in the EuRoC layout (``--format euroc``): 640x480 at 20 Hz, 200 Hz IMU,
+    # ~20 s of handheld motion, held-out textures.
+    "vio": DatasetConfig(SequenceConfig(scene=_EVAL_SCENE, camera=_VIO_CAMERA, **_VIO), sequences=5, seed_salt=8),
+    # ... with fast motion and rapid-rotation bursts.
+    "vio_fast": DatasetConfig(
+        SequenceConfig(scene=_EVAL_SCENE, camera=_VIO_FAST_CAMERA, **_VIO), sequences=5, seed_salt=9,
+    ),
+    # ... in low-texture corridors.
+    "vio_lowtex": DatasetConfig(
+        SequenceConfig(scene=SceneConfig(texture_split="eval", **_LOWTEX), camera=_VIO_CAMERA, **_VIO),
+        sequences=5, seed_salt=10,
     ),
     # A seconds-long smoke test.
     "debug": DatasetConfig(

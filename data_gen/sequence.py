@@ -12,6 +12,10 @@ from .config import SequenceConfig
 from .photometric import apply_photometry, draw_photometry
 from .render import Renderer
 from .scene import Scene, build_scene, enclosure
+from .trajectory import RigTrajectory, rig_trajectory
+
+Motion = cp.CameraPath | RigTrajectory
+"""A continuous trajectory with ``poses(tau) -> T_world_cam`` at frame times (what blur samples)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,12 +63,14 @@ def exposure_times(j: int, frames: int, exposure: float, samples: int, ends: str
 
 
 def render_sequence(
-    scene: Scene, K: np.ndarray, poses: "cp.CameraPath | np.ndarray", cfg: SequenceConfig, rng: np.random.Generator,
+    scene: Scene, K: np.ndarray, poses: "Motion | np.ndarray", cfg: SequenceConfig, rng: np.random.Generator,
 ) -> Sequence:
-    """Render ``scene`` along ``poses`` (a CameraPath, or ``(T, 4, 4)`` T_world_cam) with photometry."""
-    T = cfg.frames if isinstance(poses, cp.CameraPath) else len(poses)
+    """Render ``scene`` along ``poses`` (a CameraPath or RigTrajectory, or ``(T, 4, 4)`` T_world_cam)
+    with photometry; motion blur needs a continuous trajectory."""
+    continuous = isinstance(poses, (cp.CameraPath, RigTrajectory))
+    T = cfg.frames if continuous else len(poses)
     tau = np.arange(T, dtype=np.float64)
-    T_world_cam = poses.poses(tau) if isinstance(poses, cp.CameraPath) else np.asarray(poses, np.float64)
+    T_world_cam = poses.poses(tau) if continuous else np.asarray(poses, np.float64)
     photo = draw_photometry(cfg.photometric, T, rng)
     renderer = Renderer(scene, cfg.render)
     H, W = cfg.render.height, cfg.render.width
@@ -73,7 +79,7 @@ def render_sequence(
     for j in range(T):
         rgb, d = renderer.render_device(K, T_world_cam[j])
         depth[j] = np.asarray(d)
-        if photo.blur and isinstance(poses, cp.CameraPath) and cfg.photometric.blur_samples > 1:
+        if photo.blur and continuous and cfg.photometric.blur_samples > 1:
             # Average sub-exposure renders around frame time j; GT stays at the frame's own pose.
             n = cfg.photometric.blur_samples
             times = exposure_times(j, T, photo.exposure, n, cfg.photometric.blur_ends)
@@ -83,14 +89,27 @@ def render_sequence(
 
 
 def generate_sequence(cfg: SequenceConfig, seed: "int | np.random.SeedSequence") -> Sequence:
-    """A random scene, camera path and photometry rendered into a Sequence; deterministic in ``seed``."""
+    """A random scene, camera path and photometry rendered into a Sequence; deterministic in ``seed``.
+
+    With ``cfg.imu`` the frames are rendered along the rig's C2 spline (:mod:`data_gen.trajectory`);
+    :func:`data_gen.visual_inertial.generate_vi_sequence` adds the IMU samples.
+    """
+    return generate_sequence_and_motion(cfg, seed)[0]
+
+
+def generate_sequence_and_motion(
+    cfg: SequenceConfig, seed: "int | np.random.SeedSequence"
+) -> tuple[Sequence, Motion]:
+    """:func:`generate_sequence` and the continuous trajectory it rendered along."""
     rng = np.random.default_rng(seed)
     layout = cfg.scene.layouts[int(rng.integers(len(cfg.scene.layouts)))]
     motion = cfg.camera.motions[int(rng.integers(len(cfg.camera.motions)))]
     extent = enclosure(cfg.scene, layout, rng)
     m = cfg.camera.wall_margin
     path = cp.random_path(cfg.camera, cfg.frames, motion, np.full(3, m), extent - m, rng)
-    dense_positions = path.poses(np.linspace(0, cfg.frames - 1, 4 * cfg.frames))[:, :3, 3]
+    # The spline draws no random numbers, so every other draw (scene, K, photometry) is unchanged.
+    traj = path if cfg.imu is None else rig_trajectory(path, cfg.imu)
+    dense_positions = traj.poses(np.linspace(0, cfg.frames - 1, 4 * cfg.frames))[:, :3, 3]
     scene = build_scene(cfg.scene, extent, dense_positions, rng)
     K = cp.intrinsics_for(cfg.render.width, cfg.render.height, rng.uniform(*cfg.camera.hfov))
-    return render_sequence(scene, K, path, cfg, rng)
+    return render_sequence(scene, K, traj, cfg, rng), traj

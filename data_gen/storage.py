@@ -15,6 +15,11 @@ Layout (one directory per sequence; every array is a plain ``.npy`` readable wit
     DIR/seq_00000/sequence.json     the sequence's seed and file checksums; written last, so its
                                     presence marks a complete sequence
 
+The EuRoC ASL layout (``python -m data_gen --format euroc``, :mod:`data_gen.euroc_write`) goes
+through the same resumable loop (:func:`generate_dataset`): each ``seq_XXXXX/`` then holds ``mav0/``
+and ``kltnet_extra/`` (the arrays above) beside its ``sequence.json``, and the manifest says
+``"layout": "euroc"`` (native manifests have no ``layout`` key).
+
 Pixel centres are at integer (x, y) = (column, row).  Dense GT flow is not stored: it is exact and
 cheap to recompute from depth + poses (:meth:`Dataset.flow_pair`).  Every file is written to a
 temporary name and renamed into place, so a crash never leaves a half-written file under a real
@@ -84,9 +89,42 @@ def sequence_seed(cfg: DatasetConfig, index: int) -> np.random.SeedSequence:
     return np.random.SeedSequence([cfg.seed, cfg.seed_salt, index])
 
 
+# Config fields added after format version 1, left out of the manifest while unset (None), so
+# datasets made before they existed keep byte-identical manifests and still resume.
+_LATER_FIELDS = (("sequence", "imu"), ("sequence", "camera", "max_accel"), ("sequence", "camera", "max_view_turn_deg"))
+
+
 def config_dict(cfg: DatasetConfig) -> dict:
     """JSON-normalised config (tuples become lists), as stored in the manifest."""
-    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+    d = json.loads(json.dumps(dataclasses.asdict(cfg)))
+    for *parents, name in _LATER_FIELDS:
+        node = d
+        for key in parents:
+            node = node[key]
+        if name in node and node[name] is None:
+            del node[name]
+    return d
+
+
+def write_arrays(out: Path, seq: Sequence, tracks: Tracks, prefix: str = "") -> dict[str, str]:
+    """Write the :data:`ARRAYS` (depth, K, poses, GT tracks) as ``out/prefix<name>.npy``.
+
+    Returns ``{relative path: sha256}`` with paths relative to ``out`` (``prefix`` included).
+    """
+    arrays = dict(depth=seq.depth.astype(np.float32), K=seq.K.astype(np.float64),
+                  T_world_cam=seq.T_world_cam.astype(np.float64), tracks=tracks.tracks,
+                  visible=tracks.visible, parallax=tracks.parallax, points_world=tracks.points_world)
+    files: dict[str, str] = {}
+    for name in ARRAYS:
+        rel = f"{prefix}{name}.npy"
+        files[rel] = atomic_write(out / rel, _npy_bytes(arrays[name]))
+    return files
+
+
+def write_record(out: Path, meta: dict, files: dict[str, str]) -> None:
+    """Write ``sequence.json`` (``meta`` plus the checksums): the marker of a finished sequence."""
+    record = dict(meta, files=files)
+    atomic_write(out / "sequence.json", (json.dumps(record, indent=1, sort_keys=True) + "\n").encode())
 
 
 def write_sequence(out: Path, seq: Sequence, tracks: Tracks, meta: dict) -> dict[str, str]:
@@ -95,13 +133,8 @@ def write_sequence(out: Path, seq: Sequence, tracks: Tracks, meta: dict) -> dict
     for j, frame in enumerate(seq.frames):
         rel = f"frames/{j:06d}.png"
         files[rel] = atomic_write(out / rel, _png_bytes(frame))
-    arrays = dict(depth=seq.depth.astype(np.float32), K=seq.K.astype(np.float64),
-                  T_world_cam=seq.T_world_cam.astype(np.float64), tracks=tracks.tracks,
-                  visible=tracks.visible, parallax=tracks.parallax, points_world=tracks.points_world)
-    for name in ARRAYS:
-        files[f"{name}.npy"] = atomic_write(out / f"{name}.npy", _npy_bytes(arrays[name]))
-    record = dict(meta, files=files)
-    atomic_write(out / "sequence.json", (json.dumps(record, indent=1, sort_keys=True) + "\n").encode())
+    files.update(write_arrays(out, seq, tracks))
+    write_record(out, meta, files)
     return files
 
 
@@ -129,11 +162,29 @@ def _read_manifest(root: Path) -> dict:
     return man
 
 
-def _write_manifest(root: Path, cfg: DatasetConfig, preset: str, records: list[dict]) -> None:
+NATIVE = "native"
+"""The layout described in this module's docstring (``manifest.json`` without a ``layout`` key)."""
+
+
+def _write_manifest(root: Path, cfg: DatasetConfig, preset: str, records: list[dict], layout: str) -> None:
     man = dict(format=FORMAT, format_version=FORMAT_VERSION, generator_version=GENERATOR_VERSION,
                preset=preset, seed=cfg.seed, config=config_dict(cfg), complete=len(records) == cfg.sequences,
                sequences=records)
+    if layout != NATIVE:
+        man["layout"] = layout  # absent = native, so native manifests keep their original bytes
     atomic_write(root / "manifest.json", (json.dumps(man, indent=1, sort_keys=True) + "\n").encode())
+
+
+SequenceWriter = Callable[[Path, DatasetConfig, np.random.SeedSequence, dict], dict[str, str]]
+"""``write(seq_dir, cfg, seed, meta) -> {relative path: sha256}``: generate one sequence and write
+it, ``sequence.json`` (via :func:`write_record`) last; may add entries to ``meta``."""
+
+
+def _write_native(seq_dir: Path, cfg: DatasetConfig, seed: np.random.SeedSequence, meta: dict) -> dict[str, str]:
+    seq = generate_sequence(cfg.sequence, seed)
+    tracks = compute_tracks(seq, cfg.tracks)
+    meta["tracks"] = int(tracks.points_world.shape[0])
+    return write_sequence(seq_dir, seq, tracks, meta)
 
 
 def write_dataset(
@@ -146,12 +197,23 @@ def write_dataset(
     other sequence directory is removed and regenerated.  A rerun with a different config fails.
     ``progress(done, total)`` is called after every sequence.
     """
+    return generate_dataset(root, cfg, _write_native, NATIVE, preset, progress)
+
+
+def generate_dataset(
+    root: str | Path, cfg: DatasetConfig, write: SequenceWriter, layout: str, preset: str = "custom",
+    progress: Callable[[int, int], None] | None = None,
+) -> list[str]:
+    """:func:`write_dataset` with any per-sequence layout (``write``), recorded in the manifest."""
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     if (root / "manifest.json").exists():
         man = _read_manifest(root)
         if man["config"] != config_dict(cfg):
             raise DatasetError(f"{root}: existing dataset was made with a different config; use a new --out")
+        if man.get("layout", NATIVE) != layout:
+            raise DatasetError(f"{root}: existing dataset has layout {man.get('layout', NATIVE)!r}, not "
+                               f"{layout!r}; use a new --out")
     records, names = [], []
     for i in range(cfg.sequences):
         name = f"seq_{i:05d}"
@@ -169,14 +231,11 @@ def write_dataset(
         if rec is None:
             if seq_dir.exists():
                 shutil.rmtree(seq_dir)  # an interrupted or damaged sequence is regenerated from scratch
-            seq = generate_sequence(cfg.sequence, seed)
-            tracks = compute_tracks(seq, cfg.tracks)
-            meta["tracks"] = int(tracks.points_world.shape[0])
-            files = write_sequence(seq_dir, seq, tracks, meta)
+            files = write(seq_dir, cfg, seed, meta)
             rec = dict(meta, files=files)
         records.append(rec)
         names.append(name)
-        _write_manifest(root, cfg, preset, records)
+        _write_manifest(root, cfg, preset, records, layout)
         if progress is not None:
             progress(i + 1, cfg.sequences)
     return names
@@ -258,7 +317,12 @@ def load_tracks(seq_dir: str | Path) -> Tracks:
     """The GT tracks of a sequence directory."""
     seq_dir = Path(seq_dir)
     _sequence_record(seq_dir)
-    a = {k: _load_npy(seq_dir / f"{k}.npy") for k in ("tracks", "visible", "parallax", "points_world")}
+    return load_track_arrays(seq_dir)
+
+
+def load_track_arrays(array_dir: Path) -> Tracks:
+    """The GT tracks stored by :func:`write_arrays` in ``array_dir`` (no completeness check)."""
+    a = {k: _load_npy(array_dir / f"{k}.npy") for k in ("tracks", "visible", "parallax", "points_world")}
     return Tracks(a["tracks"], a["visible"], a["parallax"], a["points_world"])
 
 
@@ -282,6 +346,9 @@ class Dataset:
     def __init__(self, root: str | Path, verify: bool = False):
         self.root = Path(root)
         man = _read_manifest(self.root)
+        if man.get("layout", NATIVE) != NATIVE:
+            raise DatasetError(f"{self.root / 'manifest.json'}: layout {man['layout']!r} is not the native "
+                               "training layout (read EuRoC sequences with data_gen.read_euroc)")
         if verify and (problems := verify_dataset(self.root)):
             raise DatasetError("; ".join(problems))
         self.manifest = man

@@ -21,6 +21,7 @@ import numpy as np
 
 from kltnet_jax._track_result import TrackResult
 from kltnet_jax.eval import baselines, metrics, proxy
+from kltnet_jax.io import jsonable
 from kltnet_jax.models import RefinerConfig, TriPatchRefiner, refine_sequence
 from kltnet_jax.pretrained import FlowPredictor
 from kltnet_jax.ops import to_gray
@@ -147,10 +148,6 @@ def track_sequence(row: Row, seq: EvalSequence, *, flow: FlowPredictor, flows: E
     raise ValueError(f"unknown method {row.method!r}")
 
 
-def _jsonable(d):
-    return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in d.items()}
-
-
 def evaluate(row: Row, seqs: list[EvalSequence], results: list[TrackResult], cfg: EvalConfig) -> tuple[dict, np.ndarray]:
     """The metrics of one row over all sequences, and its ``(T-1, P_total)`` error matrix.
 
@@ -174,8 +171,8 @@ def evaluate(row: Row, seqs: list[EvalSequence], results: list[TrackResult], cfg
     pred, pred_valid, gt = (np.concatenate(a, axis=1) for a in (pred, pred_valid, gt))
     vis = np.ones(pred_valid.shape, bool)
     tracking = metrics.summarize(pred, pred_valid, gt, vis)
-    tracking["precision_curve"] = _jsonable(metrics.precision_curve(E))
-    tracking["temporal"] = _jsonable(metrics.temporal_errors(E, cfg.n_intervals))
+    tracking["precision_curve"] = jsonable(metrics.precision_curve(E))
+    tracking["temporal"] = jsonable(metrics.temporal_errors(E, cfg.n_intervals))
     tracking["survival"] = metrics.survival(pred_valid, vis).tolist()
     out = {
         "tracking": tracking,

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from kltnet_jax.io import load_exported_params, read_params_metadata
 from kltnet_jax.models import CoarseFlowConfig, CoarseFlowNet, RefinerConfig, TriPatchRefiner
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
@@ -62,15 +63,18 @@ def _config_from(cls, d: dict[str, Any]):
 
 def read_weights(path: str | Path) -> tuple[Any, dict[str, Any]]:
     """Parameters and metadata of an exported weights file; a clear error when it is missing."""
-    from kltnet_jax.train._checkpoint import load_params, read_params_metadata
-
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(
             f"weights file {path} not found; shipped weights live in {WEIGHTS_DIR} "
             "(see kltnet_jax/weights/README.md for the commands that make them)"
         )
-    return load_params(path), read_params_metadata(path)
+    if path.is_dir():
+        raise IsADirectoryError(
+            f"{path} is a directory; the tracker loads exported weights files (.msgpack + .json). "
+            "A training run exports one at its end; kltnet_jax.train.load_params reads checkpoints"
+        )
+    return load_exported_params(path), read_params_metadata(path)
 
 
 def load_coarse_flow(path: str | Path | None = None) -> tuple[CoarseFlowNet, Any, dict[str, Any]]:

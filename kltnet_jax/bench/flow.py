@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 from kltnet_jax.bench._report import Row, time_fn
 from kltnet_jax.models import CoarseFlowConfig, CoarseFlowNet, count_params
-from kltnet_jax.models._coarse_flow import convex_upsample
+from kltnet_jax.models import convex_upsample
 from kltnet_jax.ops import correlation_pyramid, lookup_pyramid
 
 SECTION = "flow"

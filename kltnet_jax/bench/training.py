@@ -55,12 +55,10 @@ def _allocator_peak() -> int | None:
 
 def _time_step(loss_fn, params, optim, batch_np, repeats: int) -> tuple[float, int | None]:
     """Median seconds of one jitted training step on a batch already on the devices."""
-    from kltnet_jax.train._loop import TrainState, _compiled_step
-    from kltnet_jax.train._optim import make_optimizer
-    from kltnet_jax.train._parallel import data_mesh, replicate, shard_batch
+    from kltnet_jax.train import TrainState, compiled_train_step, data_mesh, make_optimizer, replicate, shard_batch
 
     mesh = data_mesh()
-    step, _ = _compiled_step(loss_fn, optim, True, mesh)  # fit's own cached step
+    step, _ = compiled_train_step(loss_fn, optim, True, mesh)  # fit's own cached step
     params = jax.tree.map(jnp.array, params)  # a copy: the step donates its state
     state = replicate(
         TrainState(jnp.asarray(0, jnp.int32), params, make_optimizer(optim).init(params), jax.random.key(0)), mesh

@@ -130,7 +130,7 @@ def coarse_track(flow, frames: np.ndarray, points0: np.ndarray, *, border: float
     px margin); W = I.
     """
     from kltnet_jax.models import sparse_flow
-    from kltnet_jax.tracker import to_gray
+    from kltnet_jax.ops import to_gray
 
     frames, points0 = _check(frames, points0)
     T, H, W = frames.shape[:3]

@@ -47,6 +47,7 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 from jaxtyping import Bool, Float, UInt8
+from kltnet_jax.io import jsonable
 from kltnet_jax.ops import to_gray
 
 from data_gen import TrackConfig
@@ -480,18 +481,6 @@ def format_markdown(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, Path):
-        return str(x)
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    return x
-
-
 def evaluate_flow(cfg: FlowEvalConfig, *, predictor=None) -> dict[str, Any]:
     """Evaluate on ``cfg.data`` (and the motorcycle pair); print the table, write JSON + markdown.
 
@@ -505,7 +494,7 @@ def evaluate_flow(cfg: FlowEvalConfig, *, predictor=None) -> dict[str, Any]:
     overrides ``cfg.weights`` (tests pass a randomly initialised model).
     """
     import data_gen
-    from kltnet_jax.train import machine_info
+    from kltnet_jax.io import machine_info
 
     if predictor is None:
         predictor, wdesc = load_flow_predictor(cfg.weights)
@@ -533,7 +522,7 @@ def evaluate_flow(cfg: FlowEvalConfig, *, predictor=None) -> dict[str, Any]:
     if cfg.motorcycle:
         left, right, gt, valid = motorcycle_pair(predictor.model.config.stride)
         result["motorcycle"] = {"size": list(valid.shape), **evaluate_pairs(methods, [(left, right, gt, valid)], cfg.corners)}
-    result = _jsonable(result)
+    result = jsonable(result, strict=True)
     text = format_markdown(result)
     print(text)
     cfg.out.parent.mkdir(parents=True, exist_ok=True)

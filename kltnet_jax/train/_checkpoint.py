@@ -10,26 +10,22 @@ Layout of a run directory::
       checkpoints/<step>/meta      JSON: step, PRNG key data, cumulative wall time
 
 Parameters are their own checkpoint item so inference restores them without knowing the
-optimiser (``load_params``). Exported weights are one msgpack file beside a JSON file with the
-same stem holding how they were made (command, seed, steps, wall time, machine).
+optimiser (``load_params``). Exported weights (one msgpack file and its JSON sidecar) are
+``kltnet_jax.io``'s; ``load_params`` reads them too.
 """
 
 from __future__ import annotations
 
-import datetime
-import hashlib
 import json
 import os
-import platform
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import flax.serialization
 import jax
-import jax.numpy as jnp
-import numpy as np
 import orbax.checkpoint as ocp
+
+from kltnet_jax.io import load_exported_params
 
 CHECKPOINT_DIR = "checkpoints"
 _ITEMS = ("params", "opt_state", "meta")
@@ -142,10 +138,7 @@ def load_params(path: str | os.PathLike, target=None, *, step: int | None = None
     if path.is_file():
         if step is not None:
             raise ValueError("step= applies to checkpoints, not to an exported weights file")
-        data = path.read_bytes()
-        if target is None:
-            return jax.tree.map(jnp.asarray, flax.serialization.msgpack_restore(data))
-        return jax.tree.map(jnp.asarray, flax.serialization.from_bytes(target, data))
+        return load_exported_params(path, target)
     if not path.exists():
         raise FileNotFoundError(path)
     item = _resolve_checkpoint(path.absolute(), step)
@@ -154,62 +147,6 @@ def load_params(path: str | os.PathLike, target=None, *, step: int | None = None
         return ckptr.restore(item, _abstract(target)) if target is not None else ckptr.restore(item)
     finally:
         ckptr.close()
-
-
-def machine_info() -> dict[str, Any]:
-    """Where a run happened: enough to interpret its wall time."""
-    dev = jax.devices()[0]
-    return {
-        "hostname": platform.node(),
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "jax_backend": jax.default_backend(),
-        "device_kind": dev.device_kind,
-        "jax": jax.__version__,
-        "flax": flax.__version__,
-    }
-
-
-def param_count(params) -> int:
-    return int(sum(np.size(x) for x in jax.tree.leaves(params)))
-
-
-def metadata_path(path: str | os.PathLike) -> Path:
-    """The JSON sidecar of an exported weights file: same stem, ``.json`` suffix."""
-    return Path(path).with_suffix(".json")
-
-
-def save_params(path: str | os.PathLike, params, metadata: Mapping[str, Any] | None = None) -> Path:
-    """Export ``params`` to one msgpack file plus a JSON sidecar; returns the sidecar's path.
-
-    ``metadata`` should carry how the weights were made (``command``, ``seed``, ``steps``,
-    ``wall_time_s``; ``run_summary(workdir)`` collects most of it); the format, parameter count,
-    SHA-256 of the weights file, creation time and ``machine_info()`` are added.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    data = flax.serialization.to_bytes(jax.device_get(params))
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-    meta = {
-        "format": "flax.serialization msgpack",
-        "file": path.name,
-        "sha256": hashlib.sha256(data).hexdigest(),
-        "param_count": param_count(params),
-        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "machine": machine_info(),
-        **dict(metadata or {}),
-    }
-    side = metadata_path(path)
-    side.write_text(json.dumps(meta, indent=2, sort_keys=True, default=str) + "\n")
-    return side
-
-
-def read_params_metadata(path: str | os.PathLike) -> dict[str, Any]:
-    """The JSON sidecar of an exported weights file."""
-    return json.loads(metadata_path(path).read_text())
 
 
 def run_summary(workdir: str | os.PathLike) -> dict[str, Any]:

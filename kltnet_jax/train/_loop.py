@@ -32,6 +32,8 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
+from kltnet_jax.io import jsonable
+
 from ._checkpoint import RunCheckpoints
 from ._config import LoopConfig, OptimConfig
 from ._metrics import METRICS_FILE, MetricsWriter
@@ -114,14 +116,6 @@ class FitResult:
         return self.state.params
 
 
-def _jsonable(obj) -> Any:
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        obj = dataclasses.asdict(obj)
-    # default=str covers Paths and enums; the round trip turns tuples into lists so that a
-    # freshly resolved config compares equal to the one read back from disk.
-    return json.loads(json.dumps(obj, default=str))
-
-
 def _check_and_write_config(workdir: Path, record: dict[str, Any], allow_change: bool) -> None:
     path = workdir / CONFIG_FILE
     if path.exists() and not allow_change:
@@ -189,7 +183,7 @@ def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation, schedule:
 
 
 @functools.lru_cache(maxsize=4)
-def _compiled_step(loss_fn: LossFn, optim: OptimConfig, donate: bool, mesh: jax.sharding.Mesh):
+def compiled_train_step(loss_fn: LossFn, optim: OptimConfig, donate: bool, mesh: jax.sharding.Mesh):
     """The jitted step and its trace counter, cached so that fitting again in one process (a
     resume, a sweep, the tests) reuses the compiled executable instead of recompiling. Small,
     because each entry keeps ``loss_fn`` (and whatever it closes over) alive.
@@ -282,7 +276,7 @@ def fit(
     """
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    record = {"optim": _jsonable(optim), "loop": _jsonable(loop), "experiment": _jsonable(config)}
+    record = {"optim": jsonable(optim), "loop": jsonable(loop), "experiment": jsonable(config)}
     # In a multi-process run every process reads the same workdir; only the first one writes the
     # config, the metrics and the progress bar (orbax coordinates the checkpoints itself).
     primary = is_primary()
@@ -292,9 +286,9 @@ def fit(
     tx = make_optimizer(optim)
     mesh = data_mesh(loop.num_devices)
     try:
-        step_fn, counter = _compiled_step(loss_fn, optim, loop.donate, mesh)
+        step_fn, counter = compiled_train_step(loss_fn, optim, loop.donate, mesh)
     except TypeError:  # an unhashable loss_fn (e.g. a mutable callable object): no reuse
-        step_fn, counter = _compiled_step.__wrapped__(loss_fn, optim, loop.donate, mesh)
+        step_fn, counter = compiled_train_step.__wrapped__(loss_fn, optim, loop.donate, mesh)
     traces_before = counter[0]
 
     # A copy, because the first donated step would otherwise delete the caller's arrays.

@@ -147,7 +147,7 @@ def make_loss_fn(model, cfg: FlowTrainConfig):
 
 def train_flow(cfg: FlowTrainConfig):
     """Train, export ``<workdir>/coarse_flow.msgpack`` with its metadata, return the FitResult."""
-    from kltnet_jax.train._checkpoint import save_params
+    from kltnet_jax.io import save_params
 
     source = PairSource(cfg)
     H, W = cfg.augment.crop_size or source.item(0)["img1"].shape[:2]

@@ -339,7 +339,7 @@ def train_refiner(
     (tests use it); ``flow_id`` then names its flow cache and ``flow_sha256`` (the SHA-256 of the
     weights behind ``flow_fn``, if any) is recorded in the export's metadata: a refiner is only
     meaningful with the coarse flow it was trained on."""
-    from kltnet_jax.train._checkpoint import save_params
+    from kltnet_jax.io import save_params
 
     flow_meta: dict = {}
     if flow_fn is None:

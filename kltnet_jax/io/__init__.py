@@ -1,0 +1,15 @@
+"""Files the package reads and writes outside training: exported weights (a flax msgpack file and
+its JSON sidecar) and JSON-safe records.
+
+This layer sits below the models' users (tracker, training, evaluation) and imports only jax,
+flax and numpy, so loading shipped weights never pulls in the training stack (optax, orbax).
+Run directories and their orbax checkpoints belong to ``kltnet_jax.train``.
+"""
+
+from ._json import jsonable as jsonable
+from ._params import load_exported_params as load_exported_params
+from ._params import machine_info as machine_info
+from ._params import metadata_path as metadata_path
+from ._params import param_count as param_count
+from ._params import read_params_metadata as read_params_metadata
+from ._params import save_params as save_params

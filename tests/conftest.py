@@ -2,14 +2,36 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
+import tempfile
 
 # Keep the suite from oversubscribing the two cores when XLA and OpenCV both spawn threads.
 os.environ.setdefault("OMP_NUM_THREADS", "2")
-# Commands called in-process must not read or fill the user's persistent compilation cache:
-# compile counts and timings in tests would depend on earlier runs (tests/test_compile_cache.py
-# turns it on in subprocesses with their own folder).
-os.environ.setdefault("KLTNET_JAX_CACHE_DIR", "off")
+# One persistent compilation cache per test session, in a fresh temporary folder: many tests
+# (and their subprocesses and notebook kernels, which inherit the environment) compile the same
+# programs -- the shipped tracker's step above all -- and load them from here after the first.
+# Never the user's cache: compile counts in tests must not depend on earlier runs.  Tests that
+# count compilations count them after a first call, which a cache hit does not change;
+# tests/test_compile_cache.py gives its subprocesses folders of their own.
+_CACHE = tempfile.mkdtemp(prefix="kltnet-tests-jax-cache-")
+atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+if os.environ.get("KLTNET_TESTS_JAX_CACHE", "on") != "off":
+    for _k, _v in {"KLTNET_JAX_CACHE_DIR": _CACHE, "JAX_COMPILATION_CACHE_DIR": _CACHE,
+                   "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+                   "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}.items():
+        os.environ[_k] = _v
+else:
+    os.environ["KLTNET_JAX_CACHE_DIR"] = "off"
+# Compilation is most of this suite's time on a small CPU, and LLVM's optimisation of XLA:CPU's
+# code is most of compilation: level 0 halves a stage-2 training step's compile time (measured
+# 21 -> 12 s) and computes the same IEEE float operations (no fast-math at any level).  What
+# ships is compiled at XLA's default level; benchmarks (``kltnet bench``) measure that, never the
+# tests.  KLTNET_TESTS_XLA_OPT=default runs the suite at the default level.
+TEST_XLA_FLAGS = "" if os.environ.get("KLTNET_TESTS_XLA_OPT") == "default" else "--xla_backend_optimization_level=0"
+if TEST_XLA_FLAGS and TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
 
 import jax
 import numpy as np

@@ -25,6 +25,12 @@ TINY_FLOW = CoarseFlowConfig(
 )
 
 
+# Long enough for both losses to fall well below the convergence bounds below (measured: the
+# refiner from 171 to ~1.5 by step 12, the tiny flow net from 4.8 to ~1.0 by step 14; with no
+# learning they stay at their start), short enough to keep the suite fast.
+STEPS = 15
+
+
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("bf16data")
@@ -79,13 +85,12 @@ def test_refiner_trains_in_bfloat16(dataset, tmp_path):
         src = SequenceSource(cfg, zero_flow, "zero")
         batch = jax.tree.map(jnp.asarray, src.batch(0))
         model, params = init_refiner(jax.random.key(0), cfg.model_config)
-        losses, step = _overfit(refiner_loss_fn(model, cfg), params, batch, 40, 3e-3)
+        losses, step = _overfit(refiner_loss_fn(model, cfg), params, batch, STEPS, 3e-3)
         results[dtype] = losses
         assert _has_bf16_compute(step, params, optax.adam(1e-3).init(params)) == (dtype == "bfloat16")
     for dtype, losses in results.items():
         assert np.all(np.isfinite(losses)), dtype
         assert losses[-5:].mean() < 0.6 * losses[:3].mean(), (dtype, losses[:3], losses[-5:])
-    # bf16 learns about as well as float32 on the same batch.
     # bf16 computes the same training steps: the two loss curves agree while rounding has not yet
     # compounded (measured within 6% over the first five steps on an AMD EPYC host).  Later the
     # curves decorrelate (Adam overfitting one batch is chaotic): after 40 steps bf16 ended at 1.1x
@@ -101,7 +106,7 @@ def test_flow_trains_in_bfloat16(dataset):
                               augment=dataclasses.replace(FlowTrainConfig().augment, crop_size=(64, 96)))
         batch = jax.tree.map(jnp.asarray, PairSource(cfg).batch(0))
         model, params = init_coarse_flow(jax.random.key(0), TINY_FLOW, (64, 96))
-        losses, step = _overfit(flow_loss_fn(model, cfg), params, batch, 40, 3e-3)
+        losses, step = _overfit(flow_loss_fn(model, cfg), params, batch, STEPS, 3e-3)
         results[dtype] = losses
         assert _has_bf16_compute(step, params, optax.adam(1e-3).init(params)) == (dtype == "bfloat16")
     for dtype, losses in results.items():

@@ -46,7 +46,7 @@ def test_triangulation_gradient_reaches_offset_and_weight_heads(dataset, tmp_pat
     params = jax.tree.map(lambda p: p + 0.01 * jnp.ones_like(p), params)
     batch = jax.tree.map(jnp.asarray, src.batch(0))
     loss_fn = make_loss_fn(model, cfg)
-    g = jax.grad(lambda p: loss_fn(p, batch, None)[1]["l_tri"])(params)["params"]
+    g = jax.jit(jax.grad(lambda p: loss_fn(p, batch, None)[1]["l_tri"]))(params)["params"]
     assert float(jnp.abs(g["FlowDec_out"]["kernel"]).max()) > 0
     assert float(jnp.abs(g["ConfDec_out"]["kernel"]).max()) > 0
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(g))

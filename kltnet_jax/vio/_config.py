@@ -1,0 +1,152 @@
+"""Configuration of the sliding-window VIO back end (:func:`kltnet_jax.vio.run_vio`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+
+@dataclasses.dataclass(frozen=True)
+class VioConfig:
+    """Every tunable of the back end, with the reason for its default.
+
+    Defaults follow VINS-Mono where it has an equivalent (10 keyframes, 10 px keyframe parallax,
+    Cauchy kernel at 1.5 px, 3 px outlier rejection).
+    """
+
+    # --- Keyframes -------------------------------------------------------------------------
+    keyframe_every: int = 4
+    """A frame is a keyframe at the latest this many frames after the previous keyframe."""
+    keyframe_parallax_px: float = 10.0
+    """... or earlier, once the mean pixel displacement of the tracks shared with the previous
+    keyframe, after removing the gyro-predicted rotation, reaches this (VINS-Mono's
+    MIN_PARALLAX); ``inf`` turns the rule off."""
+    keyframe_min_shared_tracks: int = 20
+    """... or once fewer tracks than this are shared with the previous keyframe."""
+    window_keyframes: int = 10
+    """Keyframe states kept in the sliding window; older ones (and landmarks no longer seen by a
+    keyframe in the window) are marginalised into a prior."""
+
+    # --- Solver ----------------------------------------------------------------------------
+    smoother: Literal["batch", "incremental"] = "batch"
+    """``"batch"``: ``gtsam.BatchFixedLagSmoother`` (Levenberg-Marquardt over the window at every
+    keyframe, marginalisation by Schur complement); ``"incremental"``:
+    ``gtsam.IncrementalFixedLagSmoother`` (iSAM2).  Batch is the default: see ``_backend``."""
+    factorization: Literal["cholesky", "qr"] = "cholesky"
+    """How the smoother factorises each linear system.  Cholesky (on the normal equations) is
+    several times faster with ~100+ landmarks in the window, but GTSAM's Cholesky declares a
+    clique indeterminant when the last diagonal entry of its factor is 2^12 below the one before
+    it (``choleskyPartial``, gtsam/base/cholesky.cpp), a test of relative scale, and a window mixes
+    very different scales (square-root information ~2e5 for the gyro-bias random walk over 50 ms,
+    ~1e-2 along a barely observed landmark depth).  Such a false alarm on a well-posed window is
+    rare with many tracks and frequent with very few (synthetic runs with ~7 tracks: 2-4 per 8 s,
+    each a restart before this fallback existed); QR, on the whitened Jacobian, has no such
+    test.  With ``"cholesky"`` the batch smoother re-solves a failed update with QR once
+    (recorded in :attr:`VioResult.failures`); ``"qr"`` always uses QR (~8x slower at 150
+    tracks)."""
+    optimizer_iterations: int = 3
+    """Batch: at most this many Levenberg-Marquardt iterations per keyframe (GTSAM's default
+    tolerances may stop it earlier).  Incremental: iSAM2 updates per keyframe (each relinearises
+    and re-solves the affected part of the tree once).  Starting from the IMU prediction, 3 reach
+    the ATE of 6 on the synthetic benchmark at 1.5x the speed."""
+
+    # --- Visual factors --------------------------------------------------------------------
+    robust_kernel: Literal["huber", "cauchy", "none"] = "cauchy"
+    """M-estimator on each projection factor's whitened residual."""
+    robust_threshold_px: float = 1.5
+    """Where the kernel leaves the quadratic regime, as a reprojection error in pixels.  Per
+    observation it becomes ``robust_threshold_px * sqrt(tr(W_px) / 2)`` in whitened units, so an
+    observation with ``W_px = I / sigma^2`` switches at this many pixels whatever its sigma
+    (VINS-Mono: Cauchy(1) on residuals whitened by 1.5 px = 1.5 px)."""
+    outlier_threshold_px: float = 3.0
+    """After each update, observations whose reprojection error exceeds this many pixels are
+    removed from the graph (VINS-Mono's 3 px)."""
+
+    # --- Landmarks -------------------------------------------------------------------------
+    landmark_min_observations: int = 3
+    """Keyframe observations inside the window a track needs before it is triangulated.  Fewer
+    than 2 would leave the point's depth unconstrained (an indeterminant system)."""
+    landmark_min_parallax_deg: float = 1.0
+    """Minimum angle between the first and the latest viewing ray of a track (world frame, with
+    the current pose estimates) before it is triangulated."""
+    landmark_min_depth_m: float = 0.1
+    """Cheirality: a triangulated point must be at least this far in front of every camera."""
+    landmark_max_depth_m: float = 200.0
+    """... and not farther than this (a near-infinite point carries no translation information
+    and conditions the system badly)."""
+    landmark_prior_sigma_m: float = 100.0
+    """Standard deviation of a weak prior on each landmark at its triangulated position.  It keeps
+    a landmark's 3x3 block positive definite when outlier removal leaves it with a single
+    projection factor, or a point drifting behind a camera zeroes a factor's Jacobian (GTSAM's
+    cheirality handling), so the system is never singular; at 100 m it is ~4e-8 of the
+    information of one 1.5 px observation at 5 m depth (400 px focal length)."""
+    triangulation_iterations: int = 2
+    """Damped Gauss-Newton steps after the DLT (``kltnet_jax.geometry.triangulate``)."""
+    triangulation_damping: float = 0.1
+    """Their fixed damping, in normalised-coordinate units (the paper's lambda)."""
+
+    # --- IMU -------------------------------------------------------------------------------
+    gravity: float = 9.81
+    """Gravity in m/s^2; the world gravity vector is ``(0, 0, -gravity)``.  Signed: a negative
+    value flips it (useful only to test that the sign matters)."""
+    imu_integration_sigma: float = 1e-4
+    """Continuous-time sigma of the position-integration error GTSAM adds to the preintegrated
+    covariance (m/sqrt(s); GTSAM's ``integrationCovariance`` is its square); absorbs what the
+    discretisation of the position integral leaves."""
+
+    # --- Prior on the first state (from ground truth: visual-inertial initialisation is out of scope)
+    prior_rotation_sigma_rad: float = 1e-3
+    prior_position_sigma_m: float = 1e-3
+    prior_velocity_sigma_mps: float = 1e-2
+    prior_gyro_bias_sigma: float = 1e-2
+    """rad/s."""
+    prior_accel_bias_sigma: float = 1e-1
+    """m/s^2."""
+
+    def __post_init__(self):
+        positive_ints = ("keyframe_every", "window_keyframes", "optimizer_iterations")
+        for name in positive_ints:
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"VioConfig.{name} must be an int >= 1, got {v!r}")
+        if not isinstance(self.keyframe_min_shared_tracks, int) or self.keyframe_min_shared_tracks < 0:
+            raise ValueError(
+                f"VioConfig.keyframe_min_shared_tracks must be an int >= 0, got {self.keyframe_min_shared_tracks!r}"
+            )
+        if self.window_keyframes < 2:
+            raise ValueError(f"VioConfig.window_keyframes must be >= 2, got {self.window_keyframes}")
+        if not isinstance(self.landmark_min_observations, int) or self.landmark_min_observations < 2:
+            raise ValueError(
+                f"VioConfig.landmark_min_observations must be an int >= 2 (one view leaves depth "
+                f"unconstrained), got {self.landmark_min_observations!r}"
+            )
+        if self.landmark_min_observations > self.window_keyframes:
+            raise ValueError(
+                f"VioConfig.landmark_min_observations ({self.landmark_min_observations}) cannot exceed "
+                f"window_keyframes ({self.window_keyframes})"
+            )
+        if self.smoother not in ("batch", "incremental"):
+            raise ValueError(f"VioConfig.smoother must be 'batch' or 'incremental', got {self.smoother!r}")
+        if self.factorization not in ("qr", "cholesky"):
+            raise ValueError(f"VioConfig.factorization must be 'cholesky' or 'qr', got {self.factorization!r}")
+        if self.robust_kernel not in ("huber", "cauchy", "none"):
+            raise ValueError(f"VioConfig.robust_kernel must be 'huber', 'cauchy' or 'none', got {self.robust_kernel!r}")
+        positive = (
+            "robust_threshold_px", "outlier_threshold_px", "landmark_min_depth_m", "landmark_max_depth_m",
+            "landmark_prior_sigma_m", "triangulation_damping", "imu_integration_sigma",
+            "prior_rotation_sigma_rad", "prior_position_sigma_m", "prior_velocity_sigma_mps",
+            "prior_gyro_bias_sigma", "prior_accel_bias_sigma", "keyframe_parallax_px",
+        )
+        for name in positive:
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v > 0) or math.isnan(v):
+                raise ValueError(f"VioConfig.{name} must be > 0, got {v!r}")
+        if not (self.landmark_min_parallax_deg >= 0):
+            raise ValueError(
+                f"VioConfig.landmark_min_parallax_deg must be >= 0, got {self.landmark_min_parallax_deg!r}"
+            )
+        if not math.isfinite(self.gravity):
+            raise ValueError(f"VioConfig.gravity must be finite, got {self.gravity!r}")
+        if self.landmark_max_depth_m <= self.landmark_min_depth_m:
+            raise ValueError("VioConfig.landmark_max_depth_m must exceed landmark_min_depth_m")

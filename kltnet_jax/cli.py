@@ -73,7 +73,24 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "train-refiner": ("kltnet_jax.cli", "_train_refiner_main", "stage 2: train TriPatchRefiner"),
     "eval-flow": ("kltnet_jax.cli", "_eval_flow_main", "stage 1: flow EPE vs OpenCV DIS/Farneback"),
     "probe-refiner": ("kltnet_jax.cli", "_probe_main", "precision probes of refiner weights (identical, shifted, one step from GT)"),
+    "vio": ("kltnet_jax.cli", "_vio_main", "visual-inertial odometry (GTSAM) on a EuRoC-layout sequence; ATE/RPE (evo)"),
 }
+
+
+def _vio_main(argv: list[str]) -> None:
+    from data_gen.euroc import EurocError
+    from kltnet_jax.vio_cmd import VioArgs, run_vio_command
+
+    # SEQUENCE is positional for convenience: `kltnet vio seq/ --out DIR`.
+    if argv and not argv[0].startswith("-"):
+        argv = ["--sequence", argv[0], *argv[1:]]
+    args = tyro.cli(VioArgs, args=argv, prog="kltnet vio")
+    try:
+        m = run_vio_command(args)
+    except (OSError, ValueError, EurocError) as e:  # anticipated bad input: one line, no traceback
+        raise SystemExit(f"kltnet vio: {e}") from None
+    print((Path(args.out) / "metrics.md").read_text())
+    print(f"wrote {args.out}")
 
 
 def _probe_main(argv: list[str]) -> None:

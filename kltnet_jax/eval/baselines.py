@@ -7,6 +7,8 @@
   at each feature and chained frame to frame, the stand-in for the paper's "RAFT-Sparse".
 - :func:`coarse_track`: CoarseFlowNet alone (the paper's ablation R1): its 1/4-resolution flow
   sampled at each feature and chained frame to frame, no refiner, W = I.
+- :class:`KltFrontEnd`: KLT online with VINS-Mono's refill (stable ids, new features each frame),
+  the interface of ``Tracker.init/step``: what a VIO back end consumes.
 """
 
 from __future__ import annotations
@@ -152,3 +154,73 @@ def coarse_track(flow, frames: np.ndarray, points0: np.ndarray, *, border: float
         prev = cur
     weights = np.broadcast_to(np.eye(2, dtype=np.float32), (T, P, 2, 2)).copy()
     return TrackResult(tracks=tracks, valid=valid, weights=weights)
+
+
+class KltFrontEnd:
+    """OpenCV KLT as VINS-Mono's front end runs it, online: track the live features into each new
+    frame (pyramidal LK, optional forward-backward check), drop the lost ones, and refill to
+    ``capacity`` with GFTT corners at least ``min_distance`` px from the survivors.
+
+    The same interface as :class:`kltnet_jax.Tracker`'s online API: ``init(frame)`` and
+    ``step(state, frame)`` return ``(state, TrackerOutput)`` with stable ids, ``W = I`` (KLT
+    predicts no confidence) and ``new`` marking this frame's detections.
+    """
+
+    def __init__(
+        self, capacity: int = 150, *, min_distance: int = 30, quality_level: float = 0.01, win_size: int = 21,
+        max_level: int = 3, forward_backward: bool = True, fb_threshold: float = 0.5, border: float = 1.0,
+    ):
+        if capacity < 1 or min_distance < 1:
+            raise ValueError(f"capacity and min_distance must be >= 1, got {capacity}, {min_distance}")
+        self.capacity, self.min_distance, self.quality_level = capacity, min_distance, quality_level
+        self.forward_backward, self.fb_threshold, self.border = forward_backward, fb_threshold, border
+        self._lk = dict(winSize=(win_size, win_size), maxLevel=max_level,
+                        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+
+    def _output(self, positions, ids, new):
+        from kltnet_jax.tracker import TrackerOutput
+
+        n = len(positions)
+        C = self.capacity
+        out_ids = np.full(C, -1, np.int32)
+        out_pos = np.zeros((C, 2), np.float32)
+        out_ids[:n], out_pos[:n] = ids, positions
+        valid = np.zeros(C, bool)
+        valid[:n] = True
+        is_new = np.zeros(C, bool)
+        is_new[:n] = new
+        W = np.broadcast_to(np.eye(2, dtype=np.float32), (C, 2, 2)).copy()
+        return TrackerOutput(out_ids, out_pos, W, valid, is_new)
+
+    def _refill(self, gray, positions, ids, next_id):
+        from kltnet_jax.tracker import detect_features
+
+        fresh = detect_features(gray, positions, self.capacity - len(positions), min_distance=self.min_distance,
+                                quality_level=self.quality_level)
+        new_ids = np.arange(next_id, next_id + len(fresh), dtype=np.int32)
+        new = np.concatenate([np.zeros(len(positions), bool), np.ones(len(fresh), bool)])
+        return (np.concatenate([positions, fresh]).astype(np.float32), np.concatenate([ids, new_ids]),
+                new, next_id + len(fresh))
+
+    def init(self, frame: np.ndarray):
+        gray = _gray(np.asarray(frame))
+        positions, ids, new, next_id = self._refill(gray, np.zeros((0, 2), np.float32), np.zeros(0, np.int32), 0)
+        return (gray, positions, ids, next_id), self._output(positions, ids, new)
+
+    def step(self, state, frame: np.ndarray):
+        prev, positions, ids, next_id = state
+        cur = _gray(np.asarray(frame))
+        H, W = cur.shape
+        if len(positions):
+            p0 = positions.reshape(-1, 1, 2)
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, None, **self._lk)
+            ok = st.reshape(-1).astype(bool)
+            p1 = p1.reshape(-1, 2)
+            if self.forward_backward:
+                pb, stb, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1.reshape(-1, 1, 2).copy(), None, **self._lk)
+                ok &= stb.reshape(-1).astype(bool)
+                ok &= np.linalg.norm(pb.reshape(-1, 2) - positions, axis=1) <= self.fb_threshold
+            ok &= np.all(np.isfinite(p1), axis=1) & _inside(p1, H, W, self.border)
+            positions, ids = p1[ok].astype(np.float32), ids[ok]
+        positions, ids, new, next_id = self._refill(cur, positions, ids, next_id)
+        return (cur, positions, ids, next_id), self._output(positions, ids, new)

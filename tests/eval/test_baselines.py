@@ -48,3 +48,33 @@ def test_klt_bad_input():
         baselines.klt_track(frames, np.array([[1000.0, 5.0]]))
     with pytest.raises(ValueError, match="uint8"):
         baselines.klt_track(frames.astype(np.float32), np.array([[10.0, 5.0]]))
+
+
+def test_klt_front_end_keeps_ids_tracks_motion_and_refills():
+    """Online KLT with VINS-Mono's refill: a surviving id moves with the content (oracle: the known
+    translation), lost features (content leaving the image) are replaced by new ids, every frame
+    is refilled towards capacity, and newborns keep ``min_distance`` from the survivors."""
+    T, shift = 12, (4.0, -1.5)
+    frames, offsets = _translating_sequence(T=T, shift=shift)
+    fe = baselines.KltFrontEnd(capacity=30, min_distance=10)
+    state, out = fe.init(frames[0])
+    assert out.valid.sum() > 10 and out.new[out.valid].all() and np.all(out.ids[~out.valid] == -1)
+    first = {int(i): p for i, p in zip(out.ids[out.valid], out.positions[out.valid])}
+    born_later = 0
+    for j in range(1, T):
+        state, out = fe.step(state, frames[j])
+        live = out.valid
+        assert out.valid.sum() <= 30 and len(set(out.ids[live])) == live.sum()
+        np.testing.assert_array_equal(out.weights[live], np.broadcast_to(np.eye(2), (live.sum(), 2, 2)))
+        old, new = live & ~out.new, live & out.new
+        err = [np.abs(p - first[int(i)] - offsets[j]).max() for i, p in zip(out.ids[old], out.positions[old])
+               if int(i) in first]
+        # LK's own accuracy on this texture at 4 px/frame: median ~0.03 px, worst ~0.46 px (a wrong
+        # id or a feature left behind would be off by the whole motion, >= 4 px).
+        assert err and np.median(err) < 0.1 and max(err) < 0.6, (j, sorted(err)[-3:])
+        if new.any() and old.any():
+            d = np.linalg.norm(out.positions[new][:, None] - out.positions[old][None], axis=-1)
+            assert d.min() >= 10 - 1
+        born_later += int(new.sum())
+    assert born_later > 0, "content left the image, yet nothing was redetected"
+    assert int(out.ids[out.valid].max()) >= len(first), "new features must get new ids"

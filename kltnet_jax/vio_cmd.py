@@ -1,0 +1,177 @@
+"""`kltnet vio SEQUENCE --out DIR`: run a tracker over a EuRoC-layout sequence and feed its tracks
+and weights to the GTSAM sliding-window VIO (``kltnet_jax.vio``); score the trajectory with evo.
+
+``SEQUENCE`` is a folder holding ``mav0/`` (synthetic from ``python -m data_gen --format euroc``,
+or a real EuRoC / TUM-VI sequence with its ``state_groundtruth_estimate0``).  The back end starts
+from the ground-truth state at the first frame (visual-inertial initialisation is out of scope).
+
+Outputs in ``DIR``: ``estimate.tum`` (keyframes, smoothed), ``estimate_frames.tum`` (every frame,
+causal), ``groundtruth.tum``, ``metrics.json`` and ``metrics.md`` (ATE after SE(3) and 4-DoF
+alignment, RPE, front- and back-end time per frame, the real-time factor), ``top_view.png``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from kltnet_jax.vio import VioConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class VioArgs:
+    """Visual-inertial odometry on a EuRoC-layout sequence with KLTNet or OpenCV KLT tracks."""
+
+    sequence: Path
+    """Folder holding ``mav0/`` (EuRoC ASL layout)."""
+    out: Path = Path("kltnet_vio")
+    """Output directory."""
+    tracker: Literal["kltnet", "klt"] = "kltnet"
+    """Front end: KLTNet (online, redetection on) or OpenCV KLT with VINS-Mono's loop."""
+    refiner: str = "refiner"
+    """KLTNet refiner: a shipped name (``kltnet_jax.pretrained.PRETRAINED_REFINERS``) or a
+    ``.msgpack`` export."""
+    max_features: int = 150
+    """Track slots (VINS-Mono's MAX_CNT)."""
+    min_distance: int = 30
+    """Minimum distance between features at (re)detection, pixels."""
+    sigma_px: float = 1.5
+    """Pixel standard deviation of a median observation: W_px = W / sigma_px^2 (KLT: W = I)."""
+    max_frames: int | None = None
+    """Use only the first frames (after the first one with ground truth)."""
+    vio: VioConfig = VioConfig()
+    """Back-end settings."""
+
+
+def _frontend(args: VioArgs):
+    if args.tracker == "klt":
+        from kltnet_jax.eval.baselines import KltFrontEnd
+
+        return KltFrontEnd(args.max_features, min_distance=args.min_distance)
+    from kltnet_jax.tracker import Tracker, TrackerConfig
+
+    config = TrackerConfig(capacity=args.max_features, min_distance=args.min_distance)
+    if args.refiner.endswith(".msgpack"):
+        return Tracker.from_files(None, args.refiner, config)
+    return Tracker.pretrained(args.refiner, config)
+
+
+def _first_frame_with_gt(cam_t_ns: np.ndarray, gt_t_ns: np.ndarray, tol_ns: int) -> tuple[int, int]:
+    """(first frame index, its ground-truth row): the first frame within ``tol_ns`` of a GT sample."""
+    idx = np.clip(np.searchsorted(gt_t_ns, cam_t_ns), 1, len(gt_t_ns) - 1)
+    nearest = np.where(np.abs(gt_t_ns[idx - 1] - cam_t_ns) <= np.abs(gt_t_ns[idx] - cam_t_ns), idx - 1, idx)
+    ok = np.flatnonzero(np.abs(gt_t_ns[nearest] - cam_t_ns) <= tol_ns)
+    if not len(ok):
+        raise ValueError(f"no camera frame lies within {tol_ns * 1e-6:.1f} ms of a ground-truth sample")
+    return int(ok[0]), int(nearest[ok[0]])
+
+
+def run_vio_command(args: VioArgs, frontend=None) -> dict:
+    """Track, estimate, score; returns the metrics written to ``metrics.json``.  ``frontend``
+    (anything with ``init(frame)`` / ``step(state, frame)`` returning ``TrackerOutput``) overrides
+    the one ``args`` names (tests)."""
+    from data_gen.euroc import read_euroc
+    from kltnet_jax import vio
+
+    if args.max_features < 1 or not np.isfinite(args.sigma_px) or args.sigma_px <= 0:
+        raise ValueError(f"--max-features must be >= 1 and --sigma-px > 0, got {args.max_features}, {args.sigma_px}")
+    seq = read_euroc(args.sequence)
+    if len(seq.gt_t_ns) == 0:
+        raise ValueError(f"{args.sequence}: no ground truth (mav0/state_groundtruth_estimate0) to start from and score against")
+    period_ns = int(np.median(np.diff(seq.cam_t_ns))) if len(seq.cam_t_ns) > 1 else 1
+    first, gt_row = _first_frame_with_gt(seq.cam_t_ns, seq.gt_t_ns, max(period_ns // 4, 1))
+    frames = list(range(first, len(seq.cam_t_ns)))
+    if args.max_frames is not None:
+        frames = frames[: args.max_frames]
+    if len(frames) < 2:
+        raise ValueError(f"{args.sequence}: need at least 2 frames with ground truth, have {len(frames)}")
+    t0_ns = int(seq.cam_t_ns[first])
+
+    def seconds(t_ns):
+        return (np.asarray(t_ns, np.int64) - t0_ns) * 1e-9
+
+    frontend = frontend if frontend is not None else _frontend(args)
+    K = seq.calib.K
+    distorted = seq.calib.distortion_model != "none" and np.any(seq.calib.distortion != 0)
+    observations, front_s = [], []
+    state = None
+    for j in frames:
+        frame = seq.frame(j)
+        t = time.perf_counter()
+        state, o = frontend.init(frame) if state is None else frontend.step(state, frame)
+        front_s.append(time.perf_counter() - t)
+        live = np.flatnonzero(o.valid)
+        uv = o.positions[live].astype(np.float64)
+        if distorted:
+            uv = seq.calib.undistort(uv)
+        W = vio.pixel_information(None if args.tracker == "klt" else o.weights[live], (len(live),), args.sigma_px)
+        observations.append(vio.FrameObservations(float(seconds(seq.cam_t_ns[j])), o.ids[live].astype(np.int64), uv, W))
+
+    end_ns = int(seq.cam_t_ns[frames[-1]])
+    imu_keep = (seq.imu_t_ns >= t0_ns - 50_000_000) & (seq.imu_t_ns <= end_ns + 50_000_000)
+    imu = vio.ImuData(seconds(seq.imu_t_ns[imu_keep]), seq.gyro[imu_keep], seq.accel[imu_keep])
+    c = seq.calib
+    noise = vio.ImuNoise(c.gyro_noise_density, c.accel_noise_density, c.gyro_random_walk, c.accel_random_walk)
+    init = vio.VioState(0.0, seq.gt_T_world_imu[gt_row], seq.gt_v_world[gt_row], seq.gt_bias_gyro[gt_row],
+                        seq.gt_bias_accel[gt_row])
+    t = time.perf_counter()
+    result = vio.run_vio(observations, imu, vio.Calibration(K, seq.T_imu_cam), noise, init, args.vio)
+    back_s = time.perf_counter() - t
+
+    gt_keep = (seq.gt_t_ns >= t0_ns) & (seq.gt_t_ns <= end_ns)
+    gt_t, gt_T = seconds(seq.gt_t_ns[gt_keep]), seq.gt_T_world_imu[gt_keep]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    vio.write_tum(out / "estimate.tum", result.t_s, result.T_world_imu)
+    vio.write_tum(out / "estimate_frames.tum", result.frame_t_s, result.frame_T_world_imu)
+    vio.write_tum(out / "groundtruth.tum", gt_t, gt_T)
+    duration = float(seconds(end_ns))
+    front_ms = 1e3 * float(np.mean(front_s[1:] if len(front_s) > 1 else front_s))
+    back_ms = 1e3 * back_s / len(frames)
+    metrics = {
+        "sequence": str(args.sequence),
+        "tracker": args.tracker if args.tracker == "klt" else f"kltnet:{args.refiner}",
+        "frames": len(frames),
+        "duration_s": duration,
+        "keyframes": vio.trajectory_metrics(result.t_s, result.T_world_imu, gt_t, gt_T),
+        "frames_causal": vio.trajectory_metrics(result.frame_t_s, result.frame_T_world_imu, gt_t, gt_T),
+        "frontend_ms_per_frame": front_ms,
+        "backend_ms_per_frame": back_ms,
+        "realtime_factor": duration / (len(frames) * (front_ms + back_ms) * 1e-3) if duration > 0 else None,
+        "mean_observations_per_frame": float(np.mean([len(o.track_ids) for o in observations])),
+        "landmarks": result.num_landmarks,
+        "projection_factors": result.num_projection_factors,
+        "outliers": result.num_outliers,
+        "failures": [dataclasses.asdict(f) for f in result.failures],
+        "initialisation": "ground-truth state at the first frame",
+        "args": json.loads(json.dumps(dataclasses.asdict(args), default=str)),
+    }
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    (out / "metrics.md").write_text(_table(metrics))
+    aligned = vio.ate(result.t_s, result.T_world_imu, gt_t, gt_T, alignment="4dof").alignment
+    est = np.einsum("ij,njk->nik", aligned, result.T_world_imu)
+    vio.plot_top_view(out / "top_view.png", (gt_t, gt_T), {metrics["tracker"]: (result.t_s, est)},
+                      title=f"{Path(args.sequence).name}: 4-DoF aligned")
+    return metrics
+
+
+def _table(m: dict) -> str:
+    k, f = m["keyframes"], m["frames_causal"]
+    rows = [
+        ("ATE SE(3) RMSE, keyframes (m)", f"{k['ate_se3_rmse_m']:.4f}"),
+        ("ATE 4-DoF RMSE, keyframes (m)", f"{k['ate_4dof_rmse_m']:.4f}"),
+        ("ATE 4-DoF RMSE, every frame, causal (m)", f"{f['ate_4dof_rmse_m']:.4f}"),
+        ("RPE translation RMSE over 1 s (m)", f"{k['rpe_trans_rmse_m']:.4f}"),
+        ("path length (m)", f"{k['path_length_m']:.2f}"),
+        ("front end / back end (ms per frame)", f"{m['frontend_ms_per_frame']:.1f} / {m['backend_ms_per_frame']:.1f}"),
+        ("real-time factor", "n/a" if m["realtime_factor"] is None else f"{m['realtime_factor']:.2f}x"),
+        ("observations per frame", f"{m['mean_observations_per_frame']:.0f}"),
+        ("back-end failures recovered", str(len(m["failures"]))),
+    ]
+    head = f"# VIO: {m['tracker']} on {m['sequence']} ({m['frames']} frames, {m['duration_s']:.1f} s)\n\n"
+    return head + "| metric | value |\n|---|---:|\n" + "".join(f"| {a} | {b} |\n" for a, b in rows)

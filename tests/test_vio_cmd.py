@@ -1,0 +1,81 @@
+"""`kltnet vio` end to end on a tiny generated EuRoC-layout sequence: ground-truth tracks give a
+near-exact trajectory (the wiring is right), OpenCV KLT and KLTNet run through the same command,
+the outputs are complete, and bad input is a one-line error."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import data_gen as dg
+from data_gen.euroc import read_euroc
+from data_gen.euroc_write import write_euroc_sequence
+from kltnet_jax.cli import main
+from kltnet_jax.tracker import TrackerOutput
+from kltnet_jax.vio_cmd import VioArgs, run_vio_command
+
+
+@pytest.fixture(scope="module")
+def sequence(tmp_path_factory):
+    root = tmp_path_factory.mktemp("vio_seq") / "seq"
+    write_euroc_sequence(root, dg.preset("vio", sequences=1, frames=40, width=160, height=128), 0)
+    return root
+
+
+class GroundTruthFrontEnd:
+    """The generator's own tracks (projections of known 3-D points), as a tracker would return
+    them: an oracle front end."""
+
+    def __init__(self, seq_dir, noise_px: float = 0.0, seed: int = 0):
+        _, tracks = dg.load_euroc_extras(read_euroc(seq_dir))
+        self.tracks, self.visible = tracks.tracks, tracks.visible
+        self.noise = np.random.default_rng(seed).normal(0.0, noise_px, self.tracks.shape)
+
+    def _out(self, j):
+        P = self.tracks.shape[1]
+        W = np.broadcast_to(np.eye(2, dtype=np.float32), (P, 2, 2)).copy()
+        pos = (self.tracks[j] + self.noise[j]).astype(np.float32)
+        return TrackerOutput(np.arange(P, dtype=np.int32), pos, W, self.visible[j].copy(), np.zeros(P, bool))
+
+    def init(self, frame):
+        return 0, self._out(0)
+
+    def step(self, j, frame):
+        return j + 1, self._out(j + 1)
+
+
+def test_ground_truth_tracks_give_a_near_exact_trajectory(sequence, tmp_path):
+    m = run_vio_command(VioArgs(sequence=sequence, out=tmp_path / "gt"), frontend=GroundTruthFrontEnd(sequence))
+    # Perfect tracks and the generator's IMU noise (EuRoC densities) over 2 s: millimetres.
+    assert m["keyframes"]["ate_se3_rmse_m"] < 0.005, m["keyframes"]
+    assert m["keyframes"]["path_length_m"] > 0.3, "the camera must move, or a zero error proves nothing"
+    noisy = run_vio_command(VioArgs(sequence=sequence, out=tmp_path / "noisy"),
+                            frontend=GroundTruthFrontEnd(sequence, noise_px=3.0))
+    assert noisy["keyframes"]["ate_se3_rmse_m"] > m["keyframes"]["ate_se3_rmse_m"], "observations must reach the estimate"
+
+
+@pytest.mark.parametrize("tracker", ["klt", "kltnet"])
+def test_command_writes_every_output(sequence, tmp_path, tracker):
+    out = tmp_path / tracker
+    main(["vio", str(sequence), "--out", str(out), "--tracker", tracker, "--max-features", "40", "--min-distance", "12"])
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["frames"] == 40 and m["mean_observations_per_frame"] > 10
+    assert m["tracker"] == ("klt" if tracker == "klt" else "kltnet:refiner")
+    # A working front end on this short, textured sequence: centimetres, not metres (IMU alone
+    # drifts by more than the bound once visual updates are wrong).
+    assert m["keyframes"]["ate_4dof_rmse_m"] < 0.05, m["keyframes"]
+    assert m["frontend_ms_per_frame"] > 0 and m["backend_ms_per_frame"] > 0 and m["realtime_factor"] > 0
+    for name in ("estimate.tum", "estimate_frames.tum", "groundtruth.tum"):
+        rows = np.loadtxt(out / name)
+        assert rows.ndim == 2 and rows.shape[1] == 8 and np.all(np.diff(rows[:, 0]) > 0)
+    assert "ATE 4-DoF" in (out / "metrics.md").read_text()
+    assert (out / "top_view.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bad_input_is_a_clear_error(tmp_path, sequence):
+    with pytest.raises(SystemExit, match="kltnet vio"):
+        main(["vio", str(tmp_path / "missing"), "--out", str(tmp_path / "o")])
+    with pytest.raises(SystemExit, match="sigma-px"):
+        main(["vio", str(sequence), "--out", str(tmp_path / "o"), "--sigma-px", "0"])

@@ -26,9 +26,11 @@ else:
     os.environ["KLTNET_JAX_CACHE_DIR"] = "off"
 # Compilation is most of this suite's time on a small CPU, and LLVM's optimisation of XLA:CPU's
 # code is most of compilation: level 0 halves a stage-2 training step's compile time (measured
-# 21 -> 12 s) and computes the same IEEE float operations (no fast-math at any level).  What
-# ships is compiled at XLA's default level; benchmarks (``kltnet bench``) measure that, never the
-# tests.  KLTNET_TESTS_XLA_OPT=default runs the suite at the default level.
+# 21 -> 12 s).  Results differ from the default level only by float rounding (operation order,
+# fused multiply-adds; no fast-math at either level), which tolerances built on outside oracles
+# absorb; a chaotic overfit amplifies it (tests/train/test_precision.py says how much).  What
+# ships runs at XLA's default level, and the benchmarks (``kltnet bench``) measure that, never the
+# tests.  KLTNET_TESTS_XLA_OPT=default runs the whole suite at the default level.
 TEST_XLA_FLAGS = "" if os.environ.get("KLTNET_TESTS_XLA_OPT") == "default" else "--xla_backend_optimization_level=0"
 if TEST_XLA_FLAGS and TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()

@@ -158,7 +158,9 @@ def run(quick: bool = False) -> list[Row]:
         # differentiated by JAX's own transpose rules (RefinerConfig.conv_grad="xla"), and that
         # plus the vmap of per-sequence scans (unroll="per_sequence"): the program before either
         # rewrite.
-        for tag, conv_grad, unroll in (("xla_conv_grad", "xla", "batched"), ("original", "xla", "per_sequence")):
+        # Quick runs (tests, smoke) skip them: two more compilations of the slowest programs.
+        earlier = () if quick else (("xla_conv_grad", "xla", "batched"), ("original", "xla", "per_sequence"))
+        for tag, conv_grad, unroll in earlier:
             cfg = dataclasses.replace(rcfg, unroll=unroll, refiner=dataclasses.replace(rcfg.refiner, conv_grad=conv_grad))
             model, params = init_refiner(jax.random.key(0), cfg.model_config)
             t, _ = _time_step(refiner_loss(model, cfg), params, optim, batch, repeats)

@@ -92,11 +92,12 @@ def test_refiner_trains_in_bfloat16(dataset, tmp_path):
         assert np.all(np.isfinite(losses)), dtype
         assert losses[-5:].mean() < 0.6 * losses[:3].mean(), (dtype, losses[:3], losses[-5:])
     # bf16 computes the same training steps: the two loss curves agree while rounding has not yet
-    # compounded (measured within 6% over the first five steps on an AMD EPYC host).  Later the
-    # curves decorrelate (Adam overfitting one batch is chaotic): after 40 steps bf16 ended at 1.1x
-    # the float32 loss on one machine and 2.2x (0.46 vs 0.21, from 171) on another, so their end
-    # values are no test of the compute path; both must still converge (above).
-    np.testing.assert_allclose(results["bfloat16"][:5], results["float32"][:5], rtol=0.1)
+    # compounded.  This overfit is chaotic from the fourth step on (the first update takes the loss
+    # from 171 to 7): there even float32 changes by 25-35% between XLA optimisation levels (step 3:
+    # 2.2 at the default level, 1.6 at level 0), and after 40 steps bf16 ended at 1.1x the float32
+    # loss on one machine and 2.2x on another.  The first three losses agree within 1% at both
+    # levels (measured), so bf16 must match float32 there within 5%; both must still converge (above).
+    np.testing.assert_allclose(results["bfloat16"][:3], results["float32"][:3], rtol=0.05)
 
 
 def test_flow_trains_in_bfloat16(dataset):

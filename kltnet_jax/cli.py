@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib
+import os
 import sys
 from pathlib import Path
 
@@ -64,6 +65,12 @@ def _bench_main(argv: list[str]) -> None:
     bench(cfg)
 
 
+def _anticipated() -> tuple[type[BaseException], ...]:
+    from data_gen.storage import DatasetError
+
+    return (OSError, ValueError, DatasetError)
+
+
 # Subcommands: name -> (module, function taking argv, one-line help).
 COMMANDS: dict[str, tuple[str, str, str]] = {
     "bench": ("kltnet_jax.cli", "_bench_main", "benchmarks: prints a table, writes JSON"),
@@ -78,17 +85,13 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
 
 
 def _vio_main(argv: list[str]) -> None:
-    from data_gen.euroc import EurocError
     from kltnet_jax.vio_cmd import VioArgs, run_vio_command
 
     # SEQUENCE is positional for convenience: `kltnet vio seq/ --out DIR`.
     if argv and not argv[0].startswith("-"):
         argv = ["--sequence", argv[0], *argv[1:]]
     args = tyro.cli(VioArgs, args=argv, prog="kltnet vio")
-    try:
-        m = run_vio_command(args)
-    except (OSError, ValueError, EurocError) as e:  # anticipated bad input: one line, no traceback
-        raise SystemExit(f"kltnet vio: {e}") from None
+    run_vio_command(args)
     print((Path(args.out) / "metrics.md").read_text())
     print(f"wrote {args.out}")
 
@@ -157,7 +160,14 @@ def main(argv: list[str] | None = None) -> None:
 
     enable_compilation_cache()
     compile_counts()
-    getattr(importlib.import_module(module), func)(argv[1:])
+    try:
+        getattr(importlib.import_module(module), func)(argv[1:])
+    except _anticipated() as e:
+        # Bad input the commands check for (missing or unreadable files, malformed datasets, bad
+        # values): one line naming it, exit code 1.  KLTNET_TRACEBACK=1 shows the traceback.
+        if os.environ.get("KLTNET_TRACEBACK", "").strip() not in ("", "0"):
+            raise
+        raise SystemExit(f"kltnet {args.command}: {type(e).__name__}: {e}") from None
 
 
 if __name__ == "__main__":

@@ -15,8 +15,12 @@ os.environ.setdefault("OMP_NUM_THREADS", "2")
 # Never the user's cache: compile counts in tests must not depend on earlier runs.  Tests that
 # count compilations count them after a first call, which a cache hit does not change;
 # tests/test_compile_cache.py gives its subprocesses folders of their own.
-_CACHE = tempfile.mkdtemp(prefix="kltnet-tests-jax-cache-")
-atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+# The first process of a session makes the folder; pytest-xdist's workers (and every other
+# subprocess) inherit it through the environment, so they share one cache.
+if "KLTNET_TESTS_SESSION_CACHE" not in os.environ:
+    os.environ["KLTNET_TESTS_SESSION_CACHE"] = tempfile.mkdtemp(prefix="kltnet-tests-jax-cache-")
+    atexit.register(shutil.rmtree, os.environ["KLTNET_TESTS_SESSION_CACHE"], ignore_errors=True)
+_CACHE = os.environ["KLTNET_TESTS_SESSION_CACHE"]
 if os.environ.get("KLTNET_TESTS_JAX_CACHE", "on") != "off":
     for _k, _v in {"KLTNET_JAX_CACHE_DIR": _CACHE, "JAX_COMPILATION_CACHE_DIR": _CACHE,
                    "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",

@@ -47,3 +47,26 @@ def test_bench_all_other_sections_quick(tmp_path, capsys):
     assert r["ratio"] == pytest.approx(r["value"] / rows[("training", "stage2_fit_ms_per_step_prefetch0")]["value"])
     text = capsys.readouterr().out
     assert "stage2_tracks_per_s_float32" in text and "tracker_redetect_host" in text
+
+
+@pytest.mark.parametrize("argv, names", [
+    (["track", "{tmp}/no/such/dir", "--out", "{tmp}/o"], "does not exist"),
+    (["vio", "{tmp}/no/such/seq", "--out", "{tmp}/o"], "not a EuRoC sequence"),
+    (["probe-refiner", "--refiner", "{tmp}/missing.msgpack", "--out", "{tmp}/p.json"], "missing.msgpack"),
+    (["eval-flow", "--data", "{tmp}/no/data", "--out", "{tmp}/e.json"], "no/data"),
+    (["train-flow", "--data", "{tmp}/no/data", "--workdir", "{tmp}/w"], "no/data"),
+    (["train-refiner", "--data", "{tmp}/no/data", "--workdir", "{tmp}/w"], "no/data"),
+    (["demo", "--frames", "3", "--out", "{tmp}/d"], "--frames"),
+])
+def test_commands_turn_bad_input_into_one_line(tmp_path, argv, names):
+    """Each subcommand's anticipated errors end in one line naming the problem and exit code != 0
+    (no traceback); the line starts with the command's name."""
+    import subprocess
+    import sys
+
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    r = subprocess.run([sys.executable, "-m", "kltnet_jax.cli", *argv], capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0
+    assert "Traceback" not in r.stderr, r.stderr[-2000:]
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"kltnet {argv[0]}") and names in last, r.stderr[-2000:]

@@ -17,6 +17,10 @@ import pytest
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 
+# 03 reads the session's smoke run (built once per process): same pytest-xdist worker as the
+# runner's tests.
+pytestmark = pytest.mark.xdist_group("smoke_ablation")
+
 NOTEBOOK_DIR = Path(__file__).resolve().parents[1] / "notebooks"
 NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
 KERNEL_NAME = "kltnet-test-python"

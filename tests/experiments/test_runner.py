@@ -13,6 +13,9 @@ import pytest
 from experiments import configs, run
 from kltnet_jax.train import refiner as refiner_training
 
+# The session's smoke run is built once per process: keep its users on one pytest-xdist worker.
+pytestmark = pytest.mark.xdist_group("smoke_ablation")
+
 SMOKE_ROWS = ("R1", "R2", "R3", "R4", "R5", "R6", "KLT")
 
 

@@ -42,6 +42,8 @@ from .euroc import read_euroc as read_euroc
 from .euroc_write import write_euroc as write_euroc
 from .euroc_write import write_euroc_dataset as write_euroc_dataset
 from .euroc_write import write_euroc_sequence as write_euroc_sequence
+from .gt import FrontEndOutput as FrontEndOutput
+from .gt import GroundTruthFrontEnd as GroundTruthFrontEnd
 from .gt import Tracks as Tracks
 from .gt import compute_tracks as compute_tracks
 from .gt import detect_features as detect_features

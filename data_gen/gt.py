@@ -21,6 +21,7 @@ lie on a depth discontinuity and are rejected (their depth, hence their 3-D poin
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -169,3 +170,72 @@ def sequence_flow(
 ) -> tuple[Float[np.ndarray, "H W 2"], Bool[np.ndarray, "H W"]]:
     """GT flow from frame ``i`` to frame ``i + 1`` of ``seq`` (full-resolution pixels)."""
     return gt_flow(seq.depth[i], seq.depth[i + 1], seq.K, seq.T_world_cam[i], seq.T_world_cam[i + 1], cfg)
+
+
+class FrontEndOutput(NamedTuple):
+    """One frame of an online front end, the fields of ``kltnet_jax.tracker.TrackerOutput``
+    (``C`` slots): ``ids (C,)`` (-1 empty), ``positions (C, 2)``, ``weights (C, 2, 2)`` (I),
+    ``valid (C,)``, ``new (C,)`` (born in this frame)."""
+
+    ids: np.ndarray
+    positions: np.ndarray
+    weights: np.ndarray
+    valid: np.ndarray
+    new: np.ndarray
+
+
+class GroundTruthFrontEnd:
+    """An oracle feature tracker over a generated sequence: the exact projections of 3-D scene
+    points, refilled each frame like VINS-Mono's front end (GFTT corners of the current frame at
+    least ``cfg.min_distance`` px from the live tracks, back-projected with the true depth), and
+    dropped when the visibility test above fails (out of view or occluded).
+
+    ``noise_px`` adds white Gaussian pixel noise (seeded).  ``init(frame)`` / ``step(state,
+    frame)`` follow the tracker's online API; the frames passed in are only counted, the truth
+    comes from ``seq`` (depth, poses, intrinsics).
+    """
+
+    def __init__(self, seq: Sequence, capacity: int = 150, cfg: TrackConfig = TrackConfig(), noise_px: float = 0.0,
+                 seed: int = 0):
+        self.seq, self.capacity, self.cfg = seq, capacity, cfg
+        self.noise_px, self.rng = float(noise_px), np.random.default_rng(seed)
+        self.K = np.asarray(seq.K, np.float64)
+        self.T_cw = invert_pose(np.asarray(seq.T_world_cam, np.float64))
+
+    def _frame(self, j: int, points: np.ndarray, ids: np.ndarray, next_id: int):
+        cfg, depth = self.cfg, self.seq.depth[j]
+        pix, z = project_to_pixels(points, self.K, self.T_cw[j]) if len(points) else (np.zeros((0, 2)), np.zeros(0))
+        keep = visible_in(pix, z, depth, cfg.margin, cfg.depth_abs_tol, cfg.depth_rel_tol)
+        points, ids, pix = points[keep], ids[keep], pix[keep]
+        n_new = self.capacity - len(points)
+        fresh = np.zeros((0, 2))
+        if n_new > 0:
+            cand = detect_features(self.seq.frames[j], depth, dataclasses.replace(cfg, max_corners=4 * self.capacity))
+            if len(cand) and len(pix):
+                d = np.linalg.norm(cand[:, None] - pix[None], axis=-1).min(axis=1)
+                cand = cand[d >= cfg.min_distance]
+            fresh = cand[:n_new]
+        P_new = transform_points(np.asarray(self.seq.T_world_cam[j], np.float64),
+                                 backproject(fresh, _lookup_depth(depth, fresh), self.K))
+        new_ids = np.arange(next_id, next_id + len(fresh))
+        points = np.concatenate([points, P_new])
+        ids = np.concatenate([ids, new_ids]).astype(np.int64)
+        pos = np.concatenate([pix, fresh])
+        if self.noise_px > 0:
+            pos = pos + self.rng.normal(0.0, self.noise_px, pos.shape)
+        C, n = self.capacity, len(ids)
+        out = FrontEndOutput(np.full(C, -1, np.int32), np.zeros((C, 2), np.float32),
+                             np.broadcast_to(np.eye(2, dtype=np.float32), (C, 2, 2)).copy(), np.zeros(C, bool),
+                             np.zeros(C, bool))
+        out.ids[:n], out.positions[:n], out.valid[:n] = ids, pos, True
+        out.new[len(ids) - len(fresh):n] = True
+        return (j, points, ids, next_id + len(fresh)), out
+
+    def init(self, frame=None):
+        return self._frame(0, np.zeros((0, 3)), np.zeros(0, np.int64), 0)
+
+    def step(self, state, frame=None):
+        j, points, ids, next_id = state
+        if j + 1 >= len(self.seq):
+            raise ValueError(f"GroundTruthFrontEnd: the sequence has {len(self.seq)} frames")
+        return self._frame(j + 1, points, ids, next_id)

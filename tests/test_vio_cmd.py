@@ -13,7 +13,6 @@ import data_gen as dg
 from data_gen.euroc import read_euroc
 from data_gen.euroc_write import write_euroc_sequence
 from kltnet_jax.cli import main
-from kltnet_jax.tracker import TrackerOutput
 from kltnet_jax.vio_cmd import VioArgs, run_vio_command
 
 
@@ -24,35 +23,19 @@ def sequence(tmp_path_factory):
     return root
 
 
-class GroundTruthFrontEnd:
-    """The generator's own tracks (projections of known 3-D points), as a tracker would return
-    them: an oracle front end."""
-
-    def __init__(self, seq_dir, noise_px: float = 0.0, seed: int = 0):
-        _, tracks = dg.load_euroc_extras(read_euroc(seq_dir))
-        self.tracks, self.visible = tracks.tracks, tracks.visible
-        self.noise = np.random.default_rng(seed).normal(0.0, noise_px, self.tracks.shape)
-
-    def _out(self, j):
-        P = self.tracks.shape[1]
-        W = np.broadcast_to(np.eye(2, dtype=np.float32), (P, 2, 2)).copy()
-        pos = (self.tracks[j] + self.noise[j]).astype(np.float32)
-        return TrackerOutput(np.arange(P, dtype=np.int32), pos, W, self.visible[j].copy(), np.zeros(P, bool))
-
-    def init(self, frame):
-        return 0, self._out(0)
-
-    def step(self, j, frame):
-        return j + 1, self._out(j + 1)
+def _oracle(seq_dir, noise_px=0.0):
+    """data_gen's ground-truth front end (exact projections of scene points, VINS-style refill)."""
+    scene, _ = dg.load_euroc_extras(read_euroc(seq_dir))
+    return dg.GroundTruthFrontEnd(scene, capacity=60, cfg=dg.TrackConfig(min_distance=12), noise_px=noise_px)
 
 
 def test_ground_truth_tracks_give_a_near_exact_trajectory(sequence, tmp_path):
-    m = run_vio_command(VioArgs(sequence=sequence, out=tmp_path / "gt"), frontend=GroundTruthFrontEnd(sequence))
+    m = run_vio_command(VioArgs(sequence=sequence, out=tmp_path / "gt"), frontend=_oracle(sequence))
     # Perfect tracks and the generator's IMU noise (EuRoC densities) over 2 s: millimetres.
     assert m["keyframes"]["ate_se3_rmse_m"] < 0.005, m["keyframes"]
     assert m["keyframes"]["path_length_m"] > 0.3, "the camera must move, or a zero error proves nothing"
     noisy = run_vio_command(VioArgs(sequence=sequence, out=tmp_path / "noisy"),
-                            frontend=GroundTruthFrontEnd(sequence, noise_px=3.0))
+                            frontend=_oracle(sequence, noise_px=3.0))
     assert noisy["keyframes"]["ate_se3_rmse_m"] > m["keyframes"]["ate_se3_rmse_m"], "observations must reach the estimate"
 
 

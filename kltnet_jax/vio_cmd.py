@@ -20,6 +20,7 @@ from typing import Literal
 
 import numpy as np
 
+from kltnet_jax.io import jsonable
 from kltnet_jax.vio import VioConfig
 
 
@@ -149,7 +150,7 @@ def run_vio_command(args: VioArgs, frontend=None) -> dict:
         "outliers": result.num_outliers,
         "failures": [dataclasses.asdict(f) for f in result.failures],
         "initialisation": "ground-truth state at the first frame",
-        "args": json.loads(json.dumps(dataclasses.asdict(args), default=str)),
+        "args": jsonable(args),
     }
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     (out / "metrics.md").write_text(_table(metrics))

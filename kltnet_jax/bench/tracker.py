@@ -33,7 +33,6 @@ from kltnet_jax.bench._report import Row, time_fn
 
 SECTION = "tracker"
 TRACK_COUNTS = (25, 50, 100, 150)
-_KLT = dict(winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
 
 
 def _tracker(capacity: int, redetect: bool):
@@ -79,23 +78,18 @@ def _time_offline(tracker, frames, n: int) -> float:
 
 
 def _time_klt(frames, n: int, min_distance: int = 30) -> float:
-    """OpenCV pyramidal LK between consecutive frames, with VINS-Mono's front-end loop: track,
-    drop lost points, refill to ``n`` with GFTT away from the survivors (the tracker's own
-    ``detect_features``)."""
-    from kltnet_jax.tracker import detect_features
+    """OpenCV pyramidal LK with VINS-Mono's front-end loop (``eval.baselines.KltFrontEnd``:
+    track, drop lost points, refill to ``n`` with GFTT away from the survivors) on grayscale
+    frames; ms per frame after the first."""
+    from kltnet_jax.eval.baselines import KltFrontEnd
 
     gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]
-    p = cv2.goodFeaturesToTrack(gray[0], n, 0.01, min_distance).reshape(-1, 2).astype(np.float32)
+    fe = KltFrontEnd(n, min_distance=min_distance, forward_backward=False, border=0.0)
+    state, _ = fe.init(gray[0])
     t0 = time.perf_counter()
-    for a, b in zip(gray[1:-1], gray[2:]):
-        p1, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p.reshape(-1, 1, 2), None, **_KLT)
-        h, w = b.shape
-        p1 = p1.reshape(-1, 2)
-        keep = (st.ravel() == 1) & (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
-        p = p1[keep]
-        if len(p) < n:
-            p = np.concatenate([p, detect_features(b, p, n - len(p), min_distance=min_distance)])
-    return 1e3 * (time.perf_counter() - t0) / (len(frames) - 2)
+    for g in gray[1:]:
+        state, _ = fe.step(state, g)
+    return 1e3 * (time.perf_counter() - t0) / (len(frames) - 1)
 
 
 _FIRST_CALL = r"""

@@ -52,7 +52,7 @@ from ._imu import check_imu_covers, integrate, preintegration_params
 from ._keyframes import is_keyframe
 from ._landmarks import ray_angles_deg, reprojection_errors_px, triangulate_tracks
 from ._result import VioFailure, VioResult
-from ._types import Calibration, FrameObservations, ImuData, ImuNoise, VioState
+from ._types import Calibration, FrameObservations, ImuData, ImuNoise, VioState, check_increasing
 
 # A first frame may be this far from the initial state's time (and outside the IMU samples).
 _TIME_TOLERANCE_S = 1e-3
@@ -106,13 +106,7 @@ def _validate(observations, imu, calib, noise, init_state, config) -> np.ndarray
         if not isinstance(o, FrameObservations):
             raise ValueError(f"run_vio: observations[{i}] must be FrameObservations, got {type(o).__name__}")
     t = np.array([o.t_s for o in observations])
-    bad = np.flatnonzero(np.diff(t) <= 0)
-    if bad.size:
-        i = int(bad[0]) + 1
-        raise ValueError(
-            f"run_vio: frame timestamps must be strictly increasing (non-monotonic timestamps): "
-            f"frame {i} at t = {t[i]:.9f} s follows t = {t[i - 1]:.9f} s"
-        )
+    check_increasing(t, "run_vio: frame timestamps", "frame {i}")
     if abs(init_state.t_s - t[0]) > _TIME_TOLERANCE_S:
         raise ValueError(
             f"run_vio: init_state.t_s = {init_state.t_s:.6f} s must be the first frame's time {t[0]:.6f} s"

@@ -24,6 +24,18 @@ def _f64(name: str, value, shape: tuple) -> np.ndarray:
     return a
 
 
+def check_increasing(t: np.ndarray, what: str, item: str = "t_s[{i}]") -> None:
+    """ValueError naming the first sample of ``t (N,)`` that does not follow its predecessor
+    (``item`` formats a sample's name from its index ``i``)."""
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        i = int(bad[0]) + 1
+        raise ValueError(
+            f"{what} must be strictly increasing (non-monotonic timestamps): "
+            f"{item.format(i=i)} at {t[i]:.9f} s follows {item.format(i=i - 1)} at {t[i - 1]:.9f} s"
+        )
+
+
 def check_rigid(name: str, T: np.ndarray, tol: float = 1e-6) -> None:
     """ValueError unless ``T`` is a 4x4 rigid transform (orthonormal R, det +1, last row 0 0 0 1)."""
     R = T[:3, :3]
@@ -67,13 +79,7 @@ class ImuData:
         object.__setattr__(self, "accel", _f64("ImuData.accel", self.accel, (n, 3)))
         if n < 2:
             raise ValueError(f"ImuData needs at least 2 samples, got {n}")
-        bad = np.flatnonzero(np.diff(t) <= 0)
-        if bad.size:
-            i = int(bad[0]) + 1
-            raise ValueError(
-                f"ImuData.t_s must be strictly increasing (non-monotonic timestamps): "
-                f"t_s[{i}] = {t[i]:.9f} <= t_s[{i - 1}] = {t[i - 1]:.9f}"
-            )
+        check_increasing(t, "ImuData.t_s")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -28,11 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
+from kltnet_jax.train import ConfigMismatchError
+
 from .configs import ROW_NAMES, ExperimentConfig, Preset, Row, config_hash, make_experiment, make_rows, to_json
-
-
-class ConfigMismatchError(RuntimeError):
-    """The run directory was made with another resolved config."""
 
 
 class RowsFailedError(RuntimeError):

@@ -109,12 +109,12 @@ def _demo_main(argv: list[str]) -> None:
 
 
 def _track_main(argv: list[str]) -> None:
-    from kltnet_jax.track_cmd import TrackConfig, run_track
+    from kltnet_jax.track_cmd import TrackArgs, run_track
 
     # INPUT is positional for convenience: `kltnet track frames/ --out DIR`.
     if argv and not argv[0].startswith("-"):
         argv = ["--input", argv[0], *argv[1:]]
-    path = run_track(tyro.cli(TrackConfig, args=argv, prog="kltnet track"))
+    path = run_track(tyro.cli(TrackArgs, args=argv, prog="kltnet track"))
     print(f"wrote {path}")
 
 

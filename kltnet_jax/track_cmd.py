@@ -28,7 +28,7 @@ IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".pp
 
 
 @dataclasses.dataclass(frozen=True)
-class TrackConfig:
+class TrackArgs:
     """Track your own images."""
 
     input: Path
@@ -88,7 +88,7 @@ def iter_frames(path: Path, max_frames: int | None = None) -> Iterator[tuple[np.
             raise ValueError(f"video {path} has no readable frames")
 
 
-def run_track(cfg: TrackConfig, tracker=None) -> Path:
+def run_track(cfg: TrackArgs, tracker=None) -> Path:
     """Track ``cfg.input``; returns the CSV path.  ``tracker`` overrides the shipped one (tests)."""
     from kltnet_jax.tracker import Tracker, TrackerConfig
 

@@ -14,7 +14,7 @@ import pytest
 import data_gen as dg
 from kltnet_jax.models import CoarseFlowConfig, RefinerConfig, init_coarse_flow, init_refiner
 from kltnet_jax.pretrained import FlowPredictor
-from kltnet_jax.track_cmd import TrackConfig, iter_frames, run_track
+from kltnet_jax.track_cmd import TrackArgs, iter_frames, run_track
 from kltnet_jax.tracker import Tracker, TrackerConfig
 from kltnet_jax.viz import logged_entities
 
@@ -38,7 +38,7 @@ def image_dir(tmp_path_factory):
 def test_track_folder_csv_matches_tracker(tracker, image_dir, tmp_path):
     d, frames = image_dir
     out = tmp_path / "out"
-    path = run_track(TrackConfig(input=d, out=out, recording=True), tracker=tracker)
+    path = run_track(TrackArgs(input=d, out=out, recording=True), tracker=tracker)
     rows = list(csv.DictReader(open(path)))
     assert rows and set(rows[0]) == {"frame", "timestamp", "track_id", "u", "v", "w_xx", "w_xy", "w_yy", "valid"}
     assert rows[0]["timestamp"] == "1000"

@@ -6,7 +6,7 @@ deterministic ``batch_fn(step)``; ``fit`` does the rest in a run directory.
 """
 
 from ._augment import AugmentConfig as AugmentConfig
-from ._augment import PhotometricConfig as PhotometricConfig
+from ._augment import ColorJitterConfig as ColorJitterConfig
 from ._augment import augment_pair as augment_pair
 from ._augment import hflip as hflip
 from ._augment import photometric as photometric

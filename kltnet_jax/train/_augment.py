@@ -18,7 +18,7 @@ from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 
 @dataclasses.dataclass(frozen=True)
-class PhotometricConfig:
+class ColorJitterConfig:
     """Random colour jitter of each image of a pair (values stay in [0, 1])."""
 
     enabled: bool = True
@@ -48,11 +48,11 @@ class AugmentConfig:
     """Image pixels per flow pixel (4 when the flow is at 1/4 resolution)."""
     hflip_prob: float = 0.5
     """Probability of a horizontal flip (the flow's x component is negated)."""
-    photometric: PhotometricConfig = PhotometricConfig()
+    photometric: ColorJitterConfig = ColorJitterConfig()
     """Colour jitter settings (``photometric.enabled`` switches it off)."""
 
 
-def _jitter_one(key: PRNGKeyArray, img: Float[Array, "H W *C"], cfg: PhotometricConfig) -> Float[Array, "H W *C"]:
+def _jitter_one(key: PRNGKeyArray, img: Float[Array, "H W *C"], cfg: ColorJitterConfig) -> Float[Array, "H W *C"]:
     dtype = img.dtype
     kb, kc, kg, kn, ks = jax.random.split(key, 5)
     b = jax.random.uniform(kb, minval=1.0 - cfg.brightness, maxval=1.0 + cfg.brightness)
@@ -73,7 +73,7 @@ def photometric(
     key: PRNGKeyArray,
     img1: Float[Array, "H W *C"],
     img2: Float[Array, "H W *C"],
-    cfg: PhotometricConfig = PhotometricConfig(),
+    cfg: ColorJitterConfig = ColorJitterConfig(),
 ) -> tuple[Float[Array, "H W *C"], Float[Array, "H W *C"]]:
     """Jitter brightness, contrast and gamma (and optionally add noise) of both images; with
     probability ``cfg.asymmetric_prob`` each image gets its own draw, otherwise they share one.

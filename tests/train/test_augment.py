@@ -9,7 +9,7 @@ import pytest
 
 from kltnet_jax.train import (
     AugmentConfig,
-    PhotometricConfig,
+    ColorJitterConfig,
     augment_pair,
     hflip,
     photometric,
@@ -100,7 +100,7 @@ def test_photometric_range_and_symmetry(rng, key):
     img[0, 0] = 0.0
     img[0, 1] = 1.0
     img = jnp.asarray(img)
-    strong = PhotometricConfig(brightness=0.9, contrast=0.9, gamma=0.5, noise_std=0.3, asymmetric_prob=0.5)
+    strong = ColorJitterConfig(brightness=0.9, contrast=0.9, gamma=0.5, noise_std=0.3, asymmetric_prob=0.5)
     f = jax.jit(jax.vmap(lambda k: photometric(k, img, img, strong)))
     keys = jax.random.split(key, 64)
     outs = f(keys)
@@ -117,7 +117,7 @@ def test_photometric_range_and_symmetry(rng, key):
 def test_augment_pair_vmaps_and_is_deterministic(rng, key):
     pairs = [_translated_pair(rng, 24, 32, (2, 1)) for _ in range(4)]
     batch = [np.stack(a) for a in zip(*pairs)]
-    cfg = AugmentConfig(crop_size=(16, 24), hflip_prob=0.5, photometric=PhotometricConfig(asymmetric_prob=0.0))
+    cfg = AugmentConfig(crop_size=(16, 24), hflip_prob=0.5, photometric=ColorJitterConfig(asymmetric_prob=0.0))
     f = jax.jit(jax.vmap(lambda k, a, b, fl, v: augment_pair(k, a, b, fl, v, cfg)))
     keys = jax.random.split(key, 4)
     out = f(keys, *batch)

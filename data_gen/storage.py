@@ -370,6 +370,12 @@ class Dataset:
         """``(frames uint8 (T, H, W, 3), K, T_world_cam)`` of sequence ``i`` (no depth)."""
         return load_frames(self.root / self.names[i])
 
+    def calibration(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(K, T_world_cam)`` of sequence ``i``, without decoding a frame."""
+        d = self.root / self.names[i]
+        _sequence_record(d)
+        return _load_npy(d / "K.npy"), _load_npy(d / "T_world_cam.npy")
+
     @property
     def num_flow_pairs(self) -> int:
         return len(self._pairs)

@@ -229,6 +229,8 @@ class SequenceSource:
         # Keyed by the flow weights: a cache made with other weights is never reused.
         self.cache = Path(cfg.workdir) / "flow_cache" / flow_id
         self.cache.mkdir(parents=True, exist_ok=True)
+        self.gray_cache = Path(cfg.workdir) / "gray_cache"
+        self.gray_cache.mkdir(parents=True, exist_ok=True)
         self.candidates: list[np.ndarray] = []
         self.indices: list[int] = []
         N = cfg.seq_len
@@ -261,14 +263,34 @@ class SequenceSource:
         tmp.replace(path)
         return flows
 
+    def gray_frames(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The first ``seq_len`` frames of sequence ``i`` in grayscale, with K and the poses.
+
+        The grayscale clip is stored once under ``<workdir>/gray_cache`` (float32, the values
+        ``to_gray`` returns): decoding 24 PNGs and converting them took ~0.5 s per clip here, more
+        than a training step's share of the device time once a dataset outgrows the memory cache."""
+        N = self.cfg.seq_len
+        K, T_world_cam = self.ds.calibration(i)
+        path = self.gray_cache / f"{self.ds.names[i]}_{N}.npy"
+        if path.exists():
+            try:
+                return np.load(path), K, T_world_cam
+            except (ValueError, OSError):
+                path.unlink()  # a torn cache file is recomputed, never trusted
+        rgb, K, T_world_cam = self.ds.frames(i)
+        frames = to_gray(rgb[:N])
+        tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npy")
+        np.save(tmp, frames)
+        tmp.replace(path)
+        return frames, K, T_world_cam
+
     def _clip(self, k: int) -> dict[str, np.ndarray]:
         with self._lock:
             if k in self._cache:
                 self._cache.move_to_end(k)
                 return self._cache[k]
         N, i = self.cfg.seq_len, self.indices[k]
-        rgb, K, T_world_cam = self.ds.frames(i)
-        frames = to_gray(rgb[:N])
+        frames, K, T_world_cam = self.gray_frames(i)
         clip = {"frames": frames, "flows": self.flows(i, frames).astype(np.float32), "tracks": self.ds.tracks(i).tracks[:N],
                 "K": K, "T_world_cam": T_world_cam[:N]}
         size = sum(a.nbytes for a in clip.values())

@@ -12,6 +12,7 @@ Typical use::
     flow, valid = dg.sequence_flow(seq, 0)                  # frame 0 -> 1, full-resolution pixels
     dg.write_dataset("out/", cfg)                           # or: python -m data_gen --out out/ ...
     ds = dg.Dataset("out/"); ds.flow_pair(0); ds.tracks(0)
+    for pair in dg.flow_pairs(ds, dg.select_pairs(ds.num_flow_pairs, 60)): ...  # FlowPair
 
 Visual-inertial sequences (a simulated IMU on a C2 spline trajectory) in the EuRoC ASL layout::
 
@@ -32,6 +33,7 @@ from .config import RenderConfig as RenderConfig
 from .config import SceneConfig as SceneConfig
 from .config import SequenceConfig as SequenceConfig
 from .config import TrackConfig as TrackConfig
+from .config import config_from_dict as config_from_dict
 from .distortion import distort_points as distort_points
 from .distortion import undistort_points as undistort_points
 from .euroc import EurocCalibration as EurocCalibration
@@ -42,6 +44,9 @@ from .euroc import read_euroc as read_euroc
 from .euroc_write import write_euroc as write_euroc
 from .euroc_write import write_euroc_dataset as write_euroc_dataset
 from .euroc_write import write_euroc_sequence as write_euroc_sequence
+from .flow_pairs import flow_pairs as flow_pairs
+from .flow_pairs import motorcycle_pair as motorcycle_pair
+from .flow_pairs import select_pairs as select_pairs
 from .gt import FrontEndOutput as FrontEndOutput
 from .gt import GroundTruthFrontEnd as GroundTruthFrontEnd
 from .gt import Tracks as Tracks
@@ -63,6 +68,7 @@ from .scene import Scene as Scene
 from .scene import build_scene as build_scene
 from .scene import merge_scenes as merge_scenes
 from .scene import single_quad_scene as single_quad_scene
+from .sequence import generate_motion as generate_motion
 from .sequence import Sequence as Sequence
 from .sequence import generate_sequence as generate_sequence
 from .sequence import render_sequence as render_sequence
@@ -77,3 +83,4 @@ from .trajectory import RigTrajectory as RigTrajectory
 from .trajectory import rig_trajectory as rig_trajectory
 from .visual_inertial import VISequence as VISequence
 from .visual_inertial import generate_vi_sequence as generate_vi_sequence
+from .visual_inertial import resimulate_imu as resimulate_imu

@@ -8,7 +8,9 @@ Lengths are metres, angles degrees unless a name says otherwise.
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+import types
+import typing
+from typing import Any, Literal
 
 Layout = Literal["room", "corridor"]
 Motion = Literal["smooth", "slow", "rotation_burst"]
@@ -240,3 +242,23 @@ class DatasetConfig:
     """Base seed."""
     seed_salt: int = 0
     """Separates the seed streams of presets, so train and eval never share a sequence seed."""
+
+
+def _tuples(v: Any) -> Any:
+    return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
+
+
+def config_from_dict(cls: type, d: dict) -> Any:
+    """The config ``cls`` (a frozen dataclass of this module) from its JSON form, e.g. a manifest's
+    ``config`` (lists become tuples, nested configs are rebuilt, missing fields take defaults)."""
+    hints = typing.get_type_hints(cls)
+    unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+    if unknown:
+        raise ValueError(f"{cls.__name__} has no field(s) {sorted(unknown)}")
+    kw = {}
+    for name, value in d.items():
+        hint = hints[name]
+        options = typing.get_args(hint) if isinstance(hint, types.UnionType) else (hint,)
+        nested = [t for t in options if dataclasses.is_dataclass(t)]
+        kw[name] = config_from_dict(nested[0], value) if nested and isinstance(value, dict) else _tuples(value)
+    return cls(**kw)

@@ -97,18 +97,29 @@ def generate_sequence(cfg: SequenceConfig, seed: "int | np.random.SeedSequence")
     return generate_sequence_and_motion(cfg, seed)[0]
 
 
-def generate_sequence_and_motion(
-    cfg: SequenceConfig, seed: "int | np.random.SeedSequence"
-) -> tuple[Sequence, Motion]:
-    """:func:`generate_sequence` and the continuous trajectory it rendered along."""
-    rng = np.random.default_rng(seed)
+def _draw_motion(cfg: SequenceConfig, rng: np.random.Generator) -> tuple[Motion, np.ndarray]:
+    """The first draws of every sequence: layout, motion kind, enclosure, then the trajectory."""
     layout = cfg.scene.layouts[int(rng.integers(len(cfg.scene.layouts)))]
     motion = cfg.camera.motions[int(rng.integers(len(cfg.camera.motions)))]
     extent = enclosure(cfg.scene, layout, rng)
     m = cfg.camera.wall_margin
     path = cp.random_path(cfg.camera, cfg.frames, motion, np.full(3, m), extent - m, rng)
     # The spline draws no random numbers, so every other draw (scene, K, photometry) is unchanged.
-    traj = path if cfg.imu is None else rig_trajectory(path, cfg.imu)
+    return (path if cfg.imu is None else rig_trajectory(path, cfg.imu)), extent
+
+
+def generate_motion(cfg: SequenceConfig, seed: "int | np.random.SeedSequence") -> Motion:
+    """The trajectory :func:`generate_sequence_and_motion` renders along, without rendering (the
+    scene and images are drawn after it from the same stream)."""
+    return _draw_motion(cfg, np.random.default_rng(seed))[0]
+
+
+def generate_sequence_and_motion(
+    cfg: SequenceConfig, seed: "int | np.random.SeedSequence"
+) -> tuple[Sequence, Motion]:
+    """:func:`generate_sequence` and the continuous trajectory it rendered along."""
+    rng = np.random.default_rng(seed)
+    traj, extent = _draw_motion(cfg, rng)
     dense_positions = traj.poses(np.linspace(0, cfg.frames - 1, 4 * cfg.frames))[:, :3, 3]
     scene = build_scene(cfg.scene, extent, dense_positions, rng)
     K = cp.intrinsics_for(cfg.render.width, cfg.render.height, rng.uniform(*cfg.camera.hfov))

@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 from jaxtyping import Float, Int
 from kltnet_jax.geometry import make_pose
 
-from .config import ImuConfig, SequenceConfig
+from .config import DatasetConfig, ImuConfig, SequenceConfig, config_from_dict
 from .imu import ImuData, simulate_imu
-from .sequence import Sequence, generate_sequence_and_motion
+from .sequence import Sequence, generate_motion, generate_sequence_and_motion
+from .storage import DatasetError
 from .trajectory import RigTrajectory
 
 _IMU_STREAM = 0x1A0  # spawn-key tag of the IMU noise stream (any constant distinct from other streams)
@@ -44,6 +46,37 @@ def imu_noise_seed(seed: "int | np.random.SeedSequence", noise_seed: int) -> np.
     return np.random.SeedSequence(ss.entropy, spawn_key=(*ss.spawn_key, _IMU_STREAM, int(noise_seed)))
 
 
+def _imu_along(
+    traj: RigTrajectory, imu_cfg: ImuConfig, seed: "int | np.random.SeedSequence", noise_seed: int | None,
+) -> ImuData:
+    rng = np.random.default_rng(imu_noise_seed(seed, imu_cfg.noise_seed if noise_seed is None else noise_seed))
+    imu = simulate_imu(traj.spline, traj.imu_times_ns(), imu_cfg, rng)
+    return dataclasses.replace(imu, t_ns=imu.t_ns + int(imu_cfg.start_time_ns))
+
+
+def resimulate_imu(sequence_dir: "str | Path", noise_seed: int) -> ImuData:
+    """The IMU of a generated visual-inertial sequence under another noise seed, without rendering.
+
+    ``sequence_dir`` is a sequence folder of ``python -m data_gen --format euroc`` (its dataset's
+    ``manifest.json`` one level up holds the config, its ``sequence.json`` the seed).  The motion,
+    and so the noise-free IMU, the frames and the ground truth, are those on disk; only the noise
+    and bias draws change (``noise_seed`` = the config's ``imu.noise_seed`` reproduces
+    ``imu0/data.csv``).  Lets one rendered sequence be run with several IMU noise draws, as VIO
+    papers average several runs."""
+    from .storage import _read_manifest, _sequence_record
+
+    d = Path(sequence_dir)
+    man = _read_manifest(d.parent)
+    rec = _sequence_record(d)
+    cfg = config_from_dict(DatasetConfig, man["config"]).sequence
+    if cfg.imu is None:
+        raise DatasetError(f"{d.parent / 'manifest.json'}: the dataset was made without an IMU config")
+    seed = np.random.SeedSequence(rec["seed"])
+    traj = generate_motion(cfg, seed)
+    assert isinstance(traj, RigTrajectory)
+    return _imu_along(traj, cfg.imu, seed, noise_seed)
+
+
 def generate_vi_sequence(
     cfg: SequenceConfig, seed: "int | np.random.SeedSequence", noise_seed: int | None = None
 ) -> VISequence:
@@ -56,12 +89,10 @@ def generate_vi_sequence(
     cfg = dataclasses.replace(cfg, imu=imu_cfg)
     seq, traj = generate_sequence_and_motion(cfg, seed)
     assert isinstance(traj, RigTrajectory)
-    rng = np.random.default_rng(imu_noise_seed(seed, imu_cfg.noise_seed if noise_seed is None else noise_seed))
+    imu = _imu_along(traj, imu_cfg, seed, noise_seed)
     t_rel = traj.imu_times_ns()
-    imu = simulate_imu(traj.spline, t_rel, imu_cfg, rng)
     state = traj.spline.evaluate(t_rel * 1e-9)
     start = int(imu_cfg.start_time_ns)
-    imu = dataclasses.replace(imu, t_ns=t_rel + start)
     return VISequence(
         sequence=seq, cam_t_ns=traj.camera_times_ns() + start, imu=imu,
         T_world_imu=make_pose(state.R_world_body, state.p_world), v_world=state.v_world,

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kltnet_jax._track_result import TrackResult
-from kltnet_jax.models import RefinerConfig, TriPatchRefiner, Unrolled, refine_step
+from kltnet_jax.models import CoarseOnlyRefiner, RefinerConfig, TriPatchRefiner, Unrolled, refine_step
 from kltnet_jax.ops import extract_patches, to_gray
 from kltnet_jax.pretrained import SHIPPED, FlowPredictor, load_coarse_flow, load_refiner, pad_to_multiple, pretrained_refiner
 
@@ -145,6 +145,13 @@ class Tracker:
         ``"refiner_fixed"`` / ``"refiner_fixed_paper"`` (R2, W = I, with either readout)."""
         path, overrides = pretrained_refiner(refiner)
         return cls.from_files(None, path, config, refiner_overrides=overrides or None)
+
+    @classmethod
+    def coarse_only(cls, flow_path=None, config: TrackerConfig = TrackerConfig()) -> "Tracker":
+        """CoarseFlowNet alone (the paper's R1): coarse positions, W = I, the same track management."""
+        flow_path = Path(flow_path or SHIPPED["coarse_flow"])
+        fmodel, fparams, _ = load_coarse_flow(flow_path)
+        return cls(FlowPredictor(fmodel, fparams), CoarseOnlyRefiner(), {}, 1.0, config)
 
     @classmethod
     def from_files(

@@ -35,8 +35,8 @@ class VioArgs:
     tracker: Literal["kltnet", "klt"] = "kltnet"
     """Front end: KLTNet (online, redetection on) or OpenCV KLT with VINS-Mono's loop."""
     refiner: str = "refiner"
-    """KLTNet refiner: a shipped name (``kltnet_jax.pretrained.PRETRAINED_REFINERS``) or a
-    ``.msgpack`` export."""
+    """KLTNet refiner: a shipped name (``kltnet_jax.pretrained.PRETRAINED_REFINERS``), a
+    ``.msgpack`` export, or ``coarse`` (CoarseFlowNet alone, W = I: the paper's R1)."""
     max_features: int = 150
     """Track slots (VINS-Mono's MAX_CNT)."""
     min_distance: int = 30
@@ -45,6 +45,10 @@ class VioArgs:
     """Pixel standard deviation of a median observation: W_px = W / sigma_px^2 (KLT: W = I)."""
     max_frames: int | None = None
     """Use only the first frames (after the first one with ground truth)."""
+    imu_noise_seeds: tuple[int, ...] = ()
+    """Run the back end once per IMU noise seed on the same tracks (``data_gen.resimulate_imu``:
+    synthetic data_gen sequences only), each in ``DIR/imu_seed_<k>/``, their mean and spread in
+    ``DIR/metrics.json``.  Empty: the IMU on disk, results in ``DIR``."""
     vio: VioConfig = VioConfig()
     """Back-end settings."""
 
@@ -57,6 +61,8 @@ def _frontend(args: VioArgs):
     from kltnet_jax.tracker import Tracker, TrackerConfig
 
     config = TrackerConfig(capacity=args.max_features, min_distance=args.min_distance)
+    if args.refiner == "coarse":
+        return Tracker.coarse_only(None, config)
     if args.refiner.endswith(".msgpack"):
         return Tracker.from_files(None, args.refiner, config)
     return Tracker.pretrained(args.refiner, config)
@@ -77,7 +83,6 @@ def run_vio_command(args: VioArgs, frontend=None) -> dict:
     (anything with ``init(frame)`` / ``step(state, frame)`` returning ``TrackerOutput``) overrides
     the one ``args`` names (tests)."""
     from data_gen.euroc import read_euroc
-    from kltnet_jax import vio
 
     if args.max_features < 1 or not np.isfinite(args.sigma_px) or args.sigma_px <= 0:
         raise ValueError(f"--max-features must be >= 1 and --sigma-px > 0, got {args.max_features}, {args.sigma_px}")
@@ -92,12 +97,37 @@ def run_vio_command(args: VioArgs, frontend=None) -> dict:
     if len(frames) < 2:
         raise ValueError(f"{args.sequence}: need at least 2 frames with ground truth, have {len(frames)}")
     t0_ns = int(seq.cam_t_ns[first])
-
-    def seconds(t_ns):
-        return (np.asarray(t_ns, np.int64) - t0_ns) * 1e-9
-
     frontend = frontend if frontend is not None else _frontend(args)
-    K = seq.calib.K
+    observations, front_s = _track(args, seq, frames, t0_ns, frontend)
+    front_ms = 1e3 * float(np.mean(front_s[1:] if len(front_s) > 1 else front_s))
+    tracker = args.tracker if args.tracker == "klt" else f"kltnet:{args.refiner}"
+    if not args.imu_noise_seeds:
+        imu = (seq.imu_t_ns, seq.gyro, seq.accel, seq.gt_bias_gyro[gt_row], seq.gt_bias_accel[gt_row])
+        return _estimate(args, seq, frames, gt_row, t0_ns, observations, front_ms, imu, tracker, Path(args.out))
+    from data_gen import resimulate_imu
+
+    runs = []
+    for k in args.imu_noise_seeds:
+        sim = resimulate_imu(args.sequence, k)
+        i0 = int(np.searchsorted(sim.t_ns, seq.gt_t_ns[gt_row]))
+        if i0 >= len(sim.t_ns) or sim.t_ns[i0] != seq.gt_t_ns[gt_row]:
+            raise ValueError(f"{args.sequence}: the resimulated IMU has no sample at the first ground-truth time")
+        imu = (sim.t_ns, sim.gyro, sim.accel, sim.bias_gyro[i0], sim.bias_accel[i0])
+        m = _estimate(args, seq, frames, gt_row, t0_ns, observations, front_ms, imu, tracker,
+                      Path(args.out) / f"imu_seed_{k}", noise_seed=k)
+        runs.append(m)
+    summary = _summarise(runs, args)
+    out = Path(args.out)
+    (out / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out / "metrics.md").write_text(_summary_table(summary))
+    return summary
+
+
+def _track(args: VioArgs, seq, frames: list[int], t0_ns: int, frontend) -> tuple[list, list[float]]:
+    """Run the front end over ``frames``: per-frame observations (undistorted pixels, W in pixel
+    information units) and the front end's seconds per frame."""
+    from kltnet_jax import vio
+
     distorted = seq.calib.distortion_model != "none" and np.any(seq.calib.distortion != 0)
     observations, front_s = [], []
     state = None
@@ -111,32 +141,44 @@ def run_vio_command(args: VioArgs, frontend=None) -> dict:
         if distorted:
             uv = seq.calib.undistort(uv)
         W = vio.pixel_information(None if args.tracker == "klt" else o.weights[live], (len(live),), args.sigma_px)
-        observations.append(vio.FrameObservations(float(seconds(seq.cam_t_ns[j])), o.ids[live].astype(np.int64), uv, W))
+        observations.append(vio.FrameObservations((int(seq.cam_t_ns[j]) - t0_ns) * 1e-9, o.ids[live].astype(np.int64), uv, W))
+    return observations, front_s
 
+
+def _estimate(
+    args: VioArgs, seq, frames: list[int], gt_row: int, t0_ns: int, observations: list, front_ms: float,
+    imu: tuple, tracker: str, out: Path, noise_seed: int | None = None,
+) -> dict:
+    """The back end on ``observations`` and ``imu = (t_ns, gyro, accel, bias_gyro0, bias_accel0)``;
+    scores, writes ``out``, returns the metrics."""
+    from kltnet_jax import vio
+
+    def seconds(t_ns):
+        return (np.asarray(t_ns, np.int64) - t0_ns) * 1e-9
+
+    imu_t_ns, gyro, accel, bg0, ba0 = imu
     end_ns = int(seq.cam_t_ns[frames[-1]])
-    imu_keep = (seq.imu_t_ns >= t0_ns - 50_000_000) & (seq.imu_t_ns <= end_ns + 50_000_000)
-    imu = vio.ImuData(seconds(seq.imu_t_ns[imu_keep]), seq.gyro[imu_keep], seq.accel[imu_keep])
+    imu_keep = (imu_t_ns >= t0_ns - 50_000_000) & (imu_t_ns <= end_ns + 50_000_000)
+    imu_data = vio.ImuData(seconds(imu_t_ns[imu_keep]), gyro[imu_keep], accel[imu_keep])
     c = seq.calib
     noise = vio.ImuNoise(c.gyro_noise_density, c.accel_noise_density, c.gyro_random_walk, c.accel_random_walk)
-    init = vio.VioState(0.0, seq.gt_T_world_imu[gt_row], seq.gt_v_world[gt_row], seq.gt_bias_gyro[gt_row],
-                        seq.gt_bias_accel[gt_row])
+    init = vio.VioState(0.0, seq.gt_T_world_imu[gt_row], seq.gt_v_world[gt_row], bg0, ba0)
     t = time.perf_counter()
-    result = vio.run_vio(observations, imu, vio.Calibration(K, seq.T_imu_cam), noise, init, args.vio)
+    result = vio.run_vio(observations, imu_data, vio.Calibration(c.K, seq.T_imu_cam), noise, init, args.vio)
     back_s = time.perf_counter() - t
 
     gt_keep = (seq.gt_t_ns >= t0_ns) & (seq.gt_t_ns <= end_ns)
     gt_t, gt_T = seconds(seq.gt_t_ns[gt_keep]), seq.gt_T_world_imu[gt_keep]
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     vio.write_tum(out / "estimate.tum", result.t_s, result.T_world_imu)
     vio.write_tum(out / "estimate_frames.tum", result.frame_t_s, result.frame_T_world_imu)
     vio.write_tum(out / "groundtruth.tum", gt_t, gt_T)
     duration = float(seconds(end_ns))
-    front_ms = 1e3 * float(np.mean(front_s[1:] if len(front_s) > 1 else front_s))
     back_ms = 1e3 * back_s / len(frames)
     metrics = {
         "sequence": str(args.sequence),
-        "tracker": args.tracker if args.tracker == "klt" else f"kltnet:{args.refiner}",
+        "tracker": tracker,
+        "imu_noise_seed": noise_seed,
         "frames": len(frames),
         "duration_s": duration,
         "keyframes": vio.trajectory_metrics(result.t_s, result.T_world_imu, gt_t, gt_T),
@@ -156,9 +198,42 @@ def run_vio_command(args: VioArgs, frontend=None) -> dict:
     (out / "metrics.md").write_text(_table(metrics))
     aligned = vio.ate(result.t_s, result.T_world_imu, gt_t, gt_T, alignment="4dof").alignment
     est = np.einsum("ij,njk->nik", aligned, result.T_world_imu)
-    vio.plot_top_view(out / "top_view.png", (gt_t, gt_T), {metrics["tracker"]: (result.t_s, est)},
+    vio.plot_top_view(out / "top_view.png", (gt_t, gt_T), {tracker: (result.t_s, est)},
                       title=f"{Path(args.sequence).name}: 4-DoF aligned")
     return metrics
+
+
+_SUMMARISED = (("keyframes", "ate_se3_rmse_m"), ("keyframes", "ate_4dof_rmse_m"), ("frames_causal", "ate_4dof_rmse_m"),
+               ("keyframes", "rpe_trans_rmse_m"))
+
+
+def _summarise(runs: list[dict], args: VioArgs) -> dict:
+    """Mean, sample standard deviation, min and max over the IMU noise seeds of each trajectory error."""
+    stats = {}
+    for part, key in _SUMMARISED:
+        v = np.array([r[part][key] for r in runs], float)
+        stats[f"{part}/{key}"] = {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0,
+                                  "min": float(v.min()), "max": float(v.max()), "values": v.tolist()}
+    first = runs[0]
+    return {
+        "sequence": first["sequence"], "tracker": first["tracker"], "frames": first["frames"],
+        "duration_s": first["duration_s"], "imu_noise_seeds": [r["imu_noise_seed"] for r in runs],
+        "stats": stats,
+        "frontend_ms_per_frame": first["frontend_ms_per_frame"],
+        "backend_ms_per_frame": float(np.mean([r["backend_ms_per_frame"] for r in runs])),
+        "failures": int(sum(len(r["failures"]) for r in runs)),
+        "args": jsonable(args),
+    }
+
+
+def _summary_table(m: dict) -> str:
+    names = {"keyframes/ate_se3_rmse_m": "ATE SE(3) RMSE, keyframes (m)", "keyframes/ate_4dof_rmse_m": "ATE 4-DoF RMSE, keyframes (m)",
+             "frames_causal/ate_4dof_rmse_m": "ATE 4-DoF RMSE, every frame, causal (m)",
+             "keyframes/rpe_trans_rmse_m": "RPE translation RMSE over 1 s (m)"}
+    head = (f"# VIO: {m['tracker']} on {m['sequence']} ({m['frames']} frames, {m['duration_s']:.1f} s), "
+            f"IMU noise seeds {m['imu_noise_seeds']}\n\n| metric | mean | std | min | max |\n|---|---:|---:|---:|---:|\n")
+    return head + "".join(f"| {names[k]} | {v['mean']:.4f} | {v['std']:.4f} | {v['min']:.4f} | {v['max']:.4f} |\n"
+                          for k, v in m["stats"].items())
 
 
 def _table(m: dict) -> str:

@@ -219,3 +219,26 @@ def test_from_files_warns_when_the_refiner_names_other_flow_weights(tmp_path):
             Tracker.from_files(flow_path, path)
         hits = [w for w in caught if "trained on coarse-flow weights" in str(w.message)]
         assert len(hits) == (name == "other"), name
+
+
+def test_coarse_only_tracker_chains_the_coarse_flow(sequence):
+    """``Tracker.coarse_only`` (R1) follows ``eval.baselines.coarse_track``'s independent loop:
+    same positions while both keep a track, W = I."""
+    from kltnet_jax.eval.baselines import coarse_track
+
+    fm, fp = init_coarse_flow(jax.random.key(0), CoarseFlowConfig(), (64, 64))
+    fp = jax.tree.map(lambda a: a + 0.05 * jax.random.normal(jax.random.key(5), a.shape, a.dtype), fp)
+    flow = FlowPredictor(fm, fp)
+    from kltnet_jax.models import CoarseOnlyRefiner
+
+    tr = Tracker(flow, CoarseOnlyRefiner(), {}, 1.0, TrackerConfig(capacity=24, min_distance=10))
+    frames = sequence.frames
+    H, W = frames.shape[1:3]
+    pts = np.stack(np.meshgrid(np.linspace(30, W - 31, 4), np.linspace(30, H - 31, 3)), -1).reshape(-1, 2).astype(np.float32)
+    ours, ref = tr.track(frames, pts), coarse_track(flow, frames, pts)
+    both = ours.valid & ref.valid
+    assert both[1:].sum() >= 0.5 * both[1:].size
+    moved = np.abs(ref.tracks[-1] - pts).max()
+    assert moved > 0.1  # the perturbed flow net does move points, so equality is not trivial
+    np.testing.assert_allclose(ours.tracks[both], ref.tracks[both], atol=1e-3)
+    np.testing.assert_array_equal(ours.weights[ours.valid], np.broadcast_to(np.eye(2), (int(ours.valid.sum()), 2, 2)))

@@ -62,3 +62,25 @@ def test_bad_input_is_a_clear_error(tmp_path, sequence):
         main(["vio", str(tmp_path / "missing"), "--out", str(tmp_path / "o")])
     with pytest.raises(SystemExit, match="sigma-px"):
         main(["vio", str(sequence), "--out", str(tmp_path / "o"), "--sigma-px", "0"])
+
+
+def test_imu_noise_seeds_rerun_the_back_end_on_the_same_tracks(tmp_path_factory, tmp_path):
+    """``imu_noise_seeds``: the config's own seed reproduces the run on the IMU from disk, another
+    seed changes the estimate, and the summary is the mean and spread of the runs."""
+    root = tmp_path_factory.mktemp("vio_ds")
+    dg.write_euroc_dataset(root, dg.preset("vio", sequences=1, frames=24, width=160, height=128), preset="vio")
+    seq = root / "seq_00000"
+    disk = run_vio_command(VioArgs(sequence=seq, out=tmp_path / "disk"), frontend=_oracle(seq, noise_px=0.5))
+    s = run_vio_command(VioArgs(sequence=seq, out=tmp_path / "seeds", imu_noise_seeds=(0, 3)),
+                        frontend=_oracle(seq, noise_px=0.5))
+    key = "keyframes/ate_se3_rmse_m"
+    runs = [json.loads((tmp_path / "seeds" / f"imu_seed_{k}" / "metrics.json").read_text()) for k in (0, 3)]
+    assert [r["imu_noise_seed"] for r in runs] == [0, 3]
+    assert runs[0]["keyframes"]["ate_se3_rmse_m"] == disk["keyframes"]["ate_se3_rmse_m"]
+    assert runs[1]["keyframes"]["ate_se3_rmse_m"] != runs[0]["keyframes"]["ate_se3_rmse_m"]
+    vals = [r["keyframes"]["ate_se3_rmse_m"] for r in runs]
+    assert s["stats"][key]["values"] == vals
+    assert s["stats"][key]["mean"] == pytest.approx(np.mean(vals))
+    assert s["stats"][key]["std"] == pytest.approx(np.std(vals, ddof=1))
+    assert json.loads((tmp_path / "seeds" / "metrics.json").read_text())["imu_noise_seeds"] == [0, 3]
+    assert "IMU noise seeds [0, 3]" in (tmp_path / "seeds" / "metrics.md").read_text()

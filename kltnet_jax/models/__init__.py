@@ -3,6 +3,7 @@ from ._refiner import RefinerOutput as RefinerOutput
 from ._refiner import TriPatchRefiner as TriPatchRefiner
 from ._refiner import init_refiner as init_refiner
 from ._coarse_flow import CoarseFlowConfig as CoarseFlowConfig
+from ._coarse_only import CoarseOnlyRefiner as CoarseOnlyRefiner
 from ._coarse_flow import CoarseFlowNet as CoarseFlowNet
 from ._coarse_flow import CoarseFlowOutput as CoarseFlowOutput
 from ._coarse_flow import convex_upsample as convex_upsample

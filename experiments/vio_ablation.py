@@ -1,0 +1,100 @@
+"""ATE for the tracking rows of the ablation: each front end once per sequence, the GTSAM back end
+once per IMU noise seed on the same tracks (``kltnet vio --imu-noise-seeds``), mean and spread.
+
+    python -m experiments.vio_ablation --out runs/vio_ablation --data data/vio/seq_00000 data/vio_fast/seq_00000 \\
+        data/vio_lowtex/seq_00000 [--seeds 0 1 2] [--only KLT,R6-lk]
+
+Rows (front ends; every KLTNet row uses the shipped CoarseFlowNet):
+
+- ``KLT``: OpenCV pyramidal LK with VINS-Mono's loop (150 features, W = I);
+- ``R1``: CoarseFlowNet alone (W = I);
+- ``R2`` / ``R2-lk``: the refiner trained with W = I (offset loss), paper readout / LK readout;
+- ``R6`` / ``R6-lk``: the paper's KLTNet (anisotropic W, triangulation loss), paper / LK readout
+  (``R6-lk`` is what ``Tracker.pretrained()`` runs);
+- ``N100`` / ``N50`` / ``N25`` (the paper's R7-R9): ``R6-lk`` with at most 100 / 50 / 25 features.
+
+``P-two`` (no reference patch) has no shipped weights and is not a row here.  Resumable: a
+(sequence, row) whose ``metrics.json`` records the same seeds is skipped.  Writes
+``vio_ablation.json`` and ``vio_ablation.md`` in ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from kltnet_jax.vio_cmd import VioArgs, run_vio_command
+
+ROWS: dict[str, dict] = {
+    "KLT": dict(tracker="klt"),
+    "R1": dict(refiner="coarse"),
+    "R2": dict(refiner="refiner_fixed_paper"),
+    "R2-lk": dict(refiner="refiner_fixed"),
+    "R6": dict(refiner="refiner_paper"),
+    "R6-lk": dict(refiner="refiner"),
+    "N100": dict(refiner="refiner", max_features=100),
+    "N50": dict(refiner="refiner", max_features=50),
+    "N25": dict(refiner="refiner", max_features=25),
+}
+"""Row name -> ``VioArgs`` overrides."""
+
+_METRICS = (("keyframes/ate_se3_rmse_m", "ATE SE(3) cm"), ("keyframes/ate_4dof_rmse_m", "ATE 4-DoF cm"),
+            ("keyframes/rpe_trans_rmse_m", "RPE 1 s cm"))
+
+
+def run_row(seq: Path, row: str, seeds: tuple[int, ...], out: Path) -> dict:
+    """``kltnet vio`` for one row on one sequence over ``seeds``, or its stored summary."""
+    path = out / "metrics.json"
+    if path.exists():
+        m = json.loads(path.read_text())
+        if m.get("imu_noise_seeds") == list(seeds):
+            return m
+    return run_vio_command(VioArgs(sequence=seq, out=out, imu_noise_seeds=seeds, **ROWS[row]))
+
+
+def table(results: dict[str, dict[str, dict]]) -> str:
+    """Markdown: one line per (sequence, row), mean +- sample std over the seeds, in cm."""
+    head = "| sequence | row | " + " | ".join(n for _, n in _METRICS) + " | front / back ms per frame | back-end retries |\n"
+    head += "|---|---|" + "---:|" * len(_METRICS) + "---|---:|\n"
+    lines = []
+    for seq, rows in results.items():
+        for row, m in rows.items():
+            cells = [f"{100 * m['stats'][k]['mean']:.2f} ± {100 * m['stats'][k]['std']:.2f}" for k, _ in _METRICS]
+            lines.append(f"| {seq} | {row} | " + " | ".join(cells)
+                         + f" | {m['frontend_ms_per_frame']:.1f} / {m['backend_ms_per_frame']:.1f} | {m['failures']} |\n")
+    return head + "".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.vio_ablation", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--data", type=Path, nargs="+", required=True, help="EuRoC-layout sequence folders (data_gen --format euroc)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="IMU noise seeds (0 = the IMU on disk)")
+    ap.add_argument("--only", default=",".join(ROWS), help=f"comma-separated rows of {list(ROWS)}")
+    a = ap.parse_args(argv)
+    rows = [r.strip() for r in a.only.split(",") if r.strip()]
+    if unknown := sorted(set(rows) - set(ROWS)):
+        raise SystemExit(f"python -m experiments.vio_ablation: unknown rows {unknown}; choose from {list(ROWS)}")
+    seeds = tuple(dict.fromkeys(a.seeds))
+    results: dict[str, dict[str, dict]] = {}
+    for seq in a.data:
+        name = seq.parent.name if seq.name.startswith("seq_") else seq.name
+        for row in rows:
+            m = run_row(seq, row, seeds, a.out / name / row)
+            results.setdefault(name, {})[row] = m
+            print(f"{name} {row}: ATE SE(3) {100 * m['stats']['keyframes/ate_se3_rmse_m']['mean']:.2f} cm "
+                  f"(seeds {list(seeds)})", flush=True)
+            a.out.mkdir(parents=True, exist_ok=True)
+            (a.out / "vio_ablation.json").write_text(json.dumps(results, indent=2) + "\n")
+            (a.out / "vio_ablation.md").write_text(table(results))
+    means = {row: float(np.mean([results[s][row]["stats"]["keyframes/ate_se3_rmse_m"]["mean"] for s in results]))
+             for row in rows}
+    print("mean ATE SE(3) over sequences (cm): " + ", ".join(f"{r} {100 * v:.2f}" for r, v in means.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,37 @@
+"""The VIO ablation runner: rows over sequences and IMU noise seeds, tables, resume, bad rows."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+import data_gen as dg
+from experiments import vio_ablation
+
+
+def test_klt_row_table_and_resume(tmp_path, monkeypatch):
+    data = tmp_path / "vio"
+    dg.write_euroc_dataset(data, dg.preset("vio", sequences=1, frames=24, width=160, height=128), preset="vio")
+    argv = ["--out", str(tmp_path / "out"), "--data", str(data / "seq_00000"), "--seeds", "0", "4", "--only", "KLT"]
+    assert vio_ablation.main(argv) == 0
+    res = json.loads((tmp_path / "out" / "vio_ablation.json").read_text())
+    m = res["vio"]["KLT"]
+    assert m["imu_noise_seeds"] == [0, 4] and m["tracker"] == "klt"
+    ate = m["stats"]["keyframes/ate_se3_rmse_m"]
+    assert len(ate["values"]) == 2 and ate["values"][0] != ate["values"][1]
+    md = (tmp_path / "out" / "vio_ablation.md").read_text()
+    assert f"| vio | KLT | {100 * ate['mean']:.2f} ± {100 * ate['std']:.2f} |" in md
+
+    def fail(*a, **k):
+        raise AssertionError("a finished row must not run again")
+
+    monkeypatch.setattr(vio_ablation, "run_vio_command", fail)
+    assert vio_ablation.main(argv) == 0
+    with pytest.raises(AssertionError):  # other seeds are another run
+        vio_ablation.main([*argv[:5], "1", "--only", "KLT"])
+
+
+def test_unknown_row_is_an_error(tmp_path):
+    with pytest.raises(SystemExit, match="unknown rows"):
+        vio_ablation.main(["--out", str(tmp_path), "--data", str(tmp_path), "--only", "R42"])

@@ -80,9 +80,10 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"python -m experiments.vio_ablation: unknown rows {unknown}; choose from {list(ROWS)}")
     seeds = tuple(dict.fromkeys(a.seeds))
     results: dict[str, dict[str, dict]] = {}
-    for seq in a.data:
-        name = seq.parent.name if seq.name.startswith("seq_") else seq.name
-        for row in rows:
+    # Row by row over every sequence, so a stopped run has whole rows.
+    for row in rows:
+        for seq in a.data:
+            name = seq.parent.name if seq.name.startswith("seq_") else seq.name
             m = run_row(seq, row, seeds, a.out / name / row)
             results.setdefault(name, {})[row] = m
             print(f"{name} {row}: ATE SE(3) {100 * m['stats']['keyframes/ate_se3_rmse_m']['mean']:.2f} cm "

@@ -135,10 +135,10 @@ def _train_refiner_main(argv: list[str]) -> None:
 
 
 def _eval_flow_main(argv: list[str]) -> None:
-    from kltnet_jax.eval.flow_eval import FlowEvalConfig, evaluate_flow
+    from kltnet_jax.eval.flow import FlowEvalConfig, evaluate_flow, write_report
 
     cfg = tyro.cli(FlowEvalConfig, args=argv, prog="kltnet eval-flow")
-    evaluate_flow(cfg)
+    print(write_report(evaluate_flow(cfg), cfg.out))
     print(f"wrote {cfg.out} and {cfg.out.with_suffix('.md')}")
 
 

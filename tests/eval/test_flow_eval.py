@@ -1,22 +1,27 @@
-"""``kltnet eval-flow``: report structure on a tiny dataset, and the EPE code against known flows."""
+"""``kltnet eval-flow``'s evaluator: the dict it returns (values on known flows), and the command
+end to end on a tiny dataset."""
 
 import dataclasses
 import json
+import types
 
 import cv2
-import jax.numpy as jnp
 import numpy as np
 import pytest
 import skimage.data
 
 import data_gen
-from kltnet_jax import cli, losses
-from kltnet_jax.eval import flow_eval as fe
-from kltnet_jax.models import CoarseFlowConfig, init_coarse_flow, sparse_flow
+from kltnet_jax import cli
+from kltnet_jax.eval import flow as fe
+from kltnet_jax.models import CoarseFlowConfig, init_coarse_flow
+from kltnet_jax.ops import to_gray
 from kltnet_jax.train import save_params
 
 METHODS = ("kltnet", "dis", "farneback")
 EPE_KEYS = ("epe_all", "epe_corners", "epe_corners_median", "epe_quarter", "ms_per_pair")
+SUMMARY_KEYS = {"epe_all", "epe_corners", "epe_corners_median", "corners_within_1px", "epe_quarter",
+                "ms_per_pair", "per_pair"}
+GRID = CoarseFlowConfig().downsample
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +31,135 @@ def tiny_dataset(tmp_path_factory):
     return root
 
 
-def test_cli_report_has_every_method_and_both_epe_kinds(tiny_dataset, tmp_path, key):
+def _pairs(rng):
+    """Two 64x96 textured pairs with random GT; pair 1 has far fewer valid pixels than pair 0,
+    so pooling over pixels differs from averaging the pairs."""
+    img = skimage.data.camera()
+    pairs = []
+    for k, frac in enumerate((0.9, 0.2)):
+        f0 = np.ascontiguousarray(np.repeat(img[100 * k : 100 * k + 64, 150:246, None], 3, axis=-1))
+        gt = rng.normal(scale=2.0, size=(64, 96, 2)).astype(np.float32)
+        valid = rng.random((64, 96)) < frac
+        pairs.append(data_gen.FlowPair(f0, np.roll(f0, 1, axis=1), gt, valid))
+    return pairs
+
+
+def _blocks(a, g):
+    h, w = a.shape[0] // g, a.shape[1] // g
+    return a[: h * g, : w * g].reshape(h, g, w, g, *a.shape[2:])
+
+
+def test_evaluate_pairs_values_on_known_outputs(rng):
+    """"exact" returns the GT, "zero" nothing, "coarse" a constant c on the 1/g grid (c * g px at
+    full resolution): their EPEs follow from the GT alone, computed here with plain NumPy."""
+    pairs = _pairs(rng)
+    c = np.float32([0.5, -0.25])
+    calls = {"exact": 0}
+
+    def exact(f0, f1):
+        calls["exact"] += 1
+        return next(p.flow for p in pairs if p.frame0 is f0), 1
+
+    methods = {
+        "exact": exact,
+        "zero": lambda f0, f1: (np.zeros((*f0.shape[:2], 2), np.float32), 1),
+        "coarse": lambda f0, f1: (np.broadcast_to(c, (f0.shape[0] // GRID, f0.shape[1] // GRID, 2)).copy(), GRID),
+    }
+    corner_cfg = fe.CornerConfig(margin=4, min_distance=5.0)
+    r = fe.evaluate_pairs(methods, pairs, corner_cfg, grid=GRID)
+
+    assert set(r) == {"size", "pairs", "valid_pixels", "corners", "max_gt_flow", "mean_gt_flow", "methods", "gt_quarter"}
+    assert list(r["methods"]) == ["exact", "zero", "coarse"]
+    assert all(set(m) == SUMMARY_KEYS for m in [*r["methods"].values(), r["gt_quarter"]])
+    assert calls["exact"] == 3  # one untimed warm-up for the image size, then one call per pair
+    mags = [np.linalg.norm(p.flow[p.valid], axis=-1) for p in pairs]
+    cc = corner_cfg
+    corners = [cv2.goodFeaturesToTrack(cv2.cvtColor(p.frame0, cv2.COLOR_RGB2GRAY), cc.max_corners, cc.quality,
+                                       cc.min_distance, mask=np.pad(np.ones((56, 88), np.uint8), 4),
+                                       blockSize=cc.block_size)[:, 0] for p in pairs]
+    assert [len(q) for q in corners] == [len(fe.gftt_corners(to_gray(p.frame0, "uint8"), corner_cfg)) for p in pairs]
+    at_corners = [(p.valid[q[:, 1].astype(int), q[:, 0].astype(int)], q.astype(int)) for p, q in zip(pairs, corners)]
+    corner_mags = np.concatenate([np.linalg.norm(p.flow[q[ok, 1], q[ok, 0]], axis=-1)
+                                  for p, (ok, q) in zip(pairs, at_corners)])
+    assert r["size"] == [64, 96] and r["pairs"] == 2
+    assert r["valid_pixels"] == sum(p.valid.sum() for p in pairs)
+    assert r["corners"] == len(corner_mags) > 10
+    assert r["max_gt_flow"] == pytest.approx(max(m.max() for m in mags))
+    pooled = np.concatenate(mags).mean()
+    assert r["mean_gt_flow"] == pytest.approx(pooled)
+    assert abs(pooled - np.mean([m.mean() for m in mags])) > 1e-3  # pooling is not the pair average
+
+    ex, zero, coarse = (r["methods"][k] for k in ("exact", "zero", "coarse"))
+    assert ex["epe_all"] == ex["epe_corners"] == ex["epe_quarter"] == 0 and ex["corners_within_1px"] == 1
+    assert zero["epe_all"] == pytest.approx(pooled)
+    assert zero["epe_corners"] == pytest.approx(corner_mags.mean())
+    assert zero["epe_corners_median"] == pytest.approx(np.median(corner_mags))
+    assert zero["corners_within_1px"] == pytest.approx(np.mean(corner_mags < 1))
+    assert [pp["epe_all"] for pp in zero["per_pair"]] == pytest.approx([m.mean() for m in mags])
+    # The 1/g grid: blocks valid when all their pixels are, GT block mean in 1/g px, error times g.
+    q_err = []
+    for p in pairs:
+        ok = _blocks(p.valid, GRID).all(axis=(1, 3))
+        gq = _blocks(p.flow, GRID).mean(axis=(1, 3)) / GRID
+        q_err.append(np.linalg.norm(c - gq[ok], axis=-1) * GRID)
+    q_err = np.concatenate(q_err)
+    assert q_err.size > 0
+    assert coarse["epe_quarter"] == pytest.approx(q_err.mean())
+    assert zero["epe_quarter"] == pytest.approx(np.mean(np.concatenate(
+        [np.linalg.norm(_blocks(p.flow, GRID).mean(axis=(1, 3))[_blocks(p.valid, GRID).all(axis=(1, 3))], axis=-1)
+         for p in pairs])))
+    full_err = np.concatenate([np.linalg.norm(c * GRID - p.flow[p.valid], axis=-1) for p in pairs])
+    assert coarse["epe_all"] == pytest.approx(full_err.mean(), rel=1e-5)  # a constant upsamples to itself
+    for m in (ex, zero, coarse):
+        assert np.isfinite(m["ms_per_pair"]) and m["ms_per_pair"] >= 0
+    assert np.isnan(r["gt_quarter"]["ms_per_pair"])  # not a method: not timed
+    assert 0 <= r["gt_quarter"]["epe_all"] < zero["epe_all"]
+
+
+def test_evaluate_pairs_on_no_pairs_gives_nan():
+    r = fe.evaluate_pairs({"zero": lambda a, b: (np.zeros((*a.shape[:2], 2)), 1)}, [], fe.CornerConfig(), grid=GRID)
+    assert r["pairs"] == 0 and r["size"] is None and np.isnan(r["mean_gt_flow"])
+    assert all(np.isnan(v) for k, v in r["methods"]["zero"].items() if k != "per_pair")
+
+
+def _zero_predictor(config):
+    """A FlowPredictor stand-in that predicts zero flow on the model's 1/downsample grid."""
+    def pair_flow(g0, g1):
+        return np.zeros((g0.shape[0] // config.downsample, g0.shape[1] // config.downsample, 2), np.float32)
+
+    def with_iterations(n):
+        return _zero_predictor(dataclasses.replace(config, iterations=n))
+
+    return types.SimpleNamespace(model=types.SimpleNamespace(config=config), pair_flow=pair_flow,
+                                 with_iterations=with_iterations)
+
+
+def test_evaluate_flow_returns_the_results_and_writes_nothing(tiny_dataset, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cfg = fe.FlowEvalConfig(data=tiny_dataset, max_pairs=4, iterations=2)
+    res = fe.evaluate_flow(cfg, predictor=_zero_predictor(CoarseFlowConfig()))
+    assert list(tmp_path.iterdir()) == []  # no report written (cfg.out is relative to here)
+    assert list(res) == ["config", "weights", "grid", "machine", "synthetic", "motorcycle"]
+    assert res["config"]["data"] == str(tiny_dataset) and res["config"]["max_pairs"] == 4
+    assert res["weights"] == {"source": "given", "path": "<FlowPredictor passed in>", "iterations": 2}
+    assert res["grid"] == CoarseFlowConfig().downsample
+    syn = res["synthetic"]
+    n = data_gen.Dataset(tiny_dataset).num_flow_pairs
+    assert syn["pair_indices"] == data_gen.select_pairs(n, 4) and syn["pairs"] == 4
+    assert syn["size"] == [120, 160] and res["motorcycle"]["size"] == [496, 736]
+    for part in ("synthetic", "motorcycle"):
+        r = res[part]
+        assert list(r["methods"]) == list(METHODS)
+        # Zero flow's EPE is the mean GT magnitude, on every valid pixel.
+        assert r["methods"]["kltnet"]["epe_all"] == pytest.approx(r["mean_gt_flow"])
+        assert r["methods"]["dis"]["epe_all"] < r["mean_gt_flow"]
+    # Plain values: NaN stays NaN (the report writer makes it null).
+    assert np.isnan(syn["gt_quarter"]["ms_per_pair"])
+    with pytest.raises(ValueError, match="no flow pairs"):
+        fe.evaluate_flow(dataclasses.replace(cfg, max_pairs=0), predictor=_zero_predictor(CoarseFlowConfig()))
+
+
+def test_cli_report_has_every_method_and_both_epe_kinds(tiny_dataset, tmp_path, key, capsys):
     """Through the command line, with a random CoarseFlowNet exported like trained weights."""
     _, params = init_coarse_flow(key, CoarseFlowConfig(), (64, 64))
     weights = tmp_path / "random.msgpack"
@@ -34,10 +167,13 @@ def test_cli_report_has_every_method_and_both_epe_kinds(tiny_dataset, tmp_path, 
     out = tmp_path / "report" / "flow.json"
     cli.main(["eval-flow", "--data", str(tiny_dataset), "--weights", str(weights), "--max-pairs", "3",
               "--iterations", "3", "--out", str(out)])
+    md = out.with_suffix(".md").read_text()
+    assert capsys.readouterr().out == f"{md}\nwrote {out} and {out.with_suffix('.md')}\n"
     res = json.loads(out.read_text())
-    assert res["weights"]["iterations"] == 3 and "3 update iterations" in out.with_suffix(".md").read_text()
-    assert out.with_suffix(".md").read_text().count("| synthetic |") == 4  # 3 methods + the block-averaged GT
+    assert res["weights"]["iterations"] == 3 and "3 update iterations" in md
+    assert md.count("| synthetic |") == 4  # 3 methods + the block-averaged GT
     assert res["weights"]["source"] == "export"
+    assert res["grid"] == 4 and "EPE 1/4 grid" in md
     assert res["synthetic"]["pairs"] == 3 and res["synthetic"]["size"] == [120, 160]
     assert res["motorcycle"]["size"] == [496, 736]
     for part in ("synthetic", "motorcycle"):
@@ -52,113 +188,3 @@ def test_cli_report_has_every_method_and_both_epe_kinds(tiny_dataset, tmp_path, 
     # The debug camera moves slowly (GT flow ~1 px): classical flow must be accurate there.
     assert res["synthetic"]["max_gt_flow"] < 5
     assert res["synthetic"]["methods"]["dis"]["epe_all"] < 1.0
-
-
-def _translated_pair(shift, size=(120, 160), origin=(60.0, 40.0)):
-    """frame1(p) = frame0(p - shift): content moves by ``shift``, so GT flow is ``shift`` everywhere.
-
-    cv2.warpAffine with a forward matrix puts source pixel q at q + t, with t = shift - origin for
-    frame 1 and -origin for frame 0; cubic interpolation realises the subpixel part.
-    """
-    base = cv2.resize(skimage.data.camera(), (320, 240), interpolation=cv2.INTER_AREA)
-    H, W = size
-    ox, oy = origin
-    f0 = cv2.warpAffine(base, np.float64([[1, 0, -ox], [0, 1, -oy]]), (W, H), flags=cv2.INTER_CUBIC)
-    f1 = cv2.warpAffine(base, np.float64([[1, 0, shift[0] - ox], [0, 1, shift[1] - oy]]), (W, H), flags=cv2.INTER_CUBIC)
-    gt = np.broadcast_to(np.float32(shift), (H, W, 2)).copy()
-    valid = np.ones((H, W), bool)
-    return f0, f1, gt, valid
-
-
-def test_dis_on_pure_translation_has_subpixel_epe():
-    shift = (2.3, -1.6)
-    f0, f1, gt, valid = _translated_pair(shift)
-    dis = {"dis": lambda a, b: (fe.dis_flow(a, b), 1)}
-    r = fe.evaluate_pairs(dis, [(f0, f1, gt, valid)], fe.CornerConfig(min_distance=10.0))["methods"]["dis"]
-    assert r["epe_all"] < 0.5 and r["epe_corners"] < 0.5 and r["epe_quarter"] < 0.5
-    # The same scoring of a wrong GT (motion reversed: |2 * shift| = 5.6 px apart) must fail.
-    r_wrong = fe.evaluate_pairs(dis, [(f0, f1, -gt, valid)], fe.CornerConfig(min_distance=10.0))["methods"]["dis"]
-    assert r_wrong["epe_all"] > 4.0
-    # Cross-check the numpy EPE with the training loss module's jnp implementation.
-    flow = fe.dis_flow(f0, f1)
-    mask = np.zeros_like(valid)
-    mask[10:-10, 10:-10] = True
-    ours = fe.endpoint_errors(flow, gt, mask).mean()
-    assert ours == pytest.approx(float(losses.epe(jnp.asarray(flow), jnp.asarray(gt), jnp.asarray(mask))), rel=1e-5)
-
-
-def test_upsample_flow_matches_sparse_flow(rng):
-    """Dense upsampling used for ``epe_all`` = the model's point sampler at integer pixels."""
-    q = rng.normal(size=(30, 40, 2)).astype(np.float32)
-    H, W = 117, 158  # smaller than the 120x160 grid: frames padded at the bottom/right
-    up = fe.upsample_flow(q, (H, W))
-    assert up.shape == (H, W, 2)
-    pts = np.stack([rng.integers(0, W, 200), rng.integers(0, H, 200)], -1)
-    ref = np.asarray(sparse_flow(jnp.asarray(q), jnp.asarray(pts, jnp.float32)))
-    np.testing.assert_allclose(up[pts[:, 1], pts[:, 0]], ref, atol=1e-4)
-    np.testing.assert_allclose(fe.upsample_flow(np.full((30, 40, 2), 0.5, np.float32), (H, W)), 2.0, atol=1e-6)
-
-
-def test_motorcycle_gt_sign_convention():
-    """Left -> right flow is (-disparity, 0): DIS agrees with it and not with (+disparity, 0)."""
-    left, right, gt, valid = fe.motorcycle_pair()
-    assert left.shape == (496, 736, 3) and 0.85 < valid.mean() < 0.99
-    assert np.all(gt[valid, 0] < 0) and np.all(gt[..., 1] == 0)
-    flow = fe.dis_flow(fe.to_gray_u8(left), fe.to_gray_u8(right))
-    e_chosen = fe.endpoint_errors(flow, gt, valid)
-    flipped = gt * np.float32([-1, 1])
-    e_opposite = fe.endpoint_errors(flow, flipped, valid)
-    assert np.median(e_chosen) < 1.0 and e_chosen.mean() < 5.0
-    assert e_opposite.mean() > 10 * e_chosen.mean()
-
-
-def test_quarter_floor_is_exact_for_affine_flow_away_from_the_border():
-    """Analytic oracle: the mean of an affine field over a 4x4 block is its value at the block
-    centre, and bilinear interpolation reproduces an affine field exactly between the outer
-    centres; beyond them the upsampler replicates the edge, so the floor is not zero there."""
-    H, W = 64, 96
-    ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
-    gt = np.stack([0.5 + 0.03 * xs - 0.02 * ys, -1.0 + 0.01 * xs + 0.04 * ys], -1).astype(np.float32)
-    valid = np.ones((H, W), bool)
-    q = fe.quarter_floor_flow(gt, valid)
-    assert q.shape == (16, 24, 2)
-    err = np.linalg.norm(fe.upsample_flow(q, (H, W), 4) - gt, axis=-1)
-    assert err[2:-2, 2:-2].max() < 1e-4
-    assert err[0].max() > 1e-3 and err[:, -1].max() > 1e-3
-
-
-def test_quarter_floor_fills_empty_blocks_from_their_neighbours():
-    """A constant flow with an invalid 8x8 hole (two whole blocks empty): filling the hole with 0
-    would bend the interpolation around it; the nearest-block fill keeps the floor exactly 0."""
-    H, W = 32, 48
-    gt = np.broadcast_to(np.float32([2.5, -1.25]), (H, W, 2)).copy()
-    valid = np.ones((H, W), bool)
-    valid[8:16, 16:24] = False
-    gt[~valid] = np.nan
-    q = fe.quarter_floor_flow(gt, valid)
-    np.testing.assert_allclose(q, np.broadcast_to(np.float32([2.5, -1.25]) / 4, q.shape), rtol=1e-6)
-    e = fe.endpoint_errors(fe.upsample_flow(q, (H, W), 4), gt, valid)
-    assert e.max() < 1e-5
-    # Odd sizes: the grid covers the padded frame.
-    assert fe.quarter_floor_flow(gt[:30, :45], valid[:30, :45]).shape == (8, 12, 2)
-
-
-def test_iterations_override_reruns_the_shared_update(key):
-    """``with_iterations(n)`` must equal a model built with ``iterations=n`` on the same params
-    (the update's parameters are shared across iterations), and differ from the trained count."""
-    from kltnet_jax.models import CoarseFlowNet
-    from kltnet_jax.pretrained import FlowPredictor
-
-    cfg = CoarseFlowConfig(iterations=2)
-    model, params = init_coarse_flow(key, cfg, (64, 64))
-    rng = np.random.default_rng(0)
-    a = rng.random((64, 80), np.float32)
-    b = np.roll(a, 2, axis=1)
-    base = FlowPredictor(model, params)
-    six = base.with_iterations(6)
-    direct = FlowPredictor(CoarseFlowNet(dataclasses.replace(cfg, iterations=6)), params)
-    np.testing.assert_array_equal(np.asarray(six.pair_flow(a, b)), np.asarray(direct.pair_flow(a, b)))
-    assert six.model.config.iterations == 6 and base.model.config.iterations == 2
-    assert not np.allclose(np.asarray(six.pair_flow(a, b)), np.asarray(base.pair_flow(a, b)))
-    with pytest.raises(ValueError, match="iterations"):
-        base.with_iterations(0)

@@ -83,14 +83,15 @@ def _sequences(cfg: ProbeConfig) -> list[tuple[np.ndarray, np.ndarray, np.ndarra
 
 
 def _photo(name: str) -> np.ndarray:
-    import cv2
     import skimage.data
+
+    from kltnet_jax.ops import to_gray
 
     if not hasattr(skimage.data, name):
         raise ValueError(f"unknown scikit-image photograph {name!r}")
     img = np.asarray(getattr(skimage.data, name)())
     if img.ndim == 3:
-        img = cv2.cvtColor(img[..., :3].astype(np.uint8), cv2.COLOR_RGB2GRAY)
+        img = to_gray(np.ascontiguousarray(img[..., :3].astype(np.uint8)), "uint8")
     return img.astype(np.uint8)
 
 
@@ -98,7 +99,6 @@ def run_probes(cfg: ProbeConfig) -> dict[str, Any]:
     """All four probes plus the shifted-photograph probe; returns the report dict."""
     import jax
     import jax.numpy as jnp
-    import cv2
 
     from kltnet_jax.eval import probes
     from kltnet_jax.ops import extract_patches, to_gray
@@ -126,7 +126,7 @@ def run_probes(cfg: ProbeConfig) -> dict[str, Any]:
         patches.append(np.asarray(x))
         shift_parts.append((grays[0], p))
         flows = np.stack([np.asarray(tracker.flow.pair_flow(grays[j], grays[j + 1])) for j in range(len(grays) - 1)])
-        u8 = np.stack([cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames])
+        u8 = np.stack([to_gray(f, "uint8") for f in frames])
         steps.append(probes.one_step_from_gt(refine, grays, u8, flows, gt, vis,
                                              flow_scale=tracker.flow.model.config.downsample, patch_size=r))
 

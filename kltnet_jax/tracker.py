@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kltnet_jax._track_result import TrackResult
-from kltnet_jax.models import CoarseOnlyRefiner, RefinerConfig, TriPatchRefiner, Unrolled, refine_step
+from kltnet_jax.models import CoarseOnlyRefiner, TriPatchRefiner, Unrolled, refine_step
 from kltnet_jax.ops import extract_patches, to_gray
 from kltnet_jax.pretrained import SHIPPED, FlowPredictor, load_coarse_flow, load_refiner, pad_to_multiple, pretrained_refiner
 
@@ -291,7 +291,7 @@ class Tracker:
         ``host`` holds this frame's ``alive``, ``positions`` and ``ids`` already fetched; updated
         copies come back with the state, so the caller's outputs need no second device-to-host copy."""
         alive, positions, ids = host["alive"].copy(), host["positions"].copy(), host["ids"].copy()
-        gray_u8 = cv2.cvtColor(frame_u8, cv2.COLOR_RGB2GRAY) if frame_u8.ndim == 3 else frame_u8
+        gray_u8 = to_gray(frame_u8, "uint8")
         free = np.flatnonzero(~alive)
         pts = self._detect(gray_u8, positions, alive, len(free))
         C = self.config.capacity

@@ -21,10 +21,8 @@ import tempfile
 import time
 from pathlib import Path
 
-import cv2
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ._report import Row, time_fn
 
@@ -71,7 +69,7 @@ def _tracker_rows(quick: bool) -> list[Row]:
     step_args = (fp, rp, arrays, frame)
     outs = tracker._step(*step_args)
     alive_h, pos_h = jax.device_get((state.alive, state.positions))
-    gray_u8 = cv2.cvtColor(frames[2], cv2.COLOR_RGB2GRAY)
+    gray_u8 = to_gray(frames[2], "uint8")
     n_free = int((~alive_h).sum()) or C // 10
     spawn_pos, spawn_mask = jax.device_put((pos_h, ~alive_h))
 

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kltnet_jax.bench._report import Row, time_fn
+from kltnet_jax.ops import to_gray
 
 SECTION = "tracker"
 TRACK_COUNTS = (25, 50, 100, 150)
@@ -66,7 +67,7 @@ def _time_online(tracker, frames) -> float:
 
 
 def _time_offline(tracker, frames, n: int) -> float:
-    gray = cv2.cvtColor(frames[0], cv2.COLOR_RGB2GRAY)
+    gray = to_gray(frames[0], "uint8")
     margin = tracker.patch_size // 2 + 1
     mask = np.zeros_like(gray)
     mask[margin:-margin, margin:-margin] = 255
@@ -83,7 +84,7 @@ def _time_klt(frames, n: int, min_distance: int = 30) -> float:
     frames; ms per frame after the first."""
     from kltnet_jax.eval.baselines import KltFrontEnd
 
-    gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]
+    gray = [to_gray(f, "uint8") for f in frames]
     fe = KltFrontEnd(n, min_distance=min_distance, forward_backward=False, border=0.0)
     state, _ = fe.init(gray[0])
     t0 = time.perf_counter()

@@ -17,13 +17,14 @@ import cv2
 import numpy as np
 
 from kltnet_jax._track_result import TrackResult
+from kltnet_jax.ops import to_gray
 
 
 def _gray(frame: np.ndarray) -> np.ndarray:
     if frame.dtype != np.uint8:
         raise ValueError(f"frames must be uint8, got {frame.dtype}")
     if frame.ndim == 3:
-        return cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY)
+        return to_gray(frame, "uint8")
     if frame.ndim == 2:
         return frame
     raise ValueError(f"each frame must be (H, W) or (H, W, 3), got {frame.shape}")
@@ -132,7 +133,6 @@ def coarse_track(flow, frames: np.ndarray, points0: np.ndarray, *, border: float
     px margin); W = I.
     """
     from kltnet_jax.models import sparse_flow
-    from kltnet_jax.ops import to_gray
 
     frames, points0 = _check(frames, points0)
     T, H, W = frames.shape[:3]

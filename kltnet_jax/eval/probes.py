@@ -244,7 +244,7 @@ def load_probe_sequences(data, flow_fn, sequences: int = 2, frames: int = 24) ->
         tr = ds.tracks(i)
         grays = np.asarray(to_gray(rgb))
         flows = np.stack([np.asarray(flow_fn(grays[j], grays[j + 1])) for j in range(len(grays) - 1)])
-        u8 = np.stack([cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in rgb])
+        u8 = np.stack([to_gray(f, "uint8") for f in rgb])
         out.append((grays, u8, flows, tr.tracks[:frames].astype(np.float32), tr.visible[:frames]))
     return out
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
+import cv2
 import jax.numpy as jnp
 import numpy as np
 
@@ -32,6 +33,8 @@ def to_gray(frames, dtype: Literal["float32", "uint8"] = "float32"):
     f = xp.asarray(frames)
     rgb = f.ndim >= 3 and f.shape[-1] == 3
     if dtype == "uint8":
+        if rgb and xp is np and f.ndim == 3 and f.dtype == np.uint8:
+            return cv2.cvtColor(f, cv2.COLOR_RGB2GRAY)  # the same values, ~10x faster than the matmul
         if rgb:
             f = (f.astype(xp.int32) @ xp.asarray(_BT601_FIXED, xp.int32) + 2 ** (_Q - 1)) >> _Q
         return f.astype(xp.uint8)

@@ -1,6 +1,10 @@
-"""Every ``notebooks/*.ipynb`` runs top to bottom without a cell error, and is stored without outputs.
+"""Every notebook runs top to bottom without a cell error; its ``.ipynb`` matches its source and
+is stored without outputs.
 
-New notebooks are picked up by the glob; nothing to register.  The kernel is a temporary
+The sources are the jupytext percent-format scripts ``notebooks/*.py``, each paired with the
+``.ipynb`` of the same name (``jupytext --sync notebooks/*.py`` after editing either; see
+``notebooks/README.md``).  The scripts are what runs here; the ``.ipynb`` files must hold the same
+cells.  New notebooks are picked up by the globs; nothing to register.  The kernel is a temporary
 kernelspec that runs *this* interpreter (``sys.executable``): a ``python3`` kernelspec elsewhere
 on the Jupyter path (a user-level one pointing at another Python) cannot shadow it, and nothing is
 installed into the environment or the user's Jupyter directories.
@@ -16,13 +20,17 @@ import pytest
 
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
+jupytext = pytest.importorskip("jupytext")
 
 # 03 reads the session's smoke run (built once per process): same pytest-xdist worker as the
 # runner's tests.
 pytestmark = pytest.mark.xdist_group("smoke_ablation")
 
 NOTEBOOK_DIR = Path(__file__).resolve().parents[1] / "notebooks"
+SOURCES = sorted(NOTEBOOK_DIR.glob("*.py"))
 NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
+PAIRING = "ipynb,py:percent"
+SYNC_HINT = "edit the .py, then run `jupytext --sync notebooks/*.py` (notebooks/README.md)"
 KERNEL_NAME = "kltnet-test-python"
 CELL_TIMEOUT_S = 300  # one cell; whole notebooks are meant to take a minute or a few
 
@@ -50,6 +58,37 @@ def _ids(paths):
     return [p.name for p in paths]
 
 
+def test_every_source_has_its_notebook():
+    assert SOURCES, f"no notebook sources in {NOTEBOOK_DIR}"
+    sources, notebooks = {p.stem for p in SOURCES}, {p.stem for p in NOTEBOOKS}
+    assert sources == notebooks, (
+        f"sources without .ipynb: {sorted(sources - notebooks)}, .ipynb without source: {sorted(notebooks - sources)}; "
+        + SYNC_HINT
+    )
+
+
+def _cells(nb):
+    return [(c.cell_type, c.source) for c in nb.cells]
+
+
+@pytest.mark.parametrize("path", SOURCES, ids=_ids(SOURCES))
+def test_notebook_matches_its_source(path):
+    """The .ipynb holds exactly the cells of its jupytext source, and the source is paired with it."""
+    source = jupytext.read(path)
+    assert source.metadata.get("jupytext", {}).get("formats") == PAIRING, (
+        f"{path.name}: its jupytext header must pair it with the notebook (formats: {PAIRING})"
+    )
+    ipynb = path.with_suffix(".ipynb")
+    if not ipynb.exists():
+        pytest.fail(f"{ipynb.name} is missing; {SYNC_HINT}")
+    want, got = _cells(source), _cells(nbformat.read(ipynb, as_version=4))
+    differ = [i for i, (a, b) in enumerate(zip(want, got)) if a != b]
+    assert len(want) == len(got) and not differ, (
+        f"{ipynb.name} is out of sync with {path.name}: {len(got)} cells against {len(want)}"
+        f"{f', first differing cell {differ[0]}' if differ else ''}; {SYNC_HINT}"
+    )
+
+
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=_ids(NOTEBOOKS))
 def test_notebook_stored_without_outputs(path):
     nb = nbformat.read(path, as_version=4)
@@ -63,14 +102,14 @@ def test_notebook_stored_without_outputs(path):
 
 # Notebooks that read an ablation run directory get the suite's shared smoke run (see
 # tests/conftest.py) instead of running the smoke preset again inside the kernel.
-NEEDS_ABLATION_RUN = {"03_weight_supervision.ipynb"}
+NEEDS_ABLATION_RUN = {"03_weight_supervision"}
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=_ids(NOTEBOOKS))
+@pytest.mark.parametrize("path", SOURCES, ids=_ids(SOURCES))
 def test_notebook_executes(path, kernel_name, request, monkeypatch):
-    if path.name in NEEDS_ABLATION_RUN:
+    if path.stem in NEEDS_ABLATION_RUN:
         monkeypatch.setenv("KLTNET_RUN_DIR", str(request.getfixturevalue("smoke_ablation")))
-    nb = nbformat.read(path, as_version=4)
+    nb = jupytext.read(path)  # the source, as the notebook it pairs with (test above: same cells)
     client = nbclient.NotebookClient(
         nb,
         kernel_name=kernel_name,

@@ -1,4 +1,5 @@
-"""Visualisation: rerun recordings of tracked sequences, matplotlib figures for the evaluation."""
+"""Visualisation: rerun recordings of tracked sequences, matplotlib figures and markdown tables for
+the evaluation."""
 
 from .figures import ablation_bars_figure as ablation_bars_figure
 from .figures import precision_curve_figure as precision_curve_figure
@@ -10,3 +11,5 @@ from .recording import new_recording as new_recording
 from .recording import track_colors as track_colors
 from .recording import weight_ellipses as weight_ellipses
 from .recording import write_recording as write_recording
+from .tables import format_cell as format_cell
+from .tables import markdown_table as markdown_table

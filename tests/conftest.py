@@ -1,4 +1,4 @@
-"""Shared test fixtures: float64 on demand, strict rank promotion, a fresh PRNG key per test."""
+"""Shared test fixtures: float64 on demand, strict rank promotion (process-wide), a fresh PRNG key per test."""
 
 from __future__ import annotations
 
@@ -51,10 +51,21 @@ def x64():
         yield
 
 
+# Implicit rank promotion (``(3,) + (2, 3)`` broadcasting silently) raises, in every thread of the
+# process: a global setting, not the ``jax.numpy_rank_promotion`` context manager, whose value is
+# thread-local and so never reached the training loop's prefetch thread (``train/_prefetch.py``).
+# Set here, when pytest imports this file: before any test module is collected, in the main process
+# and in every pytest-xdist worker (each worker imports this conftest itself).
+jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
 @pytest.fixture(autouse=True)
 def _strict_rank_promotion():
-    with jax.numpy_rank_promotion("raise"):
-        yield
+    """Every test starts and ends with the process-wide guard on (a test may loosen it locally
+    with the context manager, never globally)."""
+    assert jax.config.jax_numpy_rank_promotion == "raise"
+    yield
+    assert jax.config.jax_numpy_rank_promotion == "raise", "a test changed the global rank-promotion setting"
 
 
 @pytest.fixture

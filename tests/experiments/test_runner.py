@@ -6,6 +6,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import shutil
+from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -21,7 +25,48 @@ SMOKE_ROWS = ("R1", "R2", "R3", "R4", "R5", "R6", "KLT")
 
 @pytest.fixture(scope="module")
 def smoke_run(smoke_ablation):
+    """The session's smoke run: read it, never write into it (other tests and the notebook read
+    it; their row counts must not depend on which test ran first).  Tests that run rows take
+    ``run_copy``."""
     return smoke_ablation
+
+
+def _listing(root: Path) -> dict[str, tuple[int, int]]:
+    """Every file under ``root`` with its size and (outside the generated data) its mtime."""
+    out = {}
+    for d, _, files in os.walk(root):
+        for f in files:
+            p = Path(d) / f
+            st = p.lstat()
+            rel = str(p.relative_to(root))
+            # A rerun that has rows to run re-writes the data manifests with the same bytes.
+            out[rel] = (st.st_size, 0 if rel.startswith("data" + os.sep) else st.st_mtime_ns)
+    return out
+
+
+@pytest.fixture
+def run_copy(smoke_run, tmp_path):
+    """A private copy of the smoke run for a test that runs rows.
+
+    ``config.json`` names the data by absolute path, and a row's training directory is named by a
+    hash of its config, data path included: ``main`` resolves the preset against the original
+    directory (as the original run did) and writes into the copy.  The finished data is only read
+    from the original.  At teardown the original must be as it was."""
+    out = tmp_path / "run"
+    shutil.copytree(smoke_run, out, symlinks=True)
+    for link in (out / "train").glob("*/flow_cache"):  # point the copied links at the copy
+        link.unlink()
+        link.symlink_to((out / "cache" / "train_flow").absolute(), target_is_directory=True)
+    before = _listing(smoke_run)
+    real = configs.make_experiment
+
+    def main(*argv: str) -> int:
+        with pytest.MonkeyPatch.context() as m:
+            m.setattr(run, "make_experiment", lambda preset, _out, **kw: real(preset, smoke_run, **kw))
+            return run.main(["--preset", "smoke", "--out", str(out), *argv])
+
+    yield SimpleNamespace(out=out, main=main, cfg=real("smoke", smoke_run))
+    assert _listing(smoke_run) == before, "a test wrote into the shared smoke run"
 
 
 def test_smoke_writes_every_artefact(smoke_run):
@@ -55,8 +100,8 @@ def test_smoke_writes_every_artefact(smoke_run):
     assert ev["config"]["seed_salt"] != tr["config"]["seed_salt"]
 
 
-def test_rerun_skips_finished_rows_and_reuses_trainings(smoke_run, monkeypatch):
-    out = smoke_run
+def test_rerun_skips_finished_rows_and_reuses_trainings(run_copy, monkeypatch):
+    out = run_copy.out
     stamps = {p.name: p.stat().st_mtime_ns for p in (out / "rows").glob("*.json")}
 
     def no_training(*a, **k):
@@ -64,12 +109,12 @@ def test_rerun_skips_finished_rows_and_reuses_trainings(smoke_run, monkeypatch):
 
     monkeypatch.setattr(refiner_training, "train_refiner", no_training)
     monkeypatch.setattr(run, "run_row", lambda *a, **k: pytest.fail("a finished row was rerun"))
-    assert run.main(["--preset", "smoke", "--out", str(out)]) == 0
+    assert run_copy.main() == 0
     assert {p.name: p.stat().st_mtime_ns for p in (out / "rows").glob("*.json")} == stamps
     monkeypatch.undo()
     # N25 evaluates R6's refiner on fewer tracks: it must reuse R6's training, not train again.
     monkeypatch.setattr(refiner_training, "train_refiner", no_training)
-    assert run.main(["--preset", "smoke", "--out", str(out), "--only", "N25,KLT-FB,DIS"]) == 0
+    assert run_copy.main("--only", "N25,KLT-FB,DIS") == 0
     n25 = json.loads((out / "rows" / "N25.json").read_text())
     r6 = json.loads((out / "rows" / "R6.json").read_text())
     assert n25["tracking"] == r6["tracking"]
@@ -78,24 +123,25 @@ def test_rerun_skips_finished_rows_and_reuses_trainings(smoke_run, monkeypatch):
     assert "| DIS |" in (out / "tables.md").read_text()
 
 
-def test_a_failing_row_is_recorded_and_the_others_still_run(smoke_run, monkeypatch):
-    out = smoke_run
+def test_a_failing_row_is_recorded_and_the_others_still_run(run_copy, monkeypatch):
+    out = run_copy.out
 
     def diverged(*a, **k):
         raise FloatingPointError("loss became NaN")
 
     monkeypatch.setattr(refiner_training, "train_refiner", diverged)
-    assert run.main(["--preset", "smoke", "--out", str(out), "--only", "S-gn5,N50"]) == 1
+    assert run_copy.main("--only", "S-gn5,N50") == 1
     assert "FloatingPointError" in (out / "rows" / "S-gn5.error.txt").read_text()
     assert not (out / "rows" / "S-gn5.json").exists()
     assert (out / "rows" / "N50.json").exists()  # shares R6's finished training
 
 
-def test_rerun_with_another_config_is_refused(smoke_run):
-    with pytest.raises(run.ConfigMismatchError):
-        run.main(["--preset", "smoke", "--out", str(smoke_run), "--eval-sequences", "3"])
+def test_rerun_with_another_config_is_refused(run_copy):
+    # A copy: the refusal comes before anything is written, but --only rewrites config.json.
+    with pytest.raises(run.ConfigMismatchError, match="records a different eval;"):
+        run_copy.main("--eval-sequences", "3")
     with pytest.raises(ValueError, match="unknown rows"):
-        run.main(["--preset", "smoke", "--out", str(smoke_run), "--only", "R7"])
+        run_copy.main("--only", "R7")
 
 
 def test_cached_flow_tracking_matches_tracker(smoke_run):
@@ -145,23 +191,16 @@ def test_rows_are_variants_of_the_base():
         configs.make_experiment("cpu", "/tmp/unused")
 
 
-def test_readout_row_reuses_the_training_and_changes_the_tracks(smoke_run, tmp_path, monkeypatch):
+def test_readout_row_reuses_the_training_and_changes_the_tracks(run_copy, monkeypatch):
     """R6-lk on a copy of the smoke run: no training (R6's refiner is reused), a row of its own,
     tracks that differ from R6's (the LK readout moved them)."""
-    import shutil
-
-    out = tmp_path / "run"
-    shutil.copytree(smoke_run, out, symlinks=True)
-    for link in (out / "train").glob("*/flow_cache"):  # point the copied links at the copy
-        link.unlink()
-        link.symlink_to((out / "cache" / "train_flow").absolute(), target_is_directory=True)
+    out = run_copy.out
 
     def no_training(*a, **k):
         raise AssertionError("a readout row trained a refiner")
 
     monkeypatch.setattr(refiner_training, "train_refiner", no_training)
-    cfg = configs.make_experiment("smoke", smoke_run)  # the copy's config.json names the original data
-    res = run.run_experiment(cfg, out, only=("R6-lk",))
+    res = run.run_experiment(run_copy.cfg, out, only=("R6-lk",))  # the original's config (see run_copy)
     assert "R6-lk" in res and res["R6-lk"]["row_config"]["readout"]
     e6 = np.load(out / "rows" / "R6_errors.npy")
     elk = np.load(out / "rows" / "R6-lk_errors.npy")

@@ -174,6 +174,13 @@ def test_batch_dims_and_iterations_zero(x64, rng, scenes):
     np.testing.assert_array_equal(res.point, res.point_dlt)
 
 
+# float32 against the float64 reference loop.  The float32 rounding error of the default two
+# updates is a few 1e-6 (points at depth ~5); one or three updates land 1e-3 to 1e-2 away from
+# the two-update point in this scene.  The tolerance sits between the two (allowed error
+# 3e-5 + 3e-5 * |P| ~ 1.8e-4), so the test also rejects a wrong default iteration count.
+_F32_TOL = dict(rtol=3e-5, atol=3e-5)
+
+
 def test_float32_default_path(rng, scenes):
     x, R, t, _, _ = scenes.make(rng, 16, 5, noise=2e-3)
     W = scenes.weights(rng, x.shape[:-1], scale=30.0)
@@ -181,8 +188,13 @@ def test_float32_default_path(rng, scenes):
     res = triangulate_result(*f32)
     assert res.point.dtype == jnp.float32 and bool(jnp.all(res.valid))
     with jax.enable_x64(True):
-        ref = _reference(x, R, t, W, iterations=2)
-    np.testing.assert_allclose(res.point, ref, rtol=1e-3, atol=1e-3)
+        ref = {it: _reference(x, R, t, W, iterations=it) for it in (1, 2, 3)}
+    np.testing.assert_allclose(res.point, ref[2], **_F32_TOL)
+    # The scene tells the iteration counts apart at this tolerance: the one- and three-update
+    # points are far outside it (the worst track by more than 10x the allowed error).
+    for wrong in (1, 3):
+        excess = np.abs(ref[wrong] - ref[2]) / (_F32_TOL["atol"] + _F32_TOL["rtol"] * np.abs(ref[2]))
+        assert excess.max() > 10, (wrong, excess.max())
 
 
 def test_small_baseline_depth_curvature_is_visible(x64, rng, scenes):

@@ -1,4 +1,5 @@
-"""Correlation pyramid + lookup against a direct computation; depthwise conv against lax.conv."""
+"""Correlation pyramid + lookup against NumPy oracles (explicit loops, float64); depthwise conv
+against lax.conv."""
 
 from __future__ import annotations
 
@@ -11,47 +12,122 @@ from jax import lax
 from kltnet_jax.ops import (
     all_pairs_correlation,
     avg_pool2,
-    bilinear_sample,
     correlation_pyramid,
     depthwise_conv2d,
     lookup_pyramid,
 )
 
 
-def _direct_lookup(f1, f2, coords, levels, radius):
-    """Expected window: for pixel p, level l, offset d: bilinear sample (zero outside) of the
-    correlation of f1[p] with pool^l(f2) at (coords_l + d), coords_l = (c + 0.5) / 2^l - 0.5."""
+# --- NumPy oracles (float64, nothing from kltnet_jax) -------------------------------------------
+
+
+def _np_pool(f: np.ndarray, level: int) -> np.ndarray:
+    """Level ``l`` of the pyramid written as one block average: cell ``(y, x)`` is the sum of the
+    ``2^l x 2^l`` block of ``f`` starting at ``(2^l y, 2^l x)``, pixels beyond the map counting as
+    zero, divided by ``4^l``; ``ceil(H / 2^l) x ceil(W / 2^l)`` cells.  (Equal to ``l`` repeated 2x2
+    averages of a zero-padded map, which is how the library computes it.)"""
+    s = 2**level
+    H, W, C = f.shape
+    h, w = -(-H // s), -(-W // s)
+    out = np.zeros((h, w, C))
+    for y in range(h):
+        for x in range(w):
+            for a in range(s):
+                for b in range(s):
+                    if s * y + a < H and s * x + b < W:
+                        out[y, x] += f[s * y + a, s * x + b]
+    return out / s**2
+
+
+def _np_corr(f1: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """``corr[i, j, y, x] = <f1[i, j], g[y, x]> / sqrt(C)``."""
+    return np.einsum("ijc,yxc->ijyx", f1, g) / np.sqrt(f1.shape[-1])
+
+
+def _np_bilinear_zero(img: np.ndarray, px: float, py: float) -> float:
+    """Bilinear interpolation of a 2-D ``img`` at ``(px, py)`` (x = column), zero outside."""
+    h, w = img.shape
+    x0, y0 = int(np.floor(px)), int(np.floor(py))
+    fx, fy = px - x0, py - y0
+    acc = 0.0
+    for yy, wy in ((y0, 1.0 - fy), (y0 + 1, fy)):
+        for xx, wx in ((x0, 1.0 - fx), (x0 + 1, fx)):
+            if 0 <= yy < h and 0 <= xx < w:
+                acc += wy * wx * img[yy, xx]
+    return acc
+
+
+def _np_lookup(f1, f2, coords, levels, radius):
+    """Channel ``l * k^2 + (dy + r) * k + (dx + r)`` (``k = 2r + 1``) of pixel ``(i, j)``: the level-``l``
+    correlation of ``f1[i, j]`` with the pooled ``f2``, bilinearly sampled (zero outside) at
+    ``(c + 0.5) / 2^l - 0.5 + (dx, dy)``, ``c = coords[i, j]`` (x, y)."""
     H, W, _ = f1.shape
-    d = np.arange(-radius, radius + 1)
-    dy, dx = np.meshgrid(d, d, indexing="ij")
-    offs = jnp.asarray(np.stack([dx.ravel(), dy.ravel()], -1), f1.dtype)  # (K, 2), dy-major
-    out = []
-    g = f2
+    k = 2 * radius + 1
+    out = np.zeros((H, W, levels * k * k))
     for level in range(levels):
-        if level > 0:
-            g = avg_pool2(g)
-        corr = all_pairs_correlation(f1, g)  # (H, W, h, w)
-        cl = (coords + 0.5) / 2.0**level - 0.5
-        sample = lambda img, c: bilinear_sample(img, c[None, :] + offs, mode="zero")[0]
-        out.append(jax.vmap(jax.vmap(sample))(corr, cl))
-    return jnp.concatenate(out, -1)
+        corr = _np_corr(f1, _np_pool(f2, level))
+        s = 2.0**level
+        for i in range(H):
+            for j in range(W):
+                cx = (coords[i, j, 0] + 0.5) / s - 0.5
+                cy = (coords[i, j, 1] + 0.5) / s - 0.5
+                for dy in range(-radius, radius + 1):
+                    for dx in range(-radius, radius + 1):
+                        ch = level * k * k + (dy + radius) * k + (dx + radius)
+                        out[i, j, ch] = _np_bilinear_zero(corr[i, j], cx + dx, cy + dy)
+    return out
 
 
-@pytest.mark.parametrize("shape,radius", [((6, 8), 4), ((7, 9), 2), ((5, 4), 3)])
-def test_lookup_equals_direct(x64, rng, shape, radius):
+def _features(rng, H, W, C=16):
+    return rng.normal(size=(H, W, C)), rng.normal(size=(H, W, C))
+
+
+def test_pool_and_all_pairs_match_numpy(x64, rng):
+    """The two building blocks on odd and even sizes (odd: the far border averages in zeros)."""
+    for H, W in ((7, 9), (6, 8), (5, 4)):
+        f1, f2 = _features(rng, H, W)
+        np.testing.assert_allclose(np.asarray(avg_pool2(jnp.asarray(f2))), _np_pool(f2, 1), rtol=1e-12, atol=1e-12)
+        got = all_pairs_correlation(jnp.asarray(f1), jnp.asarray(f2))
+        assert got.dtype == jnp.float64
+        np.testing.assert_allclose(np.asarray(got), _np_corr(f1, f2), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("shape,radius,levels", [((6, 8), 4, 2), ((7, 9), 2, 3), ((5, 4), 3, 2)])
+def test_pyramid_volumes_match_numpy(x64, rng, shape, radius, levels):
+    """Level ``l``: ``(H*W, h_l + 2p, w_l + 2p)``, entry ``[i*W + j, p + y, p + x]`` the correlation with
+    the pooled ``f2``, zeros in the padding ``p = 2r + 2``."""
     H, W = shape
-    C = 16
-    f1 = jnp.asarray(rng.normal(size=(H, W, C)))
-    f2 = jnp.asarray(rng.normal(size=(H, W, C)))
-    # Coordinates inside, near and far outside the map, with fractional parts.
-    coords = jnp.asarray(rng.uniform(-radius - 5, max(H, W) + radius + 5, size=(H, W, 2)))
-    pyr = correlation_pyramid(f1, f2, levels=2, radius=radius)
-    got = lookup_pyramid(pyr, coords, radius=radius)
-    want = _direct_lookup(f1, f2, coords, 2, radius)
-    assert got.shape == (H, W, 2 * (2 * radius + 1) ** 2)
-    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-10, atol=1e-10)
+    f1, f2 = _features(rng, H, W)
+    pyr = correlation_pyramid(jnp.asarray(f1), jnp.asarray(f2), levels=levels, radius=radius)
+    assert len(pyr) == levels
+    p = 2 * radius + 2
+    for level, vol in enumerate(pyr):
+        want = _np_corr(f1, _np_pool(f2, level))  # (H, W, h, w)
+        h, w = want.shape[2:]
+        assert vol.shape == (H * W, h + 2 * p, w + 2 * p) and vol.dtype == jnp.float64
+        vol = np.asarray(vol)
+        np.testing.assert_allclose(vol[:, p : p + h, p : p + w], want.reshape(H * W, h, w), rtol=1e-12, atol=1e-12)
+        border = np.ones(vol.shape[1:], bool)
+        border[p : p + h, p : p + w] = False
+        assert np.all(vol[:, border] == 0)
+
+
+@pytest.mark.parametrize("shape,radius,levels", [((6, 8), 4, 2), ((7, 9), 2, 3), ((5, 4), 3, 2)])
+def test_lookup_matches_numpy(x64, rng, shape, radius, levels):
+    H, W = shape
+    f1, f2 = _features(rng, H, W)
+    # Coordinates inside, near and far outside the map, with fractional parts; a quarter of them
+    # on the integer grid (zero fractional part: the floor's edge case).
+    coords = rng.uniform(-radius - 5, max(H, W) + radius + 5, size=(H, W, 2))
+    on_grid = rng.random((H, W)) < 0.25
+    coords[on_grid] = np.round(coords[on_grid])
+    pyr = correlation_pyramid(jnp.asarray(f1), jnp.asarray(f2), levels=levels, radius=radius)
+    got = np.asarray(lookup_pyramid(pyr, jnp.asarray(coords), radius=radius))
+    want = _np_lookup(f1, f2, coords, levels, radius)
+    assert got.shape == (H, W, levels * (2 * radius + 1) ** 2)
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10)
     # Some windows must be partly outside and some values non-zero, or the test proves little.
-    assert np.mean(np.asarray(want) == 0) > 0.05 and np.mean(np.asarray(want) != 0) > 0.05
+    assert np.mean(want == 0) > 0.05 and np.mean(want != 0) > 0.05
 
 
 def test_zero_flow_centre_is_dot_product(rng):

@@ -11,11 +11,48 @@ from pathlib import Path
 import jax
 import numpy as np
 
-import data_gen as dg
-from kltnet_jax.models import CoarseFlowConfig
-from kltnet_jax.train import LoopConfig, OptimConfig, read_metrics
-from kltnet_jax.train.flow import FlowTrainConfig, train_flow
-from kltnet_jax.train.refiner import RefinerTrainConfig, train_refiner
+# The test suite's guard (tests/conftest.py), process-wide: it reaches the prefetch thread too.
+jax.config.update("jax_numpy_rank_promotion", "raise")
+
+import data_gen as dg  # noqa: E402
+from kltnet_jax.models import CoarseFlowConfig  # noqa: E402
+from kltnet_jax.train import LoopConfig, OptimConfig, _loop, read_metrics  # noqa: E402
+from kltnet_jax.train import flow as flow_training  # noqa: E402
+from kltnet_jax.train import refiner as refiner_training  # noqa: E402
+from kltnet_jax.train.flow import FlowTrainConfig, train_flow  # noqa: E402
+from kltnet_jax.train.refiner import RefinerTrainConfig, train_refiner  # noqa: E402
+
+# What the training loop hands its step: the layout of the first batch of the current run, and
+# the parameters the run started from (both recorded by wrappers around the loop's own calls).
+_record: dict = {}
+
+
+def _layout(batch) -> list[dict]:
+    """Per leaf: the global shape and, per addressable shard, its device and the rows it holds."""
+    out = []
+    for path, x in jax.tree_util.tree_flatten_with_path(batch)[0]:
+        shards = []
+        for s in x.addressable_shards:
+            rows = list(s.index[0].indices(x.shape[0])[:2]) if x.ndim else None
+            shards.append({"device": s.device.id, "rows": rows, "shape": list(s.data.shape)})
+        out.append({"leaf": jax.tree_util.keystr(path), "shape": list(x.shape), "shards": shards})
+    return out
+
+
+def _recording_shard_batch(batch, mesh, _shard_batch=_loop.shard_batch):
+    out = _shard_batch(batch, mesh)
+    if "batch_layout" not in _record:
+        _record["batch_layout"] = _layout(out)
+    return out
+
+
+def _recording_fit(loss_fn, init_params, *a, _fit=_loop.fit, **k):
+    _record["init_params"] = [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(init_params)]
+    return _fit(loss_fn, init_params, *a, **k)
+
+
+_loop.shard_batch = _recording_shard_batch
+flow_training.fit = refiner_training.fit = _recording_fit
 
 TINY_FLOW = CoarseFlowConfig(
     feature_dim=16, encoder_channels=(8, 16), context_channels=(8, 16), hidden_dim=16, context_dim=16,
@@ -29,12 +66,15 @@ def zero_flow(a, b):
 
 def summary(res, workdir: Path) -> dict:
     leaves = jax.tree.leaves(res.state.params)
-    return {
+    out = {
         "metrics": [{k: v for k, v in m.items() if k != "step"} for m in read_metrics(workdir)],
         "params": [np.asarray(x).ravel().tolist() for x in leaves],
         "param_devices": sorted({len(x.sharding.device_set) for x in leaves}),
         "num_compiles": res.num_compiles,
+        **_record,
     }
+    _record.clear()
+    return out
 
 
 def main(root: Path) -> None:

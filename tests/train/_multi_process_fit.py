@@ -13,6 +13,8 @@ assert initialize_distributed()
 
 import jax  # noqa: E402
 
+jax.config.update("jax_numpy_rank_promotion", "raise")  # the suite's guard (tests/conftest.py), process-wide
+
 from kltnet_jax.train import LoopConfig, OptimConfig, fit  # noqa: E402
 from tests.train.conftest import TinyProblem  # noqa: E402
 

@@ -30,6 +30,8 @@ from kltnet_jax.train import (
     run_summary,
     save_params,
 )
+from kltnet_jax.train._loop import compiled_train_step
+from kltnet_jax.train._prefetch import Prefetcher
 
 
 def _assert_trees_equal(a, b):
@@ -45,6 +47,7 @@ def _run(tiny, workdir, optim, loop, batch_fn=None, **kw):
 def test_fit_learns_and_logs(tiny, optim, loop, tmp_path):
     """Loss falls well below its start; every step has one line with all metrics; the step
     compiles once; the logged lr is the configured schedule at the 0-based update count."""
+    compiled_train_step.cache_clear()  # count this run's compilations, not whether another test ran first
     optim = dataclasses.replace(optim, total_steps=60)
     loop = dataclasses.replace(loop, checkpoint_every=10, keep_checkpoints=3, eval_every=25)
     held_out = tiny.batch_fn(10_000)
@@ -64,7 +67,7 @@ def test_fit_learns_and_logs(tiny, optim, loop, tmp_path):
     sched = make_schedule(optim)
     np.testing.assert_allclose([r["lr"] for r in rows], [float(sched(s)) for s in range(60)], rtol=1e-5)
     assert rows[0]["lr"] == 0.0 and rows[0]["update_norm"] == 0.0  # warm-up starts at lr 0
-    assert res.num_compiles <= 1  # 0 if another test compiled this step already
+    assert res.num_compiles == 1
     assert res.steps_run == 60 and res.resumed_from is None and int(res.state.step) == 60
     cfg = json.loads((tmp_path / "config.json").read_text())
     assert cfg["optim"]["total_steps"] == 60 and cfg["experiment"] == {"model": "tiny", "hidden": 16}
@@ -113,7 +116,9 @@ def test_resume_after_crash_reproduces_uninterrupted_run(tiny, optim, loop, tmp_
     """Crash (an exception in the data pipeline) at step 7: the run restarts from checkpoint 4,
     drops the metric lines of steps 5-7 and re-runs them; metrics.jsonl and the final parameters
     equal those of a run that never stopped, bit for bit."""
+    compiled_train_step.cache_clear()
     ref = _run(tiny, tmp_path / "ref", optim, loop)
+    assert ref.num_compiles == 1
 
     def crashing(step):
         if step == 7:
@@ -260,3 +265,16 @@ def test_prefetch_changes_nothing_and_keeps_errors_in_order(tiny, optim, loop, t
         _run(tiny, tmp_path / "fail", optim, dataclasses.replace(loop, prefetch=3), batch_fn=failing)
     assert [r["step"] for r in read_metrics(tmp_path / "fail")] == [1, 2, 3, 4, 5]
 
+
+
+def test_rank_promotion_guard_reaches_the_prefetch_thread():
+    """The suite's rank-promotion guard (tests/conftest.py) is process-wide: a batch function that
+    broadcasts ``(3,)`` against ``(2, 3)`` raises in the prefetch thread as it would in the caller's."""
+
+    def make(step):
+        return jnp.ones(3) + jnp.ones((2, 3))
+
+    for depth in (0, 2):
+        with Prefetcher(make, 0, 3, depth=depth) as batches:
+            with pytest.raises(ValueError, match="jax_numpy_rank_promotion='raise'"):
+                next(iter(batches))

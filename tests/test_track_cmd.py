@@ -18,6 +18,9 @@ from kltnet_jax.track_cmd import TrackArgs, iter_frames, run_track
 from kltnet_jax.tracker import Tracker, TrackerConfig
 from kltnet_jax.viz import logged_entities
 
+# One xdist worker for the whole module: the shipped tracker is built and compiled once, on one worker.
+pytestmark = pytest.mark.xdist_group("track_cmd_tracker")
+
 
 @pytest.fixture(scope="module")
 def tracker():

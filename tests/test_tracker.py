@@ -13,6 +13,9 @@ from kltnet_jax.models import CoarseFlowConfig, RefinerConfig, init_coarse_flow,
 from kltnet_jax.pretrained import FlowPredictor
 from kltnet_jax.tracker import Tracker, TrackerConfig
 
+# One xdist worker for the whole module: the module's sequences and tracker are built once, on one worker.
+pytestmark = pytest.mark.xdist_group("tracker_sequences")
+
 
 @pytest.fixture(scope="module")
 def sequence():

@@ -15,6 +15,9 @@ from data_gen.euroc_write import write_euroc_sequence
 from kltnet_jax.cli import main
 from kltnet_jax.vio_cmd import VioArgs, run_vio_command
 
+# One xdist worker for the whole module: the rendered sequence is made once, on one worker.
+pytestmark = pytest.mark.xdist_group("vio_cmd_sequence")
+
 
 @pytest.fixture(scope="module")
 def sequence(tmp_path_factory):

@@ -18,6 +18,9 @@ import pytest
 from kltnet_jax.train import LoopConfig, OptimConfig, fit, read_metrics
 from kltnet_jax.train._parallel import check_batch, data_mesh, initialize_distributed, shard_batch
 
+# One xdist worker for the whole module: the module's subprocess fits (~90 s) run once, on one worker.
+pytestmark = pytest.mark.xdist_group("multi_device_runs")
+
 REPO = Path(__file__).resolve().parents[2]
 
 

@@ -19,8 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kltnet_jax._track_result import TrackResult
+from kltnet_jax import TrackResult
 from kltnet_jax.eval import baselines, metrics, proxy
+from kltnet_jax.io import cached_array
 from kltnet_jax.io import jsonable
 from kltnet_jax.models import RefinerConfig, TriPatchRefiner, refine_sequence
 from kltnet_jax.pretrained import FlowPredictor
@@ -85,18 +86,11 @@ class EvalFlows:
         self.dir.mkdir(parents=True, exist_ok=True)
 
     def __call__(self, seq: EvalSequence) -> np.ndarray:
-        path = self.dir / f"{seq.name}_{len(seq.frames)}.npy"
-        if path.exists():
-            try:
-                return np.load(path)
-            except (ValueError, OSError):
-                path.unlink()
-        grays = to_gray(seq.frames)
-        flows = np.stack([np.asarray(self.flow.pair_flow(grays[j], grays[j + 1])) for j in range(len(grays) - 1)])
-        tmp = path.with_name(path.name + ".tmp.npy")
-        np.save(tmp, flows)
-        tmp.replace(path)
-        return flows
+        def compute() -> np.ndarray:
+            grays = to_gray(seq.frames)
+            return np.stack([np.asarray(self.flow.pair_flow(grays[j], grays[j + 1])) for j in range(len(grays) - 1)])
+
+        return cached_array(self.dir / f"{seq.name}_{len(seq.frames)}.npy", compute)
 
 
 @functools.lru_cache(maxsize=None)

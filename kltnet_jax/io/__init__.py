@@ -1,11 +1,12 @@
 """Files the package reads and writes outside training: exported weights (a flax msgpack file and
-its JSON sidecar) and JSON-safe records.
+its JSON sidecar), JSON-safe records and arrays cached on disk.
 
 This layer sits below the models' users (tracker, training, evaluation) and imports only jax,
 flax and numpy, so loading shipped weights never pulls in the training stack (optax, orbax).
 Run directories and their orbax checkpoints belong to ``kltnet_jax.train``.
 """
 
+from ._arrays import cached_array as cached_array
 from ._json import jsonable as jsonable
 from ._params import load_exported_params as load_exported_params
 from ._params import machine_info as machine_info

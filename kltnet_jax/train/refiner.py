@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from pathlib import Path
 from typing import Literal
 
@@ -33,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kltnet_jax import geometry, losses
+from kltnet_jax.io import cached_array
 from kltnet_jax.models import RefinerConfig, TriPatchRefiner, Unrolled, init_refiner, refine_sequence, refine_sequences
 from kltnet_jax.ops import to_gray
 from kltnet_jax.train._config import LoopConfig, OptimConfig
@@ -251,17 +251,10 @@ class SequenceSource:
             )
 
     def flows(self, i: int, frames_gray: np.ndarray) -> np.ndarray:
-        path = self.cache / f"{self.ds.names[i]}_{self.cfg.seq_len}.npy"
-        if path.exists():
-            try:
-                return np.load(path)
-            except (ValueError, OSError):
-                path.unlink()  # a torn cache file is recomputed, never trusted
-        flows = np.stack([np.asarray(self.flow_fn(frames_gray[j], frames_gray[j + 1])) for j in range(len(frames_gray) - 1)])
-        tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npy")  # processes sharing the cache never collide
-        np.save(tmp, flows)
-        tmp.replace(path)
-        return flows
+        return cached_array(
+            self.cache / f"{self.ds.names[i]}_{self.cfg.seq_len}.npy",
+            lambda: np.stack([np.asarray(self.flow_fn(frames_gray[j], frames_gray[j + 1])) for j in range(len(frames_gray) - 1)]),
+        )
 
     def gray_frames(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The first ``seq_len`` frames of sequence ``i`` in grayscale, with K and the poses.
@@ -271,17 +264,7 @@ class SequenceSource:
         than a training step's share of the device time once a dataset outgrows the memory cache."""
         N = self.cfg.seq_len
         K, T_world_cam = self.ds.calibration(i)
-        path = self.gray_cache / f"{self.ds.names[i]}_{N}.npy"
-        if path.exists():
-            try:
-                return np.load(path), K, T_world_cam
-            except (ValueError, OSError):
-                path.unlink()  # a torn cache file is recomputed, never trusted
-        rgb, K, T_world_cam = self.ds.frames(i)
-        frames = to_gray(rgb[:N])
-        tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npy")
-        np.save(tmp, frames)
-        tmp.replace(path)
+        frames = cached_array(self.gray_cache / f"{self.ds.names[i]}_{N}.npy", lambda: to_gray(self.ds.frames(i)[0][:N]))
         return frames, K, T_world_cam
 
     def _clip(self, k: int) -> dict[str, np.ndarray]:

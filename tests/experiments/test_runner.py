@@ -100,6 +100,29 @@ def test_smoke_writes_every_artefact(smoke_run):
     assert ev["config"]["seed_salt"] != tr["config"]["seed_salt"]
 
 
+def test_smoke_trainings_export_weights_and_metrics(smoke_run):
+    """Every weight-supervision strategy the smoke rows train (R2-R6) exports its weights with the
+    strategy, the matching W parameterisation and a median scale, and logs finite losses (the
+    triangulation term only where the strategy has it)."""
+    from kltnet_jax.train import read_metrics, read_params_metadata
+
+    weights = {"fixed": "none", "nll_iso": "isotropic", "nll_aniso": "anisotropic", "tri_iso": "isotropic",
+               "tri_aniso": "anisotropic"}
+    seen = set()
+    for wd in sorted((smoke_run / "train").iterdir()):
+        if not (wd / "refiner.msgpack").exists():
+            continue
+        meta = read_params_metadata(wd / "refiner.msgpack")
+        strategy = meta["strategy"]
+        seen.add(strategy)
+        assert meta["model_config"]["weights"] == weights[strategy] and meta["median_scale"] > 0
+        lines = read_metrics(wd)
+        assert [ln["step"] for ln in lines] == list(range(1, meta["steps"] + 1))
+        assert all(np.isfinite(ln["loss"]) for ln in lines)
+        assert ("l_tri" in lines[0]) == strategy.startswith("tri"), strategy
+    assert seen == set(weights)
+
+
 def test_rerun_skips_finished_rows_and_reuses_trainings(run_copy, monkeypatch):
     out = run_copy.out
     stamps = {p.name: p.stat().st_mtime_ns for p in (out / "rows").glob("*.json")}

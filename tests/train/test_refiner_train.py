@@ -52,8 +52,10 @@ def test_triangulation_gradient_reaches_offset_and_weight_heads(dataset, tmp_pat
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(g))
 
 
-@pytest.mark.parametrize("strategy", ["tri_aniso", "nll_iso", "fixed"])
-def test_train_refiner_exports_weights_and_metrics(dataset, tmp_path, strategy):
+def test_train_refiner_exports_weights_and_metrics(dataset, tmp_path):
+    """Through ``train_refiner`` itself; every other strategy's export is checked on the smoke
+    run's trainings (tests/experiments/test_runner.py), which trains them anyway."""
+    strategy = "tri_aniso"
     cfg = _cfg(dataset, tmp_path / strategy, strategy=strategy)
     res = train_refiner(cfg, flow_fn=zero_flow, flow_id="zero")
     assert res.steps_run == 2

@@ -46,17 +46,23 @@ def run(quick: bool) -> list[Row]:
     def render_one():
         renderer.render(K, poses[next(counter) % len(poses)])
 
-    t_render = time_fn(render_one, repeats=3, min_time=0.5)
+    t_render = time_fn(render_one, repeats=3, min_time=0.1 if quick else 0.5)
     # CPU seconds per frame (all threads) do not depend on what else shares the cores; on one idle
     # core the wall-clock rate equals 1 / this.
+    n_cpu = 3 if quick else 8
     c0 = time.process_time()
-    for _ in range(8):
+    for _ in range(n_cpu):
         render_one()
-    cpu_render = (time.process_time() - c0) / 8
+    cpu_render = (time.process_time() - c0) / n_cpu
     clean = dataclasses.replace(cfg, photometric=PhotometricConfig(motion_blur_prob=0.0))
     rng = np.random.default_rng(1)
-    t_seq = time_fn(lambda: render_sequence(scene, K, poses, clean, rng), repeats=1, min_time=0.0)
-    seq = render_sequence(scene, K, poses, clean, rng)
+    out = {}
+
+    def render_seq():
+        out["seq"] = render_sequence(scene, K, poses, clean, rng)
+
+    t_seq = time_fn(render_seq, repeats=1, min_time=0.0)
+    seq = out["seq"]  # the timed call's sequence (no third render)
     t_tracks = time_fn(lambda: compute_tracks(seq), repeats=3, min_time=0.2)
     t_flow = time_fn(lambda: sequence_flow(seq, 0), repeats=3, min_time=0.2)
     res = f"{width}x{height}"

@@ -98,7 +98,7 @@ def main(root: Path) -> None:
         out[f"flow_{n}"] = summary(train_flow(flow), flow.workdir)
         ref = RefinerTrainConfig(
             data=data, workdir=root / f"refiner_{n}", seq_len=8, tracks_per_sequence=8, sequences_per_step=4,
-            min_parallax_deg=0.3, median_sequences=1,
+            min_parallax_deg=0.3, median_sequences=0,  # the median-scale pass is not what is compared
             optim=optim, loop=loop,
         )
         out[f"refiner_{n}"] = summary(train_refiner(ref, flow_fn=zero_flow, flow_id="zero"), ref.workdir)

@@ -39,6 +39,11 @@ def device_info() -> dict[str, Any]:
     }
 
 
+# ``--quick`` (the tests, smoke runs) checks that every row is produced, not what it measures:
+# one warm-up and one timed call per row.
+QUICK_TIMING = {"repeats": 1, "min_time": 0.0}
+
+
 def time_fn(fn: Callable[[], Any], *, repeats: int = 5, min_time: float = 0.2) -> float:
     """Median seconds per call of ``fn`` (which must block until its result is ready)."""
     fn()  # warm-up (compilation happens outside the timed calls)

@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from ._report import Row, time_fn
+from ._report import QUICK_TIMING, Row, time_fn
 
 SECTION = "data_gen"
 
@@ -46,10 +46,10 @@ def run(quick: bool) -> list[Row]:
     def render_one():
         renderer.render(K, poses[next(counter) % len(poses)])
 
-    t_render = time_fn(render_one, repeats=3, min_time=0.1 if quick else 0.5)
+    t_render = time_fn(render_one, **(QUICK_TIMING if quick else {"repeats": 3, "min_time": 0.5}))
     # CPU seconds per frame (all threads) do not depend on what else shares the cores; on one idle
     # core the wall-clock rate equals 1 / this.
-    n_cpu = 3 if quick else 8
+    n_cpu = 1 if quick else 8
     c0 = time.process_time()
     for _ in range(n_cpu):
         render_one()
@@ -63,8 +63,9 @@ def run(quick: bool) -> list[Row]:
 
     t_seq = time_fn(render_seq, repeats=1, min_time=0.0)
     seq = out["seq"]  # the timed call's sequence (no third render)
-    t_tracks = time_fn(lambda: compute_tracks(seq), repeats=3, min_time=0.2)
-    t_flow = time_fn(lambda: sequence_flow(seq, 0), repeats=3, min_time=0.2)
+    timing = QUICK_TIMING if quick else {"repeats": 3, "min_time": 0.2}
+    t_tracks = time_fn(lambda: compute_tracks(seq), **timing)
+    t_flow = time_fn(lambda: sequence_flow(seq, 0), **timing)
     res = f"{width}x{height}"
     return [
         Row(SECTION, f"render {res} 2x2 AA", 1.0 / t_render, "frames/s", notes="colour + exact depth, goal >= 5 at 640x480"),

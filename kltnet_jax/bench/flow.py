@@ -16,7 +16,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from kltnet_jax.bench._report import Row, time_fn
+from kltnet_jax.bench._report import QUICK_TIMING, Row, time_fn
 from kltnet_jax.models import CoarseFlowConfig, CoarseFlowNet, count_params
 from kltnet_jax.models import convex_upsample
 from kltnet_jax.ops import correlation_pyramid, lookup_pyramid
@@ -36,7 +36,7 @@ def _min_ms(fn, n: int) -> float:
 
 def run(quick: bool = False) -> list[Row]:
     H, W = (240, 320) if quick else (480, 640)
-    reps, min_time, n_min = (3, 0.05, 5) if quick else (7, 0.3, 30)
+    reps, min_time, n_min = (QUICK_TIMING["repeats"], QUICK_TIMING["min_time"], 1) if quick else (7, 0.3, 30)
     cfg = CoarseFlowConfig()
     model = CoarseFlowNet(cfg)
     key1, key2 = jax.random.split(jax.random.key(0))

@@ -24,13 +24,13 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from ._report import Row, time_fn
+from ._report import QUICK_TIMING, Row, time_fn
 
 SECTION = "profile"
 
 
 def _ms(fn, quick: bool) -> float:
-    return 1e3 * time_fn(fn, repeats=3 if quick else 7, min_time=0.05 if quick else 0.3)
+    return 1e3 * time_fn(fn, **(QUICK_TIMING if quick else {"repeats": 7, "min_time": 0.3}))
 
 
 def _tracker_rows(quick: bool) -> list[Row]:
@@ -109,7 +109,7 @@ def _stage2_rows(quick: bool) -> list[Row]:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        data = _dataset(tmp / "data", quick)
+        data = _dataset(quick)
         cfg = RefinerTrainConfig(data=data, workdir=tmp / "wd")
         if quick:
             cfg = dataclasses.replace(cfg, seq_len=8, tracks_per_sequence=16, min_parallax_deg=0.3)
@@ -121,7 +121,7 @@ def _stage2_rows(quick: bool) -> list[Row]:
         src = SequenceSource(cfg, flow_fn, "bench")
         src.batch(0)  # fills the flow cache (training computes it once per run)
         counter = iter(range(10**9))
-        batch_ms = 1e3 * time_fn(lambda: src.batch(next(counter)), repeats=3, min_time=0.0)
+        batch_ms = 1e3 * time_fn(lambda: src.batch(next(counter)), repeats=1 if quick else 3, min_time=0.0)
         batch = jax.tree.map(jnp.asarray, src.batch(0))
         model, params = init_refiner(jax.random.key(0), cfg.model_config)
         loss_fn = make_loss_fn(model, cfg)
@@ -152,12 +152,12 @@ def _stage2_rows(quick: bool) -> list[Row]:
             "stage2_loss_forward_backward": lambda: jax.block_until_ready(grad_loss(params, batch)),
             "stage2_triangulation_fwd_grad": lambda: [jax.block_until_ready(tri(x, Wm)) for _ in range(n_rep)],
         }
-        total = _ms(stages["stage2_loss_forward_backward"], quick) + batch_ms
+        ms = {name: batch_ms if fn is None else _ms(fn, quick) for name, fn in stages.items()}
+        total = ms["stage2_loss_forward_backward"] + batch_ms
         what = f"{cfg.sequences_per_step} seqs x {cfg.tracks_per_sequence} tracks x {cfg.seq_len} frames"
         rows.append(Row(SECTION, "stage2_step_total", total, "ms", notes=f"batch building + forward/backward, {what}"))
-        for name, fn in stages.items():
-            ms = batch_ms if fn is None else _ms(fn, quick)
-            rows.append(Row(SECTION, name, ms, "ms", ratio_to="stage2_step_total"))
+        for name in stages:
+            rows.append(Row(SECTION, name, ms[name], "ms", ratio_to="stage2_step_total"))
     return rows
 
 

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kltnet_jax.bench._report import Row, time_fn
+from kltnet_jax.bench._report import QUICK_TIMING, Row, time_fn
 from kltnet_jax.ops import to_gray
 
 SECTION = "tracker"
@@ -166,7 +166,7 @@ def run(quick: bool = False) -> list[Row]:
     paper = type(model)(dataclasses.replace(model.config, lk_iterations=0))
     for name, m in (("refiner_ms", model), ("refiner_paper_readout_ms", paper)):
         fn = jax.jit(lambda p, a, m=m: m.apply(p, a, a, a, f, f).offset)
-        ms = 1e3 * time_fn(lambda: jax.block_until_ready(fn(params, x)), repeats=3 if quick else 7)
+        ms = 1e3 * time_fn(lambda: jax.block_until_ready(fn(params, x)), **(QUICK_TIMING if quick else {"repeats": 7}))
         lk = m.config.lk_iterations
         rows.append(Row(SECTION, name, ms, "ms", ratio_to=None if name == "refiner_ms" else "refiner_ms",
                         notes=f"{n} tracks, forward, " + (f"LK readout {lk} it. ({m.config.lk_template})" if lk else "FlowDec readout")))

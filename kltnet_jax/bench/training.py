@@ -16,7 +16,10 @@ frames at 640x480).  Rows:
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
+import functools
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -24,14 +27,19 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from ._report import Row
+from ._report import QUICK_TIMING, Row
 
 SECTION = "training"
 
 
-def _dataset(root: Path, quick: bool) -> Path:
+@functools.cache
+def _dataset(quick: bool) -> Path:
+    """The sections' stage-2 dataset, rendered once per process (``training`` and ``profile``
+    both read it) into a folder removed at exit."""
     import data_gen as dg
 
+    root = Path(tempfile.mkdtemp(prefix="kltnet-bench-data-"))
+    atexit.register(shutil.rmtree, root, ignore_errors=True)
     cfg = dg.preset("train", sequences=2, frames=8 if quick else 24,
                     width=320 if quick else 640, height=240 if quick else 480)
     dg.write_dataset(root, cfg, "train")
@@ -91,13 +99,13 @@ def run(quick: bool = False) -> list[Row]:
     from kltnet_jax.train.refiner import make_loss_fn as refiner_loss
 
     rows: list[Row] = []
-    repeats = 2 if quick else 5
+    repeats = QUICK_TIMING["repeats"] if quick else 5
     # quick (tests, smoke runs) skips bfloat16: tests/train/test_precision.py covers that path.
     dtypes = ("float32",) if quick else ("float32", "bfloat16")
     dev = f"{jax.device_count()} x {jax.devices()[0].platform}"
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        data = _dataset(tmp / "data", quick)
+        data = _dataset(quick)
 
         # Stage 1.
         fcfg = FlowTrainConfig(data=data)

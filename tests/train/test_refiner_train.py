@@ -52,20 +52,31 @@ def test_triangulation_gradient_reaches_offset_and_weight_heads(dataset, tmp_pat
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(g))
 
 
-def test_train_refiner_exports_weights_and_metrics(dataset, tmp_path):
+@pytest.fixture(scope="module")
+def probed_run(dataset, tmp_path_factory):
+    """One short ``train_refiner`` run (tri_aniso) with the precision probes every 2 steps, read
+    by the export test and the probe test below."""
+    from kltnet_jax.eval.probes import load_probe_sequences, training_probe
+
+    seqs = load_probe_sequences(dataset, zero_flow, sequences=2, frames=8)
+    cfg = _cfg(dataset, tmp_path_factory.mktemp("probed") / "tri_aniso", strategy="tri_aniso",
+               optim=OptimConfig(total_steps=4, warmup_steps=1, lr=3e-3),
+               loop=LoopConfig(checkpoint_every=2, log_every=1, eval_every=2, progress=False))
+    res = train_refiner(cfg, flow_fn=zero_flow, flow_id="zero", eval_fn_for=lambda m: training_probe(m, seqs))
+    return cfg, res
+
+
+def test_train_refiner_exports_weights_and_metrics(probed_run):
     """Through ``train_refiner`` itself; every other strategy's export is checked on the smoke
     run's trainings (tests/experiments/test_runner.py), which trains them anyway."""
-    strategy = "tri_aniso"
-    cfg = _cfg(dataset, tmp_path / strategy, strategy=strategy)
-    res = train_refiner(cfg, flow_fn=zero_flow, flow_id="zero")
-    assert res.steps_run == 2
-    lines = read_metrics(cfg.workdir)
-    assert [l["step"] for l in lines] == [1, 2]
-    assert all(np.isfinite(l["loss"]) for l in lines)
-    assert ("l_tri" in lines[0]) == strategy.startswith("tri")
+    cfg, res = probed_run
+    assert res.steps_run == 4
+    lines = [l for l in read_metrics(cfg.workdir) if "loss" in l]
+    assert [l["step"] for l in lines] == [1, 2, 3, 4]
+    assert all(np.isfinite(l["loss"]) and "l_tri" in l for l in lines)
     meta = read_params_metadata(cfg.workdir / "refiner.msgpack")
-    assert meta["strategy"] == strategy and meta["median_scale"] > 0
-    assert meta["model_config"]["weights"] == {"tri_aniso": "anisotropic", "nll_iso": "isotropic", "fixed": "none"}[strategy]
+    assert meta["strategy"] == "tri_aniso" and meta["median_scale"] > 0
+    assert meta["model_config"]["weights"] == "anisotropic"
 
 
 def test_batches_depend_only_on_step(dataset, tmp_path):
@@ -76,16 +87,11 @@ def test_batches_depend_only_on_step(dataset, tmp_path):
     assert not np.array_equal(a.batch(5)["gt"], a.batch(6)["gt"]) or len(a.indices) == 1
 
 
-def test_training_probe_is_logged_every_eval_step(dataset, tmp_path):
+def test_training_probe_is_logged_every_eval_step(probed_run):
     """``eval_fn_for`` = the precision probes on a fixed batch: logged at steps 2 and 4 as
     ``eval/*``; the coarse error does not depend on the parameters (same at both), the refined
     one does (the zero-initialised heads have moved by step 4)."""
-    from kltnet_jax.eval.probes import load_probe_sequences, training_probe
-
-    seqs = load_probe_sequences(dataset, zero_flow, sequences=2, frames=8)
-    cfg = _cfg(dataset, tmp_path, optim=OptimConfig(total_steps=4, warmup_steps=1, lr=3e-3),
-               loop=LoopConfig(checkpoint_every=4, log_every=1, eval_every=2, progress=False))
-    train_refiner(cfg, flow_fn=zero_flow, flow_id="zero", eval_fn_for=lambda m: training_probe(m, seqs))
+    cfg, _ = probed_run
     ev = [ln for ln in read_metrics(cfg.workdir) if "eval/one_step_refined" in ln]
     assert [ln["step"] for ln in ev] == [2, 4]
     for ln in ev:

@@ -27,7 +27,8 @@ SHIPPED = {
 }
 
 
-READOUT_FIELDS = frozenset({"lk_iterations", "lk_template", "lk_window", "lk_sigma", "lk_min_eig", "conv_grad"})
+READOUT_FIELDS = frozenset({"lk_iterations", "lk_template", "lk_window", "lk_sigma", "lk_min_eig", "lk_weights",
+                            "lk_weight_gain", "lk_cost_floor", "conv_grad"})
 """RefinerConfig fields that own no parameters: any trained export runs with any value of them."""
 
 LK_READOUT: dict[str, Any] = {"lk_iterations": 5, "lk_template": "joint"}

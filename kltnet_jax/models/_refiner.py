@@ -29,7 +29,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from kltnet_jax.geometry import isotropic_weight_matrix, weight_matrix, weight_scale
-from kltnet_jax.ops import conv2d_valid, lk_align_batch
+from kltnet_jax.ops import LKResult, conv2d_valid, lk_align_batch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,6 +103,25 @@ class RefinerConfig:
     lk_min_eig: float = 1e-3
     """Texture test (minimum Hessian eigenvalue per window pixel, normalised intensities):
     below it the learned offset is kept."""
+
+    lk_weights: Literal["learned", "hessian"] = "learned"
+    """Where W comes from.  ``learned``: ConfDec (per ``weights``; the paper).  ``hessian`` (needs
+    ``lk_iterations > 0``): the information matrix of the LK estimate itself, ``W ~ lk_weight_gain *
+    H / (cost + lk_cost_floor)``, ``H`` the Gauss-Newton Hessian of the last alignment (summed over
+    its templates, less the noise energy of the template's gradients: ``lk_information``) and
+    ``cost`` its mean squared residual at the answer, an estimate of the residual variance: the
+    Cramer-Rao form ``Sigma^-1 = J^T J / sigma^2``.  Anisotropic by construction (an edge constrains only its normal), small where
+    the patch has little texture or the aligned patches still differ.  Owns no parameters; ConfDec
+    is then unused.  ``scale`` is ``tr W``, as for the learned anisotropic W."""
+
+    lk_weight_gain: float = 1.0
+    """Multiplier of the Hessian W: calibrated so its median trace on training tracks equals the
+    weights file's ``median_scale`` (``kltnet_jax.eval.calibrate_lk_weight_gain``); then the
+    tracker's division by that median gives a median observation the same W as the learned one."""
+
+    lk_cost_floor: float = 5e-3
+    """Added to the LK cost (normalised intensities^2) in the Hessian W: aligned patches have a
+    residual near zero, which would make W unbounded."""
 
     conv_grad: Literal["canonical", "xla"] = "canonical"
     """How the strided 3x3 convolutions (FeatEnc/CxtEnc after the stem, CorrEnc_pool) are
@@ -315,12 +334,19 @@ class TriPatchRefiner(nn.Module):
         # Zero-initialised heads: an untrained refiner keeps the coarse position and predicts the
         # same W for every track (s = 1: I/2 anisotropic, I isotropic), a neutral start.
         offset = cfg.offset_scale * nn.Dense(2, kernel_init=nn.initializers.zeros, name="FlowDec_out")(hf)
+        if cfg.lk_weights not in ("learned", "hessian"):
+            raise ValueError(f"unknown lk_weights {cfg.lk_weights!r}; choose 'learned' or 'hessian'")
+        if cfg.lk_weights == "hessian" and cfg.lk_iterations <= 0:
+            raise ValueError("lk_weights='hessian' needs the LK readout (lk_iterations > 0)")
         if cfg.lk_iterations > 0:
-            offset = lk_readout(cfg, x0, x_prev, x_cur, offset)
+            offset, lk, n_templates = lk_readout(cfg, x0, x_prev, x_cur, offset)
         hc = nn.relu(nn.Dense(cfg.hidden, name="ConfDec_hidden")(z))
         raw = nn.Dense(3, kernel_init=nn.initializers.zeros, name="ConfDec_out")(hc)
 
-        if cfg.weights == "anisotropic":
+        if cfg.lk_weights == "hessian":
+            W = lk_information(lk, n_templates, cfg.lk_weight_gain, cfg.lk_cost_floor)
+            scale = W[:, 0, 0] + W[:, 1, 1]
+        elif cfg.weights == "anisotropic":
             W = weight_matrix(raw)
             scale = weight_scale(raw[:, 0])
         elif cfg.weights == "isotropic":
@@ -341,18 +367,45 @@ def lk_readout(
     x_cur: Float[Array, "B r r"],
     offset: Float[Array, "B 2"],
 ) -> Float[Array, "B 2"]:
-    """FlowDec's offset polished by Lucas-Kanade against ``cfg.lk_template`` (px, per track)."""
+    """FlowDec's offset polished by Lucas-Kanade against ``cfg.lk_template`` (px, per track), and
+    the result of the last alignment and its number of templates (its Hessian and cost feed
+    ``lk_weights="hessian"``)."""
     align = lambda t, x, o: lk_align_batch(  # noqa: E731
         t, x, o, window=cfg.lk_window, iterations=cfg.lk_iterations, sigma=cfg.lk_sigma,
         min_eig=cfg.lk_min_eig, eps=cfg.norm_eps,
-    ).offset
+    )
     templates = {"previous": (x_prev[:, None],), "reference": (x0[:, None],), "previous+reference": (x_prev[:, None], x0[:, None]),
                  "joint": (jnp.stack([x_prev, x0], axis=1),)}
     if cfg.lk_template not in templates:
         raise ValueError(f"unknown lk_template {cfg.lk_template!r}; choose from {sorted(templates)}")
     for t in templates[cfg.lk_template]:
-        offset = align(t, x_cur, offset)
-    return offset
+        res = align(t, x_cur, offset)
+        offset = res.offset
+    return offset, res, t.shape[1]
+
+
+def lk_information(lk: LKResult, templates: int, gain: float, cost_floor: float) -> Float[Array, "B 2 2"]:
+    """``gain * (H - b I) / (cost + cost_floor)``: the LK estimate's information matrix up to one
+    scale, ``H`` summed over the alignment's ``templates``.
+
+    ``H`` is built from the gradients of a noisy template, whose noise adds ``b = templates * cost
+    / 4`` per axis on average (a central difference of noise of variance ``cost / 2``, half the
+    residual variance of two noisy patches): left in, pure noise would look like texture.  The
+    eigenvalues of ``H - b I`` are floored at ``1e-6 tr H``, so W stays positive definite on a flat
+    patch or a pure edge, as the back ends' information matrices must be."""
+    H = 0.5 * (lk.hessian + jnp.swapaxes(lk.hessian, -1, -2))
+    a, c, d = H[:, 0, 0], H[:, 0, 1], H[:, 1, 1]
+    m = 0.5 * (a + d)
+    r = jnp.sqrt(jnp.maximum(0.25 * (a - d) ** 2 + c * c, 0.0))
+    floor = 1e-6 * (a + d) + jnp.finfo(H.dtype).tiny
+    b = 0.25 * templates * lk.cost
+    hi, lo = jnp.maximum(m + r - b, floor), jnp.maximum(m - r - b, floor)
+    # Same eigenvectors, shifted and floored eigenvalues: H' = (hi + lo)/2 I + (hi - lo)/(2r) (H - m I).
+    safe_r = jnp.where(r > 0, r, 1.0)
+    k = jnp.where(r > 0, 0.5 * (hi - lo) / safe_r, 0.0)
+    eye = jnp.broadcast_to(jnp.eye(2, dtype=H.dtype), H.shape)
+    Hd = (0.5 * (hi + lo))[:, None, None] * eye + k[:, None, None] * (H - m[:, None, None] * eye)
+    return (gain / (lk.cost + cost_floor))[:, None, None] * Hd
 
 
 def init_refiner(

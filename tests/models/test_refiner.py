@@ -3,6 +3,7 @@ gradients, and a short training run that must actually learn sub-pixel offsets."
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import cv2
@@ -303,3 +304,78 @@ def test_conv2d_valid_matches_lax_and_its_gradients(rng, shape):
     g2 = jax.grad(lambda x, w: jnp.sum(conv2d_valid(x, w, 2) * ct), (0, 1))(x, w)
     for a, b in zip(g1, g2):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
+
+
+def _stripe_patch(centre, r=R):
+    """Texture much stronger along x than along y, rotated by 30 deg: the LK estimate is far more
+    certain across the stripes than along them, in a known direction."""
+    h = (r - 1) // 2
+    d = np.arange(-h, h + 1, dtype=np.float64)
+    y, x = np.meshgrid(d + centre[1], d + centre[0], indexing="ij")
+    c, s = np.cos(np.pi / 6), np.sin(np.pi / 6)
+    u, v = c * x + s * y, -s * x + c * y
+    return 0.5 + 0.25 * np.sin(0.6 * u) * np.cos(0.05 * v) + 0.08 * np.sin(0.3 * v)
+
+
+def test_hessian_weights_are_the_inverse_covariance_of_the_lk_estimate(x64):
+    """Outside oracle: the empirical covariance C of LK offsets over 400 noise draws.  W (the
+    Hessian readout, gain 1, no floor) is a Cramer-Rao bound, so C^-1 may only be smaller: W must
+    share C^-1's principal axes (within 3 deg) and stay above it, within 2.5x, along both
+    (measured: 1.2x on the strong axis, 1.7x / 2.1x on the weak one at noise 0.01 / 0.02: the
+    noise of the template's own gradients costs the weak axis more than the bound says).  Removing
+    that noise's mean energy (``lk_information``) matters on the weak axis (without it: 2.0x /
+    3.1x).  Quadrupling the noise variance divides W by ~4."""
+    from kltnet_jax.models._refiner import lk_information
+    from kltnet_jax.ops import lk_align_batch
+
+    shift = np.array([0.3, -0.2])
+    t0, x0 = _stripe_patch((0.0, 0.0)), _stripe_patch(shift)
+    rng = np.random.default_rng(0)
+    n, N = 400, 21 * 21  # draws, window pixels: W is per unit of the window-mean cost
+    trace = {}
+    for sigma in (0.01, 0.02):
+        t = jnp.asarray(t0[None, None] + sigma * rng.normal(size=(n, 1, R, R)))
+        x = jnp.asarray(x0[None] + sigma * rng.normal(size=(n, R, R)))
+        res = lk_align_batch(t, x, jnp.zeros((n, 2)), iterations=8, min_eig=0.0)
+        off = np.asarray(res.offset)
+        np.testing.assert_allclose(off.mean(0), -shift, atol=0.02)
+        C_inv = np.linalg.inv(np.cov(off.T))
+        W = N * np.asarray(lk_information(res, 1, 1.0, 0.0)).mean(0)
+        trace[sigma] = np.trace(W)
+        ec, vc = np.linalg.eigh(C_inv)
+        ew, vw = np.linalg.eigh(W)
+        assert abs(vw[:, 1] @ vc[:, 1]) > np.cos(np.radians(3.0)), (vw, vc)  # same principal axes
+        ratio = ew / ec
+        assert np.all(ratio > 0.9) and np.all(ratio < 2.5), ratio
+        assert ec[1] / ec[0] > 20  # the texture really is anisotropic (measured ~48)
+        raw = N * np.asarray(res.hessian / res.cost[:, None, None]).mean(0)
+        assert (vc.T @ raw @ vc)[0, 0] / ec[0] > 1.1 * ratio[0]  # the noise term matters on the weak axis
+    assert 3.0 < trace[0.01] / trace[0.02] < 5.0, trace
+
+
+def test_hessian_weights_readout(rng):
+    """lk_weights="hessian": W is symmetric positive definite, its trace is the scale, it does
+    not depend on ConfDec's parameters, it is small on a flat patch and large on texture, and it
+    needs the LK readout."""
+    model, params, _ = _model("triplet", "anisotropic")
+    cfg = RefinerConfig(lk_iterations=5, lk_template="joint", lk_weights="hessian")
+    hess = type(model)(cfg)
+    t, _ = _photo_patches((0.0, 0.0))
+    z = jnp.zeros((len(t), 2), jnp.float32)
+    out = hess.apply(params, t, t, t, z, z)
+    W = np.asarray(out.W)
+    np.testing.assert_allclose(W, np.swapaxes(W, -1, -2), rtol=1e-6)
+    assert np.all(np.linalg.eigvalsh(W) > 0)
+    np.testing.assert_allclose(np.asarray(out.scale), np.trace(W, axis1=-2, axis2=-1), rtol=1e-6)
+    moved = jax.tree_util.tree_map_with_path(
+        lambda p, a: a + 1.0 if "ConfDec" in jax.tree_util.keystr(p) else a, params)
+    np.testing.assert_array_equal(np.asarray(hess.apply(moved, t, t, t, z, z).W), W)
+    # Three flat patches, each with its own faint noise: the template's gradients are noise, which
+    # the noise term removes (left in, W would be ~4% of a textured patch's here).
+    flat = [jnp.full((8, R, R), 0.5, jnp.float32) + 1e-3 * jnp.asarray(rng.normal(size=(8, R, R)), jnp.float32) for _ in range(3)]
+    z8 = jnp.zeros((8, 2), jnp.float32)
+    assert np.median(np.asarray(hess.apply(params, *flat, z8, z8).scale)) < 1e-2 * np.median(np.asarray(out.scale))
+    double = type(model)(dataclasses.replace(cfg, lk_weight_gain=2.0))
+    np.testing.assert_allclose(np.asarray(double.apply(params, t, t, t, z, z).W), 2 * W, rtol=1e-5)
+    with pytest.raises(ValueError, match="lk_iterations"):
+        type(model)(dataclasses.replace(cfg, lk_iterations=0)).apply(params, t, t, t, z, z)

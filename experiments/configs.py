@@ -44,6 +44,14 @@ from kltnet_jax.train.refiner import RefinerTrainConfig
 Method = Literal["kltnet", "coarse", "klt", "klt_fb", "dis"]
 LK = {"lk_iterations": 5}
 """LK iterations of the readout rows (as ``kltnet_jax.pretrained.LK_READOUT``)."""
+
+
+def _hessian_gain(name: str) -> float:
+    """The calibrated gain of a shipped Hessian-weights refiner (``kltnet_jax.pretrained``)."""
+    from kltnet_jax.pretrained import PRETRAINED_REFINERS
+
+    return PRETRAINED_REFINERS[name][1]["lk_weight_gain"]
+
 Preset = Literal["smoke", "cpu", "paper"]
 
 
@@ -168,6 +176,14 @@ def make_rows(base: RefinerTrainConfig) -> dict[str, Row]:
               ("R6-lk-seq", "R6 + LK readout, X_{j-1} then X0", "tri_aniso", "previous+reference"),
               ("R2-lk", "R2 + LK readout (X_{j-1} and X0 jointly)", "fixed", "joint"),
           )],
+        # W from the LK estimate's own information (RefinerConfig.lk_weights="hessian"), with the
+        # gains of kltnet_jax.pretrained's refiner[_fixed]_hessian.
+        *[dataclasses.replace(kl(name, label, strategy=strategy),
+                              readout=tuple(LK.items()) + (("lk_template", "joint"), ("lk_weights", "hessian"), ("lk_weight_gain", gain)))
+          for name, label, strategy, gain in (
+              ("R6-lkH", "R6 + LK readout, W from the LK Hessian", "tri_aniso", _hessian_gain("refiner_hessian")),
+              ("R2-lkH", "R2 + LK readout, W from the LK Hessian", "fixed", _hessian_gain("refiner_fixed_hessian")),
+          )],
         Row("KLT", "OpenCV KLT (VINS-Mono settings)", "klt"),
         Row("KLT-FB", "OpenCV KLT + forward-backward check", "klt_fb"),
         Row("DIS", "OpenCV DIS dense flow at the features", "dis"),
@@ -185,6 +201,7 @@ TABLES: dict[str, tuple[str, ...]] = {
     "nll": ("R3", "R4", "R3-nll0.005", "R4-nll0.005", "R6"),
     "baselines": ("KLT", "KLT-FB", "DIS", "R1", "R6"),
     "readout": ("R6", "R6-lk-prev", "R6-lk-ref", "R6-lk-seq", "R6-lk", "R2", "R2-lk", "KLT"),
+    "weights_lk": ("R6-lk", "R6-lkH", "R2-lk", "R2-lkH", "KLT"),
 }
 """Tables and their rows; a row may appear in several (R6 is every ablation's reference)."""
 

@@ -11,6 +11,8 @@ Rows (front ends; every KLTNet row uses the shipped CoarseFlowNet):
 - ``R2`` / ``R2-lk``: the refiner trained with W = I (offset loss), paper readout / LK readout;
 - ``R6`` / ``R6-lk``: the paper's KLTNet (anisotropic W, triangulation loss), paper / LK readout
   (``R6-lk`` is what ``Tracker.pretrained()`` runs);
+- ``R6-lkH`` / ``R2-lkH``: the LK readout of those weights with W from the LK estimate's own
+  information (``RefinerConfig.lk_weights="hessian"``) instead of the learned W / W = I;
 - ``N100`` / ``N50`` / ``N25`` (the paper's R7-R9): ``R6-lk`` with at most 100 / 50 / 25 features.
 
 ``P-two`` (no reference patch) has no shipped weights and is not a row here.  Resumable: a
@@ -35,6 +37,8 @@ ROWS: dict[str, dict] = {
     "R2-lk": dict(refiner="refiner_fixed"),
     "R6": dict(refiner="refiner_paper"),
     "R6-lk": dict(refiner="refiner"),
+    "R6-lkH": dict(refiner="refiner_hessian"),
+    "R2-lkH": dict(refiner="refiner_fixed_hessian"),
     "N100": dict(refiner="refiner", max_features=100),
     "N50": dict(refiner="refiner", max_features=50),
     "N25": dict(refiner="refiner", max_features=25),

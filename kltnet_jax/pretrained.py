@@ -36,16 +36,26 @@ LK_READOUT: dict[str, Any] = {"lk_iterations": 5, "lk_template": "joint"}
 iterations on the summed photometric error against X_{j-1} and X_0 (``RefinerConfig.lk_*``;
 README "Readouts")."""
 
+HESSIAN_WEIGHTS: dict[str, Any] = {"lk_weights": "hessian"}
+"""W from the LK estimate's own information instead of ConfDec (``RefinerConfig.lk_weights``)."""
+
 PRETRAINED_REFINERS: dict[str, tuple[str, dict[str, Any]]] = {
     "refiner": ("refiner", LK_READOUT),
     "refiner_paper": ("refiner", {}),
     "refiner_fixed": ("refiner_fixed", LK_READOUT),
     "refiner_fixed_paper": ("refiner_fixed", {}),
+    # Gains from ``python -m experiments.calibrate_lk_weights --data data/train_mix --sequences 24
+    # [--refiner refiner_fixed]`` (2026-12-16): the median trace of W at gain 1 is 6.62 / 6.60
+    # over 24 train_mix sequences, the weights files' median scales 4.00 / 1.00.
+    "refiner_hessian": ("refiner", {**LK_READOUT, **HESSIAN_WEIGHTS, "lk_weight_gain": 0.6037}),
+    "refiner_fixed_hessian": ("refiner_fixed", {**LK_READOUT, **HESSIAN_WEIGHTS, "lk_weight_gain": 0.1514}),
 }
 """Shipped tracker refiners: name -> (weights in ``SHIPPED``, readout overrides).  ``refiner`` is
 the paper's R6 weights (anisotropic W, triangulation loss) with the LK readout, ``refiner_paper``
 the same weights with the paper's single-shot readout; ``refiner_fixed[_paper]`` likewise for R2
-(W = I).  The readout owns no parameters, so one weights file serves both."""
+(W = I); ``refiner[_fixed]_hessian`` the LK readout with W from the LK estimate's information
+(``lk_weights="hessian"``) instead of the learned one.  The readout owns no parameters, so one
+weights file serves all of them."""
 
 
 def pretrained_refiner(name: str) -> tuple[Path, dict[str, Any]]:

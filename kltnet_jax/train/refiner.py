@@ -317,17 +317,34 @@ class SequenceSource:
 # Entry points
 
 
-def median_scale(model, params, source: SequenceSource, n: int) -> float:
-    """Median predicted scale ``s`` over up to ``n`` training sequences (all their tracks)."""
+def median_scale(model, params, source: SequenceSource, n: int, *, spread: bool = False) -> float:
+    """Median predicted scale ``s`` over up to ``n`` training sequences (all their tracks): the
+    first ``n``, or with ``spread`` ``n`` evenly spaced over the dataset (a mixed dataset's
+    sub-presets in proportion)."""
     fn = jax.jit(lambda p, b: refine_sequence(lambda *a: model.apply(p, *a), b["frames"], b["flows"], b["gt"][0]))
     scales = []
     rng = np.random.default_rng(12345)
-    for k in range(min(n, len(source.indices))):
+    m = min(n, len(source.indices))
+    ks = np.linspace(0, len(source.indices) - 1, m).round().astype(int) if spread else range(m)
+    for k in ks:
+        k = int(k)
         b = source.sequence_item(k, rng)
         u = fn(params, {k_: jnp.asarray(v) for k_, v in b.items()})
         m = b["track_mask"][None, :] & np.asarray(u.patch_valid)
         scales.append(np.asarray(u.scale)[m])
     return float(np.median(np.concatenate(scales))) if scales else 1.0
+
+
+def calibrate_lk_weight_gain(model, params, source: SequenceSource, target_median: float, n: int) -> tuple[float, float]:
+    """``(gain, median)`` for ``RefinerConfig.lk_weights="hessian"``: the median trace of the
+    Hessian W at gain 1 over ``n`` sequences spread over ``source``, and the gain that moves it
+    to ``target_median`` (the weights file's ``median_scale``), so that the tracker's division
+    by that median leaves a median observation with the learned W's size."""
+    cfg = dataclasses.replace(model.config, lk_weight_gain=1.0)
+    if cfg.lk_weights != "hessian" or cfg.lk_iterations <= 0:
+        raise ValueError("calibrate_lk_weight_gain needs a refiner with lk_weights='hessian' and lk_iterations > 0")
+    med = median_scale(type(model)(cfg), params, source, n, spread=True)
+    return float(target_median / med), med
 
 
 def train_refiner(

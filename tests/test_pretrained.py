@@ -25,3 +25,15 @@ def test_readout_overrides_change_only_the_readout():
         f: getattr(lk.config, f) for f in ("hidden", "patches", "weights")}
     with pytest.raises(ValueError, match="may only change"):
         load_refiner(SHIPPED["refiner"], {"hidden": 64})
+
+
+def test_hessian_refiners_are_the_lk_readout_with_calibrated_hessian_weights():
+    """``refiner[_fixed]_hessian``: the shipped LK readout with W from the LK information and a
+    positive gain (calibrated by ``experiments.calibrate_lk_weights``); each loads."""
+    for name, base in (("refiner_hessian", "refiner"), ("refiner_fixed_hessian", "refiner_fixed")):
+        path, ov = pretrained_refiner(name)
+        assert path == pretrained_refiner(base)[0]
+        assert {k: v for k, v in ov.items() if k in LK_READOUT} == LK_READOUT
+        assert ov["lk_weights"] == "hessian" and ov["lk_weight_gain"] > 0
+        model, _, _ = load_refiner(path, ov)
+        assert model.config.lk_weights == "hessian" and model.config.lk_weight_gain == ov["lk_weight_gain"]

@@ -125,3 +125,21 @@ def test_batched_unroll_equals_per_sequence(dataset, tmp_path, strategy):
         assert np.abs(a - b).max() <= 1e-4 * np.abs(b).max() + 1e-7
     with pytest.raises(ValueError, match="unroll"):
         make_loss_fn(model, dataclasses.replace(cfg, unroll="diagonal"))
+
+
+def test_lk_weight_gain_moves_the_median_trace_to_the_target(dataset, tmp_path):
+    """``calibrate_lk_weight_gain``: with the returned gain, the median scale (= tr W) over the
+    same sequences is the target; it needs the Hessian readout."""
+    from kltnet_jax.models import TriPatchRefiner
+    from kltnet_jax.train.refiner import calibrate_lk_weight_gain, median_scale
+
+    cfg = _cfg(dataset, tmp_path)
+    src = SequenceSource(cfg, zero_flow, "zero")
+    rcfg = dataclasses.replace(cfg.model_config, lk_iterations=3, lk_template="joint", lk_weights="hessian")
+    model, params = init_refiner(jax.random.key(0), rcfg)
+    gain, med = calibrate_lk_weight_gain(model, params, src, 4.0, 2)
+    assert med > 0 and gain == pytest.approx(4.0 / med)
+    tuned = TriPatchRefiner(dataclasses.replace(rcfg, lk_weight_gain=gain))
+    assert median_scale(tuned, params, src, 2, spread=True) == pytest.approx(4.0, rel=1e-4)
+    with pytest.raises(ValueError, match="hessian"):
+        calibrate_lk_weight_gain(TriPatchRefiner(dataclasses.replace(rcfg, lk_weights="learned")), params, src, 4.0, 2)

@@ -36,7 +36,7 @@ class DemoConfig:
     """Write ``demo.rrd`` (rerun) beside the figures."""
     refiner: str = "refiner"
     """Shipped refiner (``kltnet_jax.pretrained.PRETRAINED_REFINERS``): ``refiner`` (R6 weights, LK
-    readout), ``refiner_paper`` (R6, the paper's readout), ``refiner_fixed``, ``refiner_fixed_paper``."""
+    readout), ``refiner_paper`` (R6, the paper's readout), ``refiner_fixed``, ``refiner_fixed_paper``, ``refiner[_fixed]_hessian``."""
 
 
 def run_demo(cfg: DemoConfig) -> dict:

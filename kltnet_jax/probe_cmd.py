@@ -23,7 +23,7 @@ class ProbeConfig:
 
     refiner: str = "refiner"
     """A shipped refiner (``refiner``: R6 + LK readout, ``refiner_paper``: R6 as in the paper,
-    ``refiner_fixed``, ``refiner_fixed_paper``) or the path of an exported ``.msgpack``."""
+    ``refiner_fixed``, ``refiner_fixed_paper``, ``refiner[_fixed]_hessian``) or the path of an exported ``.msgpack``."""
     flow_weights: Path | None = None
     """CoarseFlowNet export (default: the shipped one)."""
     data: Path | None = None

@@ -45,7 +45,7 @@ class TrackArgs:
     """Also write ``tracks.rrd`` (rerun)."""
     refiner: str = "refiner"
     """Shipped refiner (``refiner``: R6 + LK readout, ``refiner_paper``, ``refiner_fixed``,
-    ``refiner_fixed_paper``; ``kltnet_jax.pretrained.PRETRAINED_REFINERS``)."""
+    ``refiner_fixed_paper``, ``refiner[_fixed]_hessian``; ``kltnet_jax.pretrained.PRETRAINED_REFINERS``)."""
 
 
 def iter_frames(path: Path, max_frames: int | None = None) -> Iterator[tuple[np.ndarray, str]]:

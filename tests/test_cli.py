@@ -58,15 +58,27 @@ def test_bench_all_other_sections_quick(tmp_path, capsys):
     (["train-refiner", "--data", "{tmp}/no/data", "--workdir", "{tmp}/w"], "no/data"),
     (["demo", "--frames", "3", "--out", "{tmp}/d"], "--frames"),
 ])
-def test_commands_turn_bad_input_into_one_line(tmp_path, argv, names):
+def test_commands_turn_bad_input_into_one_line(tmp_path, capsys, argv, names):
     """Each subcommand's anticipated errors end in one line naming the problem and exit code != 0
-    (no traceback); the line starts with the command's name."""
+    (no traceback); the line starts with the command's name.  In this process: ``main`` raises
+    ``SystemExit`` with that line, which Python prints to stderr with exit code 1 (the test below
+    checks that through a real ``kltnet`` process once)."""
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    line = exc.value.code
+    assert isinstance(line, str) and "\n" not in line, line
+    assert line.startswith(f"kltnet {argv[0]}") and names in line, line
+    assert "Traceback" not in capsys.readouterr().err
+
+
+def test_bad_input_in_a_real_process_is_one_line_and_exit_code_1(tmp_path):
     import subprocess
     import sys
 
-    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
-    r = subprocess.run([sys.executable, "-m", "kltnet_jax.cli", *argv], capture_output=True, text=True, timeout=300)
-    assert r.returncode != 0
+    r = subprocess.run([sys.executable, "-m", "kltnet_jax.cli", "track", str(tmp_path / "no/such/dir"), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1
     assert "Traceback" not in r.stderr, r.stderr[-2000:]
-    last = r.stderr.strip().splitlines()[-1]
-    assert last.startswith(f"kltnet {argv[0]}") and names in last, r.stderr[-2000:]
+    last = r.stderr.strip().splitlines()
+    assert len(last) == 1 and last[0].startswith("kltnet track") and "does not exist" in last[0], r.stderr[-2000:]

@@ -7,7 +7,8 @@ from the ground-truth state at the first frame (visual-inertial initialisation i
 
 Outputs in ``DIR``: ``estimate.tum`` (keyframes, smoothed), ``estimate_frames.tum`` (every frame,
 causal), ``groundtruth.tum``, ``metrics.json`` and ``metrics.md`` (ATE after SE(3) and 4-DoF
-alignment, RPE, front- and back-end time per frame, the real-time factor), ``top_view.png``.
+alignment, RPE, front- and back-end time per frame, the real-time factor), ``top_view.png``;
+with ``--recording``, ``vio.rrd`` (rerun: frames, observations, trajectories).
 """
 
 from __future__ import annotations
@@ -49,6 +50,10 @@ class VioArgs:
     """Run the back end once per IMU noise seed on the same tracks (``data_gen.resimulate_imu``:
     synthetic data_gen sequences only), each in ``DIR/imu_seed_<k>/``, their mean and spread in
     ``DIR/metrics.json``.  Empty: the IMU on disk, results in ``DIR``."""
+    recording: bool = False
+    """Also write ``DIR/vio.rrd`` (rerun): each frame with the observations the back end got, the
+    ground-truth and estimated trajectories (4-DoF aligned; one per IMU noise seed) and the camera
+    along the causal estimate of the first run."""
     vio: VioConfig = VioConfig()
     """Back-end settings."""
 
@@ -98,12 +103,30 @@ def run_vio_command(args: VioArgs, frontend=None) -> dict:
         raise ValueError(f"{args.sequence}: need at least 2 frames with ground truth, have {len(frames)}")
     t0_ns = int(seq.cam_t_ns[first])
     frontend = frontend if frontend is not None else _frontend(args)
-    observations, front_s = _track(args, seq, frames, t0_ns, frontend)
+    rec = None
+    if args.recording:
+        from kltnet_jax.viz import new_recording
+
+        rec = new_recording(Path(args.out) / "vio.rrd", application_id="kltnet_vio")
+    try:
+        return _run(args, seq, frames, gt_row, t0_ns, frontend, rec)
+    finally:
+        if rec is not None:
+            rec.flush()
+            rec.disconnect()
+
+
+def _run(args: VioArgs, seq, frames: list[int], gt_row: int, t0_ns: int, frontend, rec) -> dict:
+    observations, front_s = _track(args, seq, frames, t0_ns, frontend, rec)
     front_ms = 1e3 * float(np.mean(front_s[1:] if len(front_s) > 1 else front_s))
     tracker = args.tracker if args.tracker == "klt" else f"kltnet:{args.refiner}"
+    trajectories: dict = {}
     if not args.imu_noise_seeds:
         imu = (seq.imu_t_ns, seq.gyro, seq.accel, seq.gt_bias_gyro[gt_row], seq.gt_bias_accel[gt_row])
-        return _estimate(args, seq, frames, gt_row, t0_ns, observations, front_ms, imu, tracker, Path(args.out))
+        m = _estimate(args, seq, frames, gt_row, t0_ns, observations, front_ms, imu, tracker, Path(args.out),
+                      trajectories=trajectories)
+        _log_trajectories(rec, seq, trajectories)
+        return m
     from data_gen import resimulate_imu
 
     runs = []
@@ -114,8 +137,9 @@ def run_vio_command(args: VioArgs, frontend=None) -> dict:
             raise ValueError(f"{args.sequence}: the resimulated IMU has no sample at the first ground-truth time")
         imu = (sim.t_ns, sim.gyro, sim.accel, sim.bias_gyro[i0], sim.bias_accel[i0])
         m = _estimate(args, seq, frames, gt_row, t0_ns, observations, front_ms, imu, tracker,
-                      Path(args.out) / f"imu_seed_{k}", noise_seed=k)
+                      Path(args.out) / f"imu_seed_{k}", noise_seed=k, trajectories=trajectories)
         runs.append(m)
+    _log_trajectories(rec, seq, trajectories)
     summary = _summarise(runs, args)
     out = Path(args.out)
     (out / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -123,9 +147,21 @@ def run_vio_command(args: VioArgs, frontend=None) -> dict:
     return summary
 
 
-def _track(args: VioArgs, seq, frames: list[int], t0_ns: int, frontend) -> tuple[list, list[float]]:
+def _log_trajectories(rec, seq, trajectories: dict) -> None:
+    if rec is None or not trajectories:
+        return
+    from kltnet_jax.viz import log_vio_trajectories
+
+    gt = trajectories.pop("_groundtruth")
+    frame_poses = trajectories.pop("_frame_poses")
+    cams = np.einsum("nij,jk->nik", frame_poses, seq.T_imu_cam)
+    log_vio_trajectories(rec, gt, trajectories, frame_poses=cams)
+
+
+def _track(args: VioArgs, seq, frames: list[int], t0_ns: int, frontend, rec=None) -> tuple[list, list[float]]:
     """Run the front end over ``frames``: per-frame observations (undistorted pixels, W in pixel
-    information units) and the front end's seconds per frame."""
+    information units) and the front end's seconds per frame; each frame and its observations
+    (distorted pixels, as tracked) go to ``rec`` when given."""
     from kltnet_jax import vio
 
     distorted = seq.calib.distortion_model != "none" and np.any(seq.calib.distortion != 0)
@@ -137,6 +173,11 @@ def _track(args: VioArgs, seq, frames: list[int], t0_ns: int, frontend) -> tuple
         state, o = frontend.init(frame) if state is None else frontend.step(state, frame)
         front_s.append(time.perf_counter() - t)
         live = np.flatnonzero(o.valid)
+        if rec is not None:
+            from kltnet_jax.viz import log_vio_frame
+
+            log_vio_frame(rec, len(front_s) - 1, frame, o.ids[live], o.positions[live],
+                          K=seq.calib.K if len(front_s) == 1 else None)
         uv = o.positions[live].astype(np.float64)
         if distorted:
             uv = seq.calib.undistort(uv)
@@ -147,10 +188,12 @@ def _track(args: VioArgs, seq, frames: list[int], t0_ns: int, frontend) -> tuple
 
 def _estimate(
     args: VioArgs, seq, frames: list[int], gt_row: int, t0_ns: int, observations: list, front_ms: float,
-    imu: tuple, tracker: str, out: Path, noise_seed: int | None = None,
+    imu: tuple, tracker: str, out: Path, noise_seed: int | None = None, trajectories: dict | None = None,
 ) -> dict:
     """The back end on ``observations`` and ``imu = (t_ns, gyro, accel, bias_gyro0, bias_accel0)``;
-    scores, writes ``out``, returns the metrics."""
+    scores, writes ``out``, returns the metrics.  ``trajectories`` (for the recording) receives the
+    4-DoF aligned keyframe estimate under the run's label, and the ground truth and aligned causal
+    frame poses of the first run."""
     from kltnet_jax import vio
 
     def seconds(t_ns):
@@ -198,6 +241,10 @@ def _estimate(
     (out / "metrics.md").write_text(_table(metrics))
     aligned = vio.ate(result.t_s, result.T_world_imu, gt_t, gt_T, alignment="4dof").alignment
     est = np.einsum("ij,njk->nik", aligned, result.T_world_imu)
+    if trajectories is not None:
+        trajectories["imu_on_disk" if noise_seed is None else f"imu_seed_{noise_seed}"] = est
+        trajectories.setdefault("_groundtruth", gt_T)
+        trajectories.setdefault("_frame_poses", np.einsum("ij,njk->nik", aligned, result.frame_T_world_imu))
     vio.plot_top_view(out / "top_view.png", (gt_t, gt_T), {tracker: (result.t_s, est)},
                       title=f"{Path(args.sequence).name}: 4-DoF aligned")
     return metrics

@@ -74,8 +74,12 @@ def test_imu_noise_seeds_rerun_the_back_end_on_the_same_tracks(tmp_path_factory,
     dg.write_euroc_dataset(root, dg.preset("vio", sequences=1, frames=24, width=160, height=128), preset="vio")
     seq = root / "seq_00000"
     disk = run_vio_command(VioArgs(sequence=seq, out=tmp_path / "disk"), frontend=_oracle(seq, noise_px=0.5))
-    s = run_vio_command(VioArgs(sequence=seq, out=tmp_path / "seeds", imu_noise_seeds=(0, 3)),
+    s = run_vio_command(VioArgs(sequence=seq, out=tmp_path / "seeds", imu_noise_seeds=(0, 3), recording=True),
                         frontend=_oracle(seq, noise_px=0.5))
+    from kltnet_jax.viz import logged_entities
+
+    ents = logged_entities(tmp_path / "seeds" / "vio.rrd")  # one estimate per seed in the recording
+    assert {"/vio/estimate/imu_seed_0", "/vio/estimate/imu_seed_3"} <= set(ents), sorted(ents)
     key = "keyframes/ate_se3_rmse_m"
     runs = [json.loads((tmp_path / "seeds" / f"imu_seed_{k}" / "metrics.json").read_text()) for k in (0, 3)]
     assert [r["imu_noise_seed"] for r in runs] == [0, 3]
@@ -87,3 +91,19 @@ def test_imu_noise_seeds_rerun_the_back_end_on_the_same_tracks(tmp_path_factory,
     assert s["stats"][key]["std"] == pytest.approx(np.std(vals, ddof=1))
     assert json.loads((tmp_path / "seeds" / "metrics.json").read_text())["imu_noise_seeds"] == [0, 3]
     assert "IMU noise seeds [0, 3]" in (tmp_path / "seeds" / "metrics.md").read_text()
+
+
+def test_recording_holds_frames_observations_and_trajectories(sequence, tmp_path):
+    """``--recording``: ``vio.rrd`` read back by rerun's own reader holds the frames and the
+    observations on the frame timeline, the ground truth, the estimate and the camera's path."""
+    from kltnet_jax.viz import logged_entities
+
+    out = tmp_path / "rec"
+    main(["vio", str(sequence), "--out", str(out), "--tracker", "klt", "--max-features", "40", "--min-distance", "12",
+          "--max-frames", "30", "--recording"])
+    ents = logged_entities(out / "vio.rrd")
+    for e in ("/vio/camera/image", "/vio/camera/image/rgb", "/vio/camera/image/observations", "/vio/groundtruth",
+              "/vio/estimate/imu_on_disk", "/vio/camera"):
+        assert e in ents, (e, sorted(ents))
+    assert any("Points2D:positions" in c for c in ents["/vio/camera/image/observations"])
+    assert any("LineStrips3D:strips" in c for c in ents["/vio/estimate/imu_on_disk"])

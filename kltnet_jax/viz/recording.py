@@ -288,3 +288,60 @@ def logged_entities(path: str | Path) -> dict[str, set[str]]:
         names -= {"rerun.controls.RowId", *chunk.timeline_names}
         out.setdefault(chunk.entity_path, set()).update(names)
     return out
+
+
+def log_vio_frame(
+    rec: rr.RecordingStream,
+    t: int,
+    frame: np.ndarray,
+    ids: np.ndarray,
+    positions: np.ndarray,
+    *,
+    K: np.ndarray | None = None,
+    name: str = "vio",
+    jpeg_quality: int | None = 75,
+) -> None:
+    """One frame of a VIO run as the front end saw it: ``{name}/camera/image/rgb`` and the
+    observations fed to the back end, ``positions (N, 2)`` pixels with their track ``ids (N,)``
+    (``{name}/camera/image/observations``, one stable colour per id).  ``K`` logs the pinhole
+    (statically, once is enough)."""
+    off = _RERUN_PIXEL_OFFSET
+    image_path = f"{name}/camera/image"
+    if K is not None:
+        H, Wd = frame.shape[:2]
+        K_rr = np.asarray(K, np.float64).copy()
+        K_rr[:2, 2] += off
+        rec.log(image_path, rr.Pinhole(image_from_camera=K_rr, resolution=[Wd, H]), static=True)
+    rec.set_time(TIMELINE, sequence=t)
+    image = rr.Image(frame)
+    if jpeg_quality is not None:
+        image = image.compress(jpeg_quality=jpeg_quality)
+    rec.log(f"{image_path}/rgb", image)
+    ids = np.asarray(ids)
+    rec.log(f"{image_path}/observations",
+            rr.Points2D(np.asarray(positions, np.float64) + off, colors=track_colors(ids), radii=_POINT_RADIUS))
+
+
+def log_vio_trajectories(
+    rec: rr.RecordingStream,
+    groundtruth: np.ndarray,
+    estimates: dict[str, np.ndarray],
+    *,
+    frame_poses: np.ndarray | None = None,
+    name: str = "vio",
+) -> None:
+    """Trajectories of a VIO run in the world frame, static: ``{name}/groundtruth`` and one
+    ``{name}/estimate/<label>`` per entry of ``estimates`` (``(N, 4, 4)`` body-to-world poses, already
+    aligned to the ground truth).  ``frame_poses (T, 4, 4)`` (camera-to-world, one per logged frame)
+    moves ``{name}/camera`` along the frame timeline, so the image sits in its estimated frustum."""
+    def centres(T):
+        return np.asarray(T, np.float64)[:, :3, 3]
+
+    rec.log(f"{name}/groundtruth", rr.LineStrips3D([centres(groundtruth)], colors=[255, 255, 255]), static=True)
+    for k, (label, T) in enumerate(estimates.items()):
+        color = (255 * np.asarray(colorsys.hsv_to_rgb((0.08 + 0.3 * k) % 1.0, 0.9, 1.0))).astype(np.uint8)
+        rec.log(f"{name}/estimate/{label}", rr.LineStrips3D([centres(T)], colors=[color]), static=True)
+    if frame_poses is not None:
+        for t, Tw in enumerate(np.asarray(frame_poses, np.float64)):
+            rec.set_time(TIMELINE, sequence=t)
+            rec.log(f"{name}/camera", rr.Transform3D(translation=Tw[:3, 3], mat3x3=Tw[:3, :3]))

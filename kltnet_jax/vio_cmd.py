@@ -118,7 +118,9 @@ def run_vio_command(args: VioArgs, frontend=None) -> dict:
 
 def _run(args: VioArgs, seq, frames: list[int], gt_row: int, t0_ns: int, frontend, rec) -> dict:
     observations, front_s = _track(args, seq, frames, t0_ns, frontend, rec)
-    front_ms = 1e3 * float(np.mean(front_s[1:] if len(front_s) > 1 else front_s))
+    # Warm time: the first init and the first step (where the step is traced, compiled or loaded
+    # from the cache: ~1.4 s here) are not what the front end costs per frame.
+    front_ms = 1e3 * float(np.mean(front_s[2:] if len(front_s) > 2 else front_s))
     tracker = args.tracker if args.tracker == "klt" else f"kltnet:{args.refiner}"
     trajectories: dict = {}
     if not args.imu_noise_seeds:

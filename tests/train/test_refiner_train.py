@@ -17,6 +17,11 @@ from kltnet_jax.train import LoopConfig, OptimConfig, read_metrics, read_params_
 from kltnet_jax.train.refiner import RefinerTrainConfig, SequenceSource, make_loss_fn, train_refiner
 
 
+# One xdist worker for the module: its module fixtures (the dataset, the probed training run)
+# run once per worker that uses them.
+pytestmark = pytest.mark.xdist_group("refiner_train")
+
+
 def zero_flow(a, b):
     return np.zeros((a.shape[0] // 4, a.shape[1] // 4, 2), np.float32)
 

@@ -110,13 +110,14 @@ class RefinerConfig:
     H / (cost + lk_cost_floor)``, ``H`` the Gauss-Newton Hessian of the last alignment (summed over
     its templates, less the noise energy of the template's gradients: ``lk_information``) and
     ``cost`` its mean squared residual at the answer, an estimate of the residual variance: the
-    Cramer-Rao form ``Sigma^-1 = J^T J / sigma^2``.  Anisotropic by construction (an edge constrains only its normal), small where
-    the patch has little texture or the aligned patches still differ.  Owns no parameters; ConfDec
-    is then unused.  ``scale`` is ``tr W``, as for the learned anisotropic W."""
+    Cramer-Rao form ``Sigma^-1 = J^T J / sigma^2``.  Anisotropic by construction (an edge
+    constrains only its normal), small where the patch has little texture or the aligned patches
+    still differ.  Owns no parameters; ConfDec is then unused.  ``scale`` is ``tr W``, as for the
+    learned anisotropic W (so the tracker's min-scale test then reads the Hessian too)."""
 
     lk_weight_gain: float = 1.0
     """Multiplier of the Hessian W: calibrated so its median trace on training tracks equals the
-    weights file's ``median_scale`` (``kltnet_jax.eval.calibrate_lk_weight_gain``); then the
+    weights file's ``median_scale`` (``kltnet_jax.train.refiner.calibrate_lk_weight_gain``); then the
     tracker's division by that median gives a median observation the same W as the learned one."""
 
     lk_cost_floor: float = 5e-3
@@ -366,7 +367,7 @@ def lk_readout(
     x_prev: Float[Array, "B r r"],
     x_cur: Float[Array, "B r r"],
     offset: Float[Array, "B 2"],
-) -> Float[Array, "B 2"]:
+) -> tuple[Float[Array, "B 2"], LKResult, int]:
     """FlowDec's offset polished by Lucas-Kanade against ``cfg.lk_template`` (px, per track), and
     the result of the last alignment and its number of templates (its Hessian and cost feed
     ``lk_weights="hessian"``)."""
@@ -396,7 +397,8 @@ def lk_information(lk: LKResult, templates: int, gain: float, cost_floor: float)
     H = 0.5 * (lk.hessian + jnp.swapaxes(lk.hessian, -1, -2))
     a, c, d = H[:, 0, 0], H[:, 0, 1], H[:, 1, 1]
     m = 0.5 * (a + d)
-    r = jnp.sqrt(jnp.maximum(0.25 * (a - d) ** 2 + c * c, 0.0))
+    r2 = 0.25 * (a - d) ** 2 + c * c
+    r = jnp.where(r2 > 0, jnp.sqrt(jnp.where(r2 > 0, r2, 1.0)), 0.0)  # finite gradient at r = 0
     floor = 1e-6 * (a + d) + jnp.finfo(H.dtype).tiny
     b = 0.25 * templates * lk.cost
     hi, lo = jnp.maximum(m + r - b, floor), jnp.maximum(m - r - b, floor)

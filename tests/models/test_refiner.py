@@ -375,6 +375,12 @@ def test_hessian_weights_readout(rng):
     flat = [jnp.full((8, R, R), 0.5, jnp.float32) + 1e-3 * jnp.asarray(rng.normal(size=(8, R, R)), jnp.float32) for _ in range(3)]
     z8 = jnp.zeros((8, 2), jnp.float32)
     assert np.median(np.asarray(hess.apply(params, *flat, z8, z8).scale)) < 1e-2 * np.median(np.asarray(out.scale))
+    # Finite gradients into every patch, also where H is isotropic (an exactly flat patch).
+    const = jnp.full((1, R, R), 0.5, jnp.float32)
+    for xs in ((t, t, t), (const, const, const)):
+        zz = jnp.zeros((len(xs[0]), 2), jnp.float32)
+        g = jax.grad(lambda a, b, c: hess.apply(params, a, b, c, zz, zz).W.sum(), argnums=(0, 1, 2))(*xs)
+        assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
     double = type(model)(dataclasses.replace(cfg, lk_weight_gain=2.0))
     np.testing.assert_allclose(np.asarray(double.apply(params, t, t, t, z, z).W), 2 * W, rtol=1e-5)
     with pytest.raises(ValueError, match="lk_iterations"):

@@ -375,13 +375,24 @@ def test_hessian_weights_readout(rng):
     flat = [jnp.full((8, R, R), 0.5, jnp.float32) + 1e-3 * jnp.asarray(rng.normal(size=(8, R, R)), jnp.float32) for _ in range(3)]
     z8 = jnp.zeros((8, 2), jnp.float32)
     assert np.median(np.asarray(hess.apply(params, *flat, z8, z8).scale)) < 1e-2 * np.median(np.asarray(out.scale))
-    # Finite gradients into every patch, also where H is isotropic (an exactly flat patch).
-    const = jnp.full((1, R, R), 0.5, jnp.float32)
-    for xs in ((t, t, t), (const, const, const)):
-        zz = jnp.zeros((len(xs[0]), 2), jnp.float32)
-        g = jax.grad(lambda a, b, c: hess.apply(params, a, b, c, zz, zz).W.sum(), argnums=(0, 1, 2))(*xs)
-        assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
     double = type(model)(dataclasses.replace(cfg, lk_weight_gain=2.0))
     np.testing.assert_allclose(np.asarray(double.apply(params, t, t, t, z, z).W), 2 * W, rtol=1e-5)
     with pytest.raises(ValueError, match="lk_iterations"):
         type(model)(dataclasses.replace(cfg, lk_iterations=0)).apply(params, t, t, t, z, z)
+
+
+def test_hessian_weights_have_finite_gradients_where_h_is_isotropic():
+    """``lk_information`` at an isotropic Hessian (a flat patch's is exactly 0; a plain square
+    root of the eigenvalue gap has an infinite slope there, and gave NaN) and at a generic one."""
+    from kltnet_jax.models._refiner import lk_information
+    from kltnet_jax.ops import LKResult
+
+    H = jnp.asarray([[[1.0, 0.0], [0.0, 1.0]], [[0.0, 0.0], [0.0, 0.0]], [[2.0, 0.3], [0.3, 0.5]]], jnp.float32)
+    cost = jnp.asarray([0.01, 0.02, 0.01], jnp.float32)
+
+    def total(h, c):
+        res = LKResult(jnp.zeros((3, 2)), h, c, jnp.ones(3, bool))
+        return lk_information(res, 2, 1.0, 5e-3).sum()
+
+    for g in jax.grad(total, argnums=(0, 1))(H, cost):
+        assert np.all(np.isfinite(np.asarray(g))), g

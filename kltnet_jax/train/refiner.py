@@ -324,8 +324,8 @@ def median_scale(model, params, source: SequenceSource, n: int, *, spread: bool 
     fn = jax.jit(lambda p, b: refine_sequence(lambda *a: model.apply(p, *a), b["frames"], b["flows"], b["gt"][0]))
     scales = []
     rng = np.random.default_rng(12345)
-    m = min(n, len(source.indices))
-    ks = np.linspace(0, len(source.indices) - 1, m).round().astype(int) if spread else range(m)
+    count = min(n, len(source.indices))
+    ks = np.linspace(0, len(source.indices) - 1, count).round().astype(int) if spread else range(count)
     for k in ks:
         k = int(k)
         b = source.sequence_item(k, rng)

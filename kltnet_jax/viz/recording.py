@@ -132,6 +132,13 @@ def _check_inputs(frames, tracks, gt, gt_visible, K, T_world_cam, points_world) 
         raise ValueError(f"log_sequence: points_world must be (N, 3), got {np.shape(points_world)}")
 
 
+def _log_pinhole(rec: rr.RecordingStream, path: str, K: np.ndarray, hw: tuple[int, int]) -> None:
+    """The camera's pinhole (static), its principal point shifted to rerun's pixel centres."""
+    K_rr = np.asarray(K, np.float64).copy()
+    K_rr[:2, 2] += _RERUN_PIXEL_OFFSET
+    rec.log(path, rr.Pinhole(image_from_camera=K_rr, resolution=[hw[1], hw[0]]), static=True)
+
+
 def log_sequence(
     rec: rr.RecordingStream,
     frames: np.ndarray,
@@ -171,10 +178,7 @@ def log_sequence(
     image_path = f"{name}/camera/image"
 
     if K is not None:
-        H, Wd = frames.shape[1:3]
-        K_rr = np.asarray(K, np.float64).copy()
-        K_rr[:2, 2] += off
-        rec.log(image_path, rr.Pinhole(image_from_camera=K_rr, resolution=[Wd, H]), static=True)
+        _log_pinhole(rec, image_path, K, frames.shape[1:3])
     if T_world_cam is not None:
         centres = np.asarray(T_world_cam, np.float64)[:, :3, 3]
         rec.log(f"{name}/trajectory", rr.LineStrips3D([centres]), static=True)
@@ -308,10 +312,7 @@ def log_vio_frame(
     off = _RERUN_PIXEL_OFFSET
     image_path = f"{name}/camera/image"
     if K is not None:
-        H, Wd = frame.shape[:2]
-        K_rr = np.asarray(K, np.float64).copy()
-        K_rr[:2, 2] += off
-        rec.log(image_path, rr.Pinhole(image_from_camera=K_rr, resolution=[Wd, H]), static=True)
+        _log_pinhole(rec, image_path, K, frame.shape[:2])
     rec.set_time(TIMELINE, sequence=t)
     image = rr.Image(frame)
     if jpeg_quality is not None:

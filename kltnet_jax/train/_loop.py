@@ -116,19 +116,75 @@ class FitResult:
         return self.state.params
 
 
-def _check_and_write_config(workdir: Path, record: dict[str, Any], allow_change: bool) -> None:
+_NO_DEFAULT = object()
+
+
+def _field_defaults(obj: Any) -> Any:
+    """The defaults of ``obj``'s dataclass fields, nested like ``jsonable(obj)``: a field holding a
+    dataclass maps to that dataclass's own defaults, a field without a default to ``_NO_DEFAULT``."""
+    if not (dataclasses.is_dataclass(obj) and not isinstance(obj, type)):
+        return _NO_DEFAULT
+    out = {}
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            out[f.name] = _field_defaults(value)
+        elif f.default is not dataclasses.MISSING:
+            out[f.name] = jsonable(f.default)
+        elif f.default_factory is not dataclasses.MISSING:
+            out[f.name] = jsonable(f.default_factory())
+        else:
+            out[f.name] = _NO_DEFAULT
+    return out
+
+
+def _is_default(value: Any, default: Any) -> bool:
+    if isinstance(default, dict) and isinstance(value, dict):
+        return all(k in default and _is_default(v, default[k]) for k, v in value.items())
+    return default is not _NO_DEFAULT and value == default
+
+
+def config_differences(old: Any, new: Any, defaults: Any = _NO_DEFAULT, path: str = "") -> list[str]:
+    """Where the recorded config ``old`` and this run's ``new`` differ, as ``"a.b: old -> new"``.
+
+    A key that ``new`` has and ``old`` lacks is a field added to the code after ``old`` was
+    written; it is no difference when its value is the field's default (``defaults``, nested like
+    ``new``), because fields are added with defaults that keep the earlier behaviour.  Such a key
+    set to anything else, a key that ``old`` has and ``new`` lacks, or a changed value, is one.
+    """
+    if isinstance(old, dict) and isinstance(new, dict):
+        out = []
+        for k in sorted(set(old) | set(new)):
+            sub = f"{path}.{k}" if path else k
+            d = defaults.get(k, _NO_DEFAULT) if isinstance(defaults, dict) else _NO_DEFAULT
+            if k not in old:
+                if not _is_default(new[k], d):
+                    out.append(f"{sub}: (not recorded) -> {new[k]!r}")
+            elif k not in new:
+                out.append(f"{sub}: {old[k]!r} -> (no such field)")
+            else:
+                out.extend(config_differences(old[k], new[k], d, sub))
+        return out
+    return [] if old == new else [f"{path}: {old!r} -> {new!r}"]
+
+
+def _check_and_write_config(
+    workdir: Path, record: dict[str, Any], allow_change: bool, defaults: Any = _NO_DEFAULT
+) -> None:
     path = workdir / CONFIG_FILE
     if path.exists() and not allow_change:
         old = json.loads(path.read_text())
         # Loop settings other than the seed (logging, progress bar, ...) may change on resume.
-        keys = ("optim", "experiment")
-        diffs = [k for k in keys if old.get(k) != record.get(k)]
+        diffs = []
+        for key in ("optim", "experiment"):
+            d = defaults.get(key, _NO_DEFAULT) if isinstance(defaults, dict) else _NO_DEFAULT
+            diffs += config_differences(old.get(key), record.get(key), d, key)
         if old.get("loop", {}).get("seed") != record["loop"]["seed"]:
-            diffs.append("loop.seed")
+            diffs.append(f"loop.seed: {old.get('loop', {}).get('seed')!r} -> {record['loop']['seed']!r}")
         if diffs:
             raise ConfigMismatchError(
-                f"{path} records a different {', '.join(diffs)} than this run; use a new workdir, "
-                f"or pass LoopConfig(allow_config_change=True) to resume anyway."
+                f"{path} records a different experiment than this run ({'; '.join(diffs)}); use a new "
+                f"workdir, or pass LoopConfig(allow_config_change=True) to resume anyway."
             )
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
@@ -281,7 +337,8 @@ def fit(
     # config, the metrics and the progress bar (orbax coordinates the checkpoints itself).
     primary = is_primary()
     if primary:
-        _check_and_write_config(workdir, record, loop.allow_config_change)
+        defaults = {"optim": _field_defaults(optim), "experiment": _field_defaults(config)}
+        _check_and_write_config(workdir, record, loop.allow_config_change, defaults)
 
     tx = make_optimizer(optim)
     mesh = data_mesh(loop.num_devices)

@@ -219,6 +219,38 @@ def test_resume_refuses_another_experiment(tiny, optim, loop, tmp_path):
     assert res.resumed_from == 4 and int(res.state.step) == 12
 
 
+@dataclasses.dataclass(frozen=True)
+class _Inner:
+    width: int = 16
+    readout: str = "paper"  # the "field added later" of the test below
+
+
+@dataclasses.dataclass(frozen=True)
+class _Experiment:
+    name: str
+    inner: _Inner = _Inner()
+
+
+def test_resume_accepts_fields_added_with_their_defaults(tiny, optim, loop, tmp_path):
+    """A run recorded before a config field existed resumes when the field keeps its default
+    (the behaviour the run had), and is refused, naming the field, when it is set otherwise."""
+    short = dataclasses.replace(optim, total_steps=4)
+    _run(tiny, tmp_path, short, loop, config=_Experiment("a"))
+    path = tmp_path / "config.json"
+    rec = json.loads(path.read_text())
+    del rec["experiment"]["inner"]["readout"]  # as written by the code before the field
+    path.write_text(json.dumps(rec))
+    changed = _Experiment("a", _Inner(readout="lk"))
+    with pytest.raises(ConfigMismatchError, match=r"experiment\.inner\.readout: \(not recorded\) -> 'lk'"):
+        _run(tiny, tmp_path, short, loop, config=changed)
+    with pytest.raises(ConfigMismatchError, match=r"experiment\.inner\.width: 16 -> 8"):
+        _run(tiny, tmp_path, short, loop, config=_Experiment("a", _Inner(width=8)))
+    assert "readout" not in json.loads(path.read_text())["experiment"]["inner"]  # refused runs write nothing
+    res = _run(tiny, tmp_path, short, loop, config=_Experiment("a"))
+    assert res.resumed_from == 4 and res.steps_run == 0 and int(res.state.step) == 4
+    assert json.loads(path.read_text())["experiment"]["inner"]["readout"] == "paper"  # rewritten in full
+
+
 def test_schedule_shapes():
     for decay in ("cosine", "linear"):
         cfg = OptimConfig(total_steps=100, lr=1.0, warmup_steps=10, decay=decay, final_lr_factor=0.1)

@@ -184,6 +184,15 @@ def make_rows(base: RefinerTrainConfig) -> dict[str, Row]:
               ("R6-lkH", "R6 + LK readout, W from the LK Hessian", "tri_aniso", _hessian_gain("refiner_hessian")),
               ("R2-lkH", "R2 + LK readout, W from the LK Hessian", "fixed", _hessian_gain("refiner_fixed_hessian")),
           )],
+        # The same W with the learned scale for the drop test (lk_scale="learned"): the tracks of
+        # R6-lk / R2-lk exactly, so these rows differ from those only in W.
+        *[dataclasses.replace(kl(name, label, strategy=strategy),
+                              readout=tuple(LK.items()) + (("lk_template", "joint"), ("lk_weights", "hessian"),
+                                                           ("lk_weight_gain", gain), ("lk_scale", "learned")))
+          for name, label, strategy, gain in (
+              ("R6-lkW", "R6 + LK readout, W from the LK Hessian, R6-lk's tracks", "tri_aniso", _hessian_gain("refiner_hessian_w")),
+              ("R2-lkW", "R2 + LK readout, W from the LK Hessian, R2-lk's tracks", "fixed", _hessian_gain("refiner_fixed_hessian_w")),
+          )],
         Row("KLT", "OpenCV KLT (VINS-Mono settings)", "klt"),
         Row("KLT-FB", "OpenCV KLT + forward-backward check", "klt_fb"),
         Row("DIS", "OpenCV DIS dense flow at the features", "dis"),
@@ -201,7 +210,7 @@ TABLES: dict[str, tuple[str, ...]] = {
     "nll": ("R3", "R4", "R3-nll0.005", "R4-nll0.005", "R6"),
     "baselines": ("KLT", "KLT-FB", "DIS", "R1", "R6"),
     "readout": ("R6", "R6-lk-prev", "R6-lk-ref", "R6-lk-seq", "R6-lk", "R2", "R2-lk", "KLT"),
-    "weights_lk": ("R6-lk", "R6-lkH", "R2-lk", "R2-lkH", "KLT"),
+    "weights_lk": ("R6-lk", "R6-lkH", "R6-lkW", "R2-lk", "R2-lkH", "R2-lkW", "KLT"),
 }
 """Tables and their rows; a row may appear in several (R6 is every ablation's reference)."""
 

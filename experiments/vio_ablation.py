@@ -13,6 +13,9 @@ Rows (front ends; every KLTNet row uses the shipped CoarseFlowNet):
   (``R6-lk`` is what ``Tracker.pretrained()`` runs);
 - ``R6-lkH`` / ``R2-lkH``: the LK readout of those weights with W from the LK estimate's own
   information (``RefinerConfig.lk_weights="hessian"``) instead of the learned W / W = I;
+  the tracker's drop test then reads the Hessian's scale too, so their tracks differ;
+- ``R6-lkW`` / ``R2-lkW``: the same Hessian W with the learned scale for the drop test
+  (``lk_scale="learned"``): exactly the tracks of ``R6-lk`` / ``R2-lk``, only W differs;
 - ``N100`` / ``N50`` / ``N25`` (the paper's R7-R9): ``R6-lk`` with at most 100 / 50 / 25 features.
 
 ``P-two`` (no reference patch) has no shipped weights and is not a row here.  Resumable: a
@@ -39,6 +42,8 @@ ROWS: dict[str, dict] = {
     "R6-lk": dict(refiner="refiner"),
     "R6-lkH": dict(refiner="refiner_hessian"),
     "R2-lkH": dict(refiner="refiner_fixed_hessian"),
+    "R6-lkW": dict(refiner="refiner_hessian_w"),
+    "R2-lkW": dict(refiner="refiner_fixed_hessian_w"),
     "N100": dict(refiner="refiner", max_features=100),
     "N50": dict(refiner="refiner", max_features=50),
     "N25": dict(refiner="refiner", max_features=25),

@@ -28,7 +28,7 @@ SHIPPED = {
 
 
 READOUT_FIELDS = frozenset({"lk_iterations", "lk_template", "lk_window", "lk_sigma", "lk_min_eig", "lk_weights",
-                            "lk_weight_gain", "lk_cost_floor", "conv_grad"})
+                            "lk_weight_gain", "lk_cost_floor", "lk_scale", "conv_grad"})
 """RefinerConfig fields that own no parameters: any trained export runs with any value of them."""
 
 LK_READOUT: dict[str, Any] = {"lk_iterations": 5, "lk_template": "joint"}
@@ -49,12 +49,18 @@ PRETRAINED_REFINERS: dict[str, tuple[str, dict[str, Any]]] = {
     # over 24 train_mix sequences, the weights files' median scales 4.00 / 1.00.
     "refiner_hessian": ("refiner", {**LK_READOUT, **HESSIAN_WEIGHTS, "lk_weight_gain": 0.6037}),
     "refiner_fixed_hessian": ("refiner_fixed", {**LK_READOUT, **HESSIAN_WEIGHTS, "lk_weight_gain": 0.1514}),
+    # The same W, but the learned scale decides which observations the tracker drops, so the
+    # tracks are exactly those of ``refiner`` / ``refiner_fixed`` and only W differs.
+    "refiner_hessian_w": ("refiner", {**LK_READOUT, **HESSIAN_WEIGHTS, "lk_weight_gain": 0.6037, "lk_scale": "learned"}),
+    "refiner_fixed_hessian_w": ("refiner_fixed", {**LK_READOUT, **HESSIAN_WEIGHTS, "lk_weight_gain": 0.1514,
+                                                  "lk_scale": "learned"}),
 }
 """Shipped tracker refiners: name -> (weights in ``SHIPPED``, readout overrides).  ``refiner`` is
 the paper's R6 weights (anisotropic W, triangulation loss) with the LK readout, ``refiner_paper``
 the same weights with the paper's single-shot readout; ``refiner_fixed[_paper]`` likewise for R2
 (W = I); ``refiner[_fixed]_hessian`` the LK readout with W from the LK estimate's information
-(``lk_weights="hessian"``) instead of the learned one.  The readout owns no parameters, so one
+(``lk_weights="hessian"``) instead of the learned one, ``refiner[_fixed]_hessian_w`` the same W with
+the learned scale for the tracker's drop test (the tracks of ``refiner[_fixed]``, another W).  The readout owns no parameters, so one
 weights file serves all of them."""
 
 

@@ -142,7 +142,8 @@ class Tracker:
         ``kltnet_jax.pretrained.PRETRAINED_REFINERS``): ``"refiner"`` (the paper's anisotropic,
         triangulation-supervised R6 weights with the Lucas-Kanade readout, the default),
         ``"refiner_paper"`` (the same weights with the paper's single-shot readout),
-        ``"refiner_fixed"`` / ``"refiner_fixed_paper"`` (R2, W = I, with either readout)."""
+        ``"refiner_fixed"`` / ``"refiner_fixed_paper"`` (R2, W = I, with either readout), and the
+        Hessian-W variants ``"refiner[_fixed]_hessian[_w]"``."""
         path, overrides = pretrained_refiner(refiner)
         return cls.from_files(None, path, config, refiner_overrides=overrides or None)
 

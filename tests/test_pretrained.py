@@ -37,3 +37,7 @@ def test_hessian_refiners_are_the_lk_readout_with_calibrated_hessian_weights():
         assert ov["lk_weights"] == "hessian" and ov["lk_weight_gain"] > 0
         model, _, _ = load_refiner(path, ov)
         assert model.config.lk_weights == "hessian" and model.config.lk_weight_gain == ov["lk_weight_gain"]
+        assert model.config.lk_scale == "weights"
+        # The "_w" twin: the same W, the learned scale (the tracks of ``base``).
+        path_w, ov_w = pretrained_refiner(name + "_w")
+        assert path_w == path and ov_w == {**ov, "lk_scale": "learned"}

@@ -113,7 +113,14 @@ class RefinerConfig:
     Cramer-Rao form ``Sigma^-1 = J^T J / sigma^2``.  Anisotropic by construction (an edge
     constrains only its normal), small where the patch has little texture or the aligned patches
     still differ.  Owns no parameters; ConfDec is then unused.  ``scale`` is ``tr W``, as for the
-    learned anisotropic W (so the tracker's min-scale test then reads the Hessian too)."""
+    learned anisotropic W (so the tracker's min-scale test then reads the Hessian too; see
+    ``lk_scale``)."""
+
+    lk_scale: Literal["weights", "learned"] = "weights"
+    """Where ``scale`` comes from with ``lk_weights="hessian"``.  ``weights``: ``tr W`` of the
+    Hessian W.  ``learned``: ConfDec's scale, as without the Hessian W, so the tracker drops exactly
+    the observations it drops with ``lk_weights="learned"`` (same tracks, only W differs: the
+    controlled comparison of the two W).  Ignored with ``lk_weights="learned"``."""
 
     lk_weight_gain: float = 1.0
     """Multiplier of the Hessian W: calibrated so its median trace on training tracks equals the
@@ -339,15 +346,14 @@ class TriPatchRefiner(nn.Module):
             raise ValueError(f"unknown lk_weights {cfg.lk_weights!r}; choose 'learned' or 'hessian'")
         if cfg.lk_weights == "hessian" and cfg.lk_iterations <= 0:
             raise ValueError("lk_weights='hessian' needs the LK readout (lk_iterations > 0)")
+        if cfg.lk_scale not in ("weights", "learned"):
+            raise ValueError(f"unknown lk_scale {cfg.lk_scale!r}; choose 'weights' or 'learned'")
         if cfg.lk_iterations > 0:
             offset, lk, n_templates = lk_readout(cfg, x0, x_prev, x_cur, offset)
         hc = nn.relu(nn.Dense(cfg.hidden, name="ConfDec_hidden")(z))
         raw = nn.Dense(3, kernel_init=nn.initializers.zeros, name="ConfDec_out")(hc)
 
-        if cfg.lk_weights == "hessian":
-            W = lk_information(lk, n_templates, cfg.lk_weight_gain, cfg.lk_cost_floor)
-            scale = W[:, 0, 0] + W[:, 1, 1]
-        elif cfg.weights == "anisotropic":
+        if cfg.weights == "anisotropic":
             W = weight_matrix(raw)
             scale = weight_scale(raw[:, 0])
         elif cfg.weights == "isotropic":
@@ -356,6 +362,10 @@ class TriPatchRefiner(nn.Module):
         else:
             W = jnp.broadcast_to(jnp.eye(2, dtype=raw.dtype), (B, 2, 2))
             scale = jnp.ones((B,), raw.dtype)
+        if cfg.lk_weights == "hessian":
+            W = lk_information(lk, n_templates, cfg.lk_weight_gain, cfg.lk_cost_floor)
+            if cfg.lk_scale == "weights":
+                scale = W[:, 0, 0] + W[:, 1, 1]
 
         out = RefinerOutput(offset, raw, W, scale)
         return RefinerOutput(*(a.reshape(batch + a.shape[1:]) for a in out))

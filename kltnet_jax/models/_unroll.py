@@ -101,17 +101,19 @@ def refine_sequences(
         )
     x0, _ = jax.vmap(lambda img, p: extract_patches(img, p, patch_size))(frames[:, 0], points0)
 
-    def step(carry, inputs):
+    # The scan runs over frame indices and slices each step's images out of the batch: scanning
+    # over time-major copies of the frames made XLA:CPU transpose and copy every frame of the
+    # batch twice per call (a quarter of a stage-2 training step).
+    at = lambda a, j: jax.lax.dynamic_index_in_dim(a, j, axis=1, keepdims=False)  # noqa: E731
+
+    def step(carry, j):
         p_prev, p_prevprev = carry
-        img_prev, img_cur, flow_q = inputs
-        y = refine_step(refine, x0, p_prev, p_prevprev, img_prev, img_cur, flow_q,
+        y = refine_step(refine, x0, p_prev, p_prevprev, at(frames, j), at(frames, j + 1), at(flows_quarter, j),
                         patch_size=patch_size, flow_scale=flow_scale)
         return (y.positions, jax.lax.stop_gradient(p_prev)), y
 
-    time_major = lambda a: jnp.swapaxes(a, 0, 1)  # noqa: E731
-    xs = (time_major(frames[:, :-1]), time_major(frames[:, 1:]), time_major(flows_quarter))
-    _, ys = jax.lax.scan(step, (points0, points0), xs)
-    return jax.tree.map(time_major, ys)
+    _, ys = jax.lax.scan(step, (points0, points0), jnp.arange(N - 1))
+    return jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), ys)
 
 
 def refine_step(

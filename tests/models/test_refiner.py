@@ -381,6 +381,28 @@ def test_hessian_weights_readout(rng):
         type(model)(dataclasses.replace(cfg, lk_iterations=0)).apply(params, t, t, t, z, z)
 
 
+def test_hessian_weights_with_the_learned_scale(rng):
+    """lk_scale="learned": W is the Hessian W, the scale is ConfDec's (what lk_weights="learned"
+    gives), so a tracker drops the same observations; an unknown value is refused."""
+    model, params, _ = _model("triplet", "anisotropic")
+    params = jax.tree_util.tree_map_with_path(  # a ConfDec whose scale varies between tracks
+        lambda p, a: a + 0.05 * jnp.asarray(rng.normal(size=a.shape), a.dtype) if "ConfDec" in jax.tree_util.keystr(p) else a,
+        params)
+    base = RefinerConfig(lk_iterations=5, lk_template="joint")
+    t, _ = _photo_patches((0.3, -0.2))
+    z = jnp.zeros((len(t), 2), jnp.float32)
+    learned = type(model)(base).apply(params, t, t, t, z, z)
+    hess = type(model)(dataclasses.replace(base, lk_weights="hessian")).apply(params, t, t, t, z, z)
+    mixed = type(model)(dataclasses.replace(base, lk_weights="hessian", lk_scale="learned")).apply(params, t, t, t, z, z)
+    assert np.ptp(np.asarray(learned.scale)) > 0
+    np.testing.assert_array_equal(np.asarray(mixed.scale), np.asarray(learned.scale))
+    np.testing.assert_array_equal(np.asarray(mixed.W), np.asarray(hess.W))
+    np.testing.assert_array_equal(np.asarray(mixed.offset), np.asarray(learned.offset))
+    assert not np.allclose(np.asarray(mixed.W), np.asarray(learned.W))
+    with pytest.raises(ValueError, match="lk_scale"):
+        type(model)(dataclasses.replace(base, lk_weights="hessian", lk_scale="trace")).apply(params, t, t, t, z, z)
+
+
 def test_hessian_weights_have_finite_gradients_where_h_is_isotropic():
     """``lk_information`` at an isotropic Hessian (a flat patch's is exactly 0; a plain square
     root of the eigenvalue gap has an infinite slope there, and gave NaN) and at a generic one."""

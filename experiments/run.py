@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kltnet_jax.io import NO_DEFAULT, config_differences, field_defaults
 from kltnet_jax.train import ConfigMismatchError
 
 from .configs import ROW_NAMES, ExperimentConfig, Preset, Row, config_hash, make_experiment, make_rows, to_json
@@ -52,10 +53,14 @@ def _check_config(out: Path, cfg: ExperimentConfig) -> None:
     record = to_json(cfg)
     if path.exists():
         old = json.loads(path.read_text())
-        # The default row selection may grow between versions; everything else defines the run.
-        diffs = sorted(k for k in set(old) | set(record) if k != "rows" and old.get(k) != record.get(k))
+        # The default row selection may grow between versions; everything else defines the run,
+        # except a field added to the code since, while it keeps its default (the old behaviour).
+        defaults = field_defaults(cfg)
+        diffs = [d for k in sorted(set(old) | set(record)) if k != "rows"
+                 for d in config_differences(old.get(k), record.get(k), defaults.get(k, NO_DEFAULT), k)]
         if diffs:
-            raise ConfigMismatchError(f"{path} records a different {', '.join(diffs)}; use a new --out")
+            raise ConfigMismatchError(f"{path} records a different {', '.join(sorted({d.split('.')[0].split(':')[0] for d in diffs}))}; "
+                                      f"use a new --out ({'; '.join(diffs)})")
     _atomic_write(path, json.dumps(record, indent=2, sort_keys=True) + "\n")
 
 

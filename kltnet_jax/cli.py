@@ -23,6 +23,7 @@ BENCH_SECTIONS: dict[str, str] = {
     "data_gen": "kltnet_jax.bench.data_gen",
     "training": "kltnet_jax.bench.training",
     "profile": "kltnet_jax.bench.profile",
+    "vio": "kltnet_jax.bench.vio",
 }
 
 

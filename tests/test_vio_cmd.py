@@ -107,3 +107,18 @@ def test_recording_holds_frames_observations_and_trajectories(sequence, tmp_path
         assert e in ents, (e, sorted(ents))
     assert any("Points2D:positions" in c for c in ents["/vio/camera/image/observations"])
     assert any("LineStrips3D:strips" in c for c in ents["/vio/estimate/imu_on_disk"])
+
+
+def test_bench_vio_quick_compares_kltnet_with_klt(tmp_path, capsys):
+    """``kltnet bench vio --quick``: both front ends through the command's own path, each with
+    front- and back-end time and a real-time factor; KLTNet's rows are ratios to KLT's."""
+    out = tmp_path / "bench.json"
+    main(["bench", "vio", "--quick", "--out", str(out)])
+    rows = {r["name"]: r for r in json.loads(out.read_text())["rows"] if r["section"] == "vio"}
+    for tracker in ("klt", "kltnet"):
+        for q in ("frontend_ms_per_frame", "backend_ms_per_frame", "realtime_factor"):
+            assert rows[f"{tracker}_{q}"]["value"] > 0, (tracker, q)
+    r = rows["kltnet_realtime_factor"]
+    assert r["ratio_to"] == "klt_realtime_factor"
+    assert r["ratio"] == pytest.approx(r["value"] / rows["klt_realtime_factor"]["value"])
+    assert "kltnet_realtime_factor" in capsys.readouterr().out

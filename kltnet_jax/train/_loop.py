@@ -32,7 +32,7 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
-from kltnet_jax.io import jsonable
+from kltnet_jax.io import NO_DEFAULT, config_differences, field_defaults, jsonable
 
 from ._checkpoint import RunCheckpoints
 from ._config import LoopConfig, OptimConfig
@@ -116,60 +116,8 @@ class FitResult:
         return self.state.params
 
 
-_NO_DEFAULT = object()
-
-
-def _field_defaults(obj: Any) -> Any:
-    """The defaults of ``obj``'s dataclass fields, nested like ``jsonable(obj)``: a field holding a
-    dataclass maps to that dataclass's own defaults, a field without a default to ``_NO_DEFAULT``."""
-    if not (dataclasses.is_dataclass(obj) and not isinstance(obj, type)):
-        return _NO_DEFAULT
-    out = {}
-    for f in dataclasses.fields(obj):
-        value = getattr(obj, f.name)
-        if dataclasses.is_dataclass(value) and not isinstance(value, type):
-            out[f.name] = _field_defaults(value)
-        elif f.default is not dataclasses.MISSING:
-            out[f.name] = jsonable(f.default)
-        elif f.default_factory is not dataclasses.MISSING:
-            out[f.name] = jsonable(f.default_factory())
-        else:
-            out[f.name] = _NO_DEFAULT
-    return out
-
-
-def _is_default(value: Any, default: Any) -> bool:
-    if isinstance(default, dict) and isinstance(value, dict):
-        return all(k in default and _is_default(v, default[k]) for k, v in value.items())
-    return default is not _NO_DEFAULT and value == default
-
-
-def config_differences(old: Any, new: Any, defaults: Any = _NO_DEFAULT, path: str = "") -> list[str]:
-    """Where the recorded config ``old`` and this run's ``new`` differ, as ``"a.b: old -> new"``.
-
-    A key that ``new`` has and ``old`` lacks is a field added to the code after ``old`` was
-    written; it is no difference when its value is the field's default (``defaults``, nested like
-    ``new``), because fields are added with defaults that keep the earlier behaviour.  Such a key
-    set to anything else, a key that ``old`` has and ``new`` lacks, or a changed value, is one.
-    """
-    if isinstance(old, dict) and isinstance(new, dict):
-        out = []
-        for k in sorted(set(old) | set(new)):
-            sub = f"{path}.{k}" if path else k
-            d = defaults.get(k, _NO_DEFAULT) if isinstance(defaults, dict) else _NO_DEFAULT
-            if k not in old:
-                if not _is_default(new[k], d):
-                    out.append(f"{sub}: (not recorded) -> {new[k]!r}")
-            elif k not in new:
-                out.append(f"{sub}: {old[k]!r} -> (no such field)")
-            else:
-                out.extend(config_differences(old[k], new[k], d, sub))
-        return out
-    return [] if old == new else [f"{path}: {old!r} -> {new!r}"]
-
-
 def _check_and_write_config(
-    workdir: Path, record: dict[str, Any], allow_change: bool, defaults: Any = _NO_DEFAULT
+    workdir: Path, record: dict[str, Any], allow_change: bool, defaults: Any = NO_DEFAULT
 ) -> None:
     path = workdir / CONFIG_FILE
     if path.exists() and not allow_change:
@@ -177,7 +125,7 @@ def _check_and_write_config(
         # Loop settings other than the seed (logging, progress bar, ...) may change on resume.
         diffs = []
         for key in ("optim", "experiment"):
-            d = defaults.get(key, _NO_DEFAULT) if isinstance(defaults, dict) else _NO_DEFAULT
+            d = defaults.get(key, NO_DEFAULT) if isinstance(defaults, dict) else NO_DEFAULT
             diffs += config_differences(old.get(key), record.get(key), d, key)
         if old.get("loop", {}).get("seed") != record["loop"]["seed"]:
             diffs.append(f"loop.seed: {old.get('loop', {}).get('seed')!r} -> {record['loop']['seed']!r}")
@@ -337,7 +285,7 @@ def fit(
     # config, the metrics and the progress bar (orbax coordinates the checkpoints itself).
     primary = is_primary()
     if primary:
-        defaults = {"optim": _field_defaults(optim), "experiment": _field_defaults(config)}
+        defaults = {"optim": field_defaults(optim), "experiment": field_defaults(config)}
         _check_and_write_config(workdir, record, loop.allow_config_change, defaults)
 
     tx = make_optimizer(optim)

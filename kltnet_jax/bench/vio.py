@@ -1,0 +1,57 @@
+"""`kltnet bench vio`: ``kltnet vio`` speed against real time, KLTNet and OpenCV KLT in one run.
+
+One freshly generated ``vio``-preset sequence (EuRoC layout, 20 Hz camera; 640x480 and 200 frames,
+10 s, in full; 160x128 and 24 frames with ``--quick``) goes through the command's own path
+(``vio_cmd.run_vio_command``: front end, GTSAM fixed-lag back end, evo) once per front end, 150
+track slots (40 in quick).  Rows per front end: front-end and back-end milliseconds per frame
+(warm: the first two frames, where the step is compiled or loaded, are left out, as in the
+command's own metrics) and the real-time factor, the sequence's duration over the time both ends
+took; KLTNet's rows carry their ratio to KLT's.  The back end's notes say how many observations
+it rejected and how many updates it had to re-solve with QR after a Cholesky failure (each costs
+several Cholesky solves): both depend on the tracks, so the back-end time is the front end's too.
+The goal of the VIO issue is a real-time factor >= 1 with 150 tracks.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from pathlib import Path
+
+from ._report import Row
+
+SECTION = "vio"
+
+
+def run(quick: bool = False) -> list[Row]:
+    import data_gen as dg
+    from data_gen.euroc_write import write_euroc_sequence
+    from kltnet_jax.vio_cmd import VioArgs, run_vio_command
+
+    # The quick sizes are tests/test_vio_cmd.py's, so a test session compiles the tracker once.
+    width, height, frames, slots, min_dist = (160, 128, 24, 40, 12) if quick else (640, 480, 200, 150, 30)
+    root = Path(tempfile.mkdtemp(prefix="kltnet-bench-vio-"))
+    try:
+        seq = root / "seq"
+        write_euroc_sequence(seq, dg.preset("vio", sequences=1, frames=frames, width=width, height=height), 0)
+        what = f"{width}x{height}, {frames} frames at 20 Hz, {slots} track slots"
+        rows: list[Row] = []
+        for tracker in ("klt", "kltnet"):
+            m = run_vio_command(VioArgs(sequence=seq, out=root / tracker, tracker=tracker,
+                                        max_features=slots, min_distance=min_dist))
+            base = tracker == "klt"
+            rows += [
+                Row(SECTION, f"{tracker}_frontend_ms_per_frame", m["frontend_ms_per_frame"], "ms",
+                    ratio_to=None if base else "klt_frontend_ms_per_frame", notes=what),
+                Row(SECTION, f"{tracker}_backend_ms_per_frame", m["backend_ms_per_frame"], "ms",
+                    ratio_to=None if base else "klt_backend_ms_per_frame",
+                    notes=f"GTSAM fixed lag, {m['mean_observations_per_frame']:.0f} observations/frame, "
+                          f"{m['outliers']} of {m['projection_factors']} factors rejected, "
+                          f"{len(m['failures'])} updates re-solved by QR"),
+                Row(SECTION, f"{tracker}_realtime_factor", m["realtime_factor"], "x real time",
+                    ratio_to=None if base else "klt_realtime_factor",
+                    notes=f"ATE SE(3) {100 * m['keyframes']['ate_se3_rmse_m']:.2f} cm (not a benchmark: one sequence, one IMU draw)"),
+            ]
+        return rows
+    finally:
+        shutil.rmtree(root, ignore_errors=True)

@@ -73,6 +73,7 @@ def _make_smoother(config: VioConfig):
     if config.smoother == "batch":
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(config.optimizer_iterations)
+        params.setlambdaInitial(config.lambda_initial)
         if config.factorization == "qr":
             params.setLinearSolverType("MULTIFRONTAL_QR")
         return gtsam.BatchFixedLagSmoother(lag, params)

@@ -50,6 +50,15 @@ class VioConfig:
     tolerances may stop it earlier).  Incremental: iSAM2 updates per keyframe (each relinearises
     and re-solves the affected part of the tree once).  Starting from the IMU prediction, 3 reach
     the ATE of 6 on the synthetic benchmark at 1.5x the speed."""
+    lambda_initial: float = 1e-5
+    """Batch: Levenberg-Marquardt's initial damping (GTSAM's default, 1e-5).  Larger damping makes
+    each window's linear system better conditioned, so GTSAM's Cholesky declares fewer false
+    indeterminant systems and fewer updates need the QR re-solve (each ~25x a normal update).
+    Measured 2026-12-17 with the shipped tracker (R6-lk), 3 IMU seeds: 0.1 instead of 1e-5 took
+    the re-solves 60 -> 6 / 10 -> 0 / 0 -> 0 on ``vio_fast`` / ``vio_lowtex`` / ``vio`` at the same
+    ATE within the seed spread (0.61 / 3.24 -> 3.16 / 2.32 -> 2.28 cm), and on ``kltnet bench vio``'s
+    sequence the back end 212 -> 53 ms/frame (docs/BENCHMARKS.md).  The default stays GTSAM's
+    until the committed VIO tables are rerun with 0.1 (``--vio.lambda-initial 0.1``)."""
 
     # --- Visual factors --------------------------------------------------------------------
     robust_kernel: Literal["huber", "cauchy", "none"] = "cauchy"
@@ -114,6 +123,8 @@ class VioConfig:
             raise ValueError(
                 f"VioConfig.keyframe_min_shared_tracks must be an int >= 0, got {self.keyframe_min_shared_tracks!r}"
             )
+        if not (isinstance(self.lambda_initial, (int, float)) and self.lambda_initial > 0 and math.isfinite(self.lambda_initial)):
+            raise ValueError(f"VioConfig.lambda_initial must be a finite number > 0, got {self.lambda_initial!r}")
         if self.window_keyframes < 2:
             raise ValueError(f"VioConfig.window_keyframes must be >= 2, got {self.window_keyframes}")
         if not isinstance(self.landmark_min_observations, int) or self.landmark_min_observations < 2:

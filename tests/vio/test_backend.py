@@ -275,6 +275,15 @@ def test_config_rejects_underdetermined_landmarks():
         VioConfig(landmark_min_observations=1)
     with pytest.raises(ValueError, match="robust_kernel"):
         VioConfig(robust_kernel="tukey")
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="lambda_initial"):
+            VioConfig(lambda_initial=bad)
+
+
+def test_lambda_initial_reaches_the_smoother():
+    """The batch smoother's Levenberg-Marquardt starts from ``VioConfig.lambda_initial``."""
+    assert _backend._make_smoother(VioConfig()).params().getlambdaInitial() == pytest.approx(1e-5)
+    assert _backend._make_smoother(VioConfig(lambda_initial=0.1)).params().getlambdaInitial() == pytest.approx(0.1)
 
 
 def test_frames_without_tracks(scene):

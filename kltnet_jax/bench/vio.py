@@ -7,8 +7,9 @@ track slots (40 in quick).  Rows per front end: front-end and back-end milliseco
 (warm: the first two frames, where the step is compiled or loaded, are left out, as in the
 command's own metrics) and the real-time factor, the sequence's duration over the time both ends
 took; KLTNet's rows carry their ratio to KLT's.  The back end's notes say how many observations
-it rejected and how many updates it had to re-solve with QR after a Cholesky failure (each costs
-several Cholesky solves): both depend on the tracks, so the back-end time is the front end's too.
+it rejected and how many updates it had to re-solve with QR after a Cholesky failure (one costs
+about 25 normal updates here; ``VioConfig.lambda_initial``): both depend on the tracks, so the
+back-end time is partly the front end's doing.
 The goal of the VIO issue is a real-time factor >= 1 with 150 tracks.
 """
 

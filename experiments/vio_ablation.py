@@ -19,7 +19,8 @@ Rows (front ends; every KLTNet row uses the shipped CoarseFlowNet):
 - ``N100`` / ``N50`` / ``N25`` (the paper's R7-R9): ``R6-lk`` with at most 100 / 50 / 25 features.
 
 ``P-two`` (no reference patch) has no shipped weights and is not a row here.  Resumable: a
-(sequence, row) whose ``metrics.json`` records the same seeds is skipped.  Writes
+(sequence, row) whose ``metrics.json`` records the same seeds and back-end settings is skipped
+(``--lambda-initial``: the back end's initial damping, ``VioConfig.lambda_initial``).  Writes
 ``vio_ablation.json`` and ``vio_ablation.md`` in ``--out``.
 """
 
@@ -31,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from kltnet_jax.io import config_differences, field_defaults, jsonable
+from kltnet_jax.vio import VioConfig
 from kltnet_jax.vio_cmd import VioArgs, run_vio_command
 
 ROWS: dict[str, dict] = {
@@ -54,14 +57,17 @@ _METRICS = (("keyframes/ate_se3_rmse_m", "ATE SE(3) cm"), ("keyframes/ate_4dof_r
             ("keyframes/rpe_trans_rmse_m", "RPE 1 s cm"))
 
 
-def run_row(seq: Path, row: str, seeds: tuple[int, ...], out: Path) -> dict:
-    """``kltnet vio`` for one row on one sequence over ``seeds``, or its stored summary."""
+def run_row(seq: Path, row: str, seeds: tuple[int, ...], out: Path, vio: VioConfig = VioConfig()) -> dict:
+    """``kltnet vio`` for one row on one sequence over ``seeds``, or its stored summary when that
+    was made with the same seeds and back-end settings (fields added to ``VioConfig`` since then
+    count as the same while they keep their defaults)."""
     path = out / "metrics.json"
     if path.exists():
         m = json.loads(path.read_text())
-        if m.get("imu_noise_seeds") == list(seeds):
+        stored = m.get("args", {}).get("vio", {})
+        if m.get("imu_noise_seeds") == list(seeds) and not config_differences(stored, jsonable(vio), field_defaults(vio)):
             return m
-    return run_vio_command(VioArgs(sequence=seq, out=out, imu_noise_seeds=seeds, **ROWS[row]))
+    return run_vio_command(VioArgs(sequence=seq, out=out, imu_noise_seeds=seeds, vio=vio, **ROWS[row]))
 
 
 def table(results: dict[str, dict[str, dict]]) -> str:
@@ -83,17 +89,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, nargs="+", required=True, help="EuRoC-layout sequence folders (data_gen --format euroc)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="IMU noise seeds (0 = the IMU on disk)")
     ap.add_argument("--only", default=",".join(ROWS), help=f"comma-separated rows of {list(ROWS)}")
+    ap.add_argument("--lambda-initial", type=float, default=VioConfig().lambda_initial,
+                    help="the back end's initial Levenberg-Marquardt damping (VioConfig.lambda_initial)")
     a = ap.parse_args(argv)
     rows = [r.strip() for r in a.only.split(",") if r.strip()]
     if unknown := sorted(set(rows) - set(ROWS)):
         raise SystemExit(f"python -m experiments.vio_ablation: unknown rows {unknown}; choose from {list(ROWS)}")
     seeds = tuple(dict.fromkeys(a.seeds))
+    vio = VioConfig(lambda_initial=a.lambda_initial)
     results: dict[str, dict[str, dict]] = {}
     # Row by row over every sequence, so a stopped run has whole rows.
     for row in rows:
         for seq in a.data:
             name = seq.parent.name if seq.name.startswith("seq_") else seq.name
-            m = run_row(seq, row, seeds, a.out / name / row)
+            m = run_row(seq, row, seeds, a.out / name / row, vio)
             results.setdefault(name, {})[row] = m
             print(f"{name} {row}: ATE SE(3) {100 * m['stats']['keyframes/ate_se3_rmse_m']['mean']:.2f} cm "
                   f"(seeds {list(seeds)})", flush=True)

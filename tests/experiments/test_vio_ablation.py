@@ -30,6 +30,15 @@ def test_klt_row_table_and_resume(tmp_path, monkeypatch):
     assert vio_ablation.main(argv) == 0
     with pytest.raises(AssertionError):  # other seeds are another run
         vio_ablation.main([*argv[:5], "1", "--only", "KLT"])
+    with pytest.raises(AssertionError):  # so are other back-end settings
+        vio_ablation.main([*argv, "--lambda-initial", "0.1"])
+    # A record written before a VioConfig field existed is the same run while the field keeps
+    # its default.
+    path = tmp_path / "out" / "vio" / "KLT" / "metrics.json"
+    rec = json.loads(path.read_text())
+    del rec["args"]["vio"]["lambda_initial"]
+    path.write_text(json.dumps(rec))
+    assert vio_ablation.main(argv) == 0
 
 
 def test_unknown_row_is_an_error(tmp_path):

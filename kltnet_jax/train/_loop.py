@@ -123,10 +123,8 @@ def _check_and_write_config(
     if path.exists() and not allow_change:
         old = json.loads(path.read_text())
         # Loop settings other than the seed (logging, progress bar, ...) may change on resume.
-        diffs = []
-        for key in ("optim", "experiment"):
-            d = defaults.get(key, NO_DEFAULT) if isinstance(defaults, dict) else NO_DEFAULT
-            diffs += config_differences(old.get(key), record.get(key), d, key)
+        keys = ("optim", "experiment")
+        diffs = config_differences({k: old.get(k) for k in keys}, {k: record.get(k) for k in keys}, defaults)
         if old.get("loop", {}).get("seed") != record["loop"]["seed"]:
             diffs.append(f"loop.seed: {old.get('loop', {}).get('seed')!r} -> {record['loop']['seed']!r}")
         if diffs:

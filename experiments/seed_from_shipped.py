@@ -29,6 +29,12 @@ class Args:
     """Run directory of the ``cpu`` preset to seed."""
     train_data: Path = Path("data/train")
     """The ``--train-data`` the runner will be given."""
+    r6: Path | None = None
+    """Seed R6 with this exported weights file instead of the shipped one (e.g. a checkpoint of a
+    longer campaign, ``kltnet_jax.train.refiner.export_checkpoint``): the readout rows then
+    evaluate it."""
+    r2: Path | None = None
+    """The same for R2."""
 
 
 def seed(args: Args) -> list[Path]:
@@ -38,12 +44,15 @@ def seed(args: Args) -> list[Path]:
                                   flow_weights=SHIPPED["coarse_flow"])
     rows = configs.make_rows(cfg.base)
     made = []
-    for row, key in (("R6", "refiner"), ("R2", "refiner_fixed")):
+    for row, key, given in (("R6", "refiner", args.r6), ("R2", "refiner_fixed", args.r2)):
+        src = SHIPPED[key] if given is None else Path(given)
+        if not src.is_file() or not src.with_suffix(".json").is_file():
+            raise FileNotFoundError(f"{src}: need the weights file and its .json sidecar")
         t = dataclasses.replace(rows[row].train, data=cfg.train_data, workdir=Path("."))
         wd = Path(args.out).absolute() / "train" / f"{t.strategy}-{configs.config_hash(t)}"
         wd.mkdir(parents=True, exist_ok=True)
         for ext in (".msgpack", ".json"):
-            shutil.copy(SHIPPED[key].with_suffix(ext), wd / ("refiner" + ext))
+            shutil.copy(src.with_suffix(ext), wd / ("refiner" + ext))
         made.append(wd)
         print(f"{row}: {wd}")
     return made

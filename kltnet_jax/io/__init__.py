@@ -8,7 +8,9 @@ Run directories and their orbax checkpoints belong to ``kltnet_jax.train``.
 
 from ._arrays import cached_array as cached_array
 from ._json import NO_DEFAULT as NO_DEFAULT
+from ._json import UNRECORDED as UNRECORDED
 from ._json import config_differences as config_differences
+from ._json import dataclass_from_record as dataclass_from_record
 from ._json import field_defaults as field_defaults
 from ._json import jsonable as jsonable
 from ._params import load_exported_params as load_exported_params

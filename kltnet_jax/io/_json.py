@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import types
+import typing
 from pathlib import Path
 from typing import Any
 
@@ -45,15 +47,25 @@ NO_DEFAULT = object()
 """What :func:`field_defaults` gives a field without a default."""
 
 
+UNRECORDED = "unrecorded"
+"""Field metadata key: the value a record written before the field existed stands for, where the
+field's default has changed since it was added (``field(default=0.1, metadata={UNRECORDED: 1e-5})``:
+older records ran at 1e-5, so they are not the same run as one at the new default)."""
+
+
 def field_defaults(obj: Any) -> Any:
-    """The defaults of ``obj``'s dataclass fields, nested like ``jsonable(obj)``: a field holding a
-    dataclass maps to that dataclass's own defaults, a field without a default to ``NO_DEFAULT``."""
+    """What a record that lacks a field of ``obj`` stands for, nested like ``jsonable(obj)``: the
+    field's default (fields are added with defaults that keep the earlier behaviour), or its
+    ``UNRECORDED`` metadata where the default changed later; a field holding a dataclass maps to
+    that dataclass's own, a field without a default to ``NO_DEFAULT``."""
     if not (dataclasses.is_dataclass(obj) and not isinstance(obj, type)):
         return NO_DEFAULT
     out = {}
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
-        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        if UNRECORDED in f.metadata:
+            out[f.name] = jsonable(f.metadata[UNRECORDED])
+        elif dataclasses.is_dataclass(value) and not isinstance(value, type):
             out[f.name] = field_defaults(value)
         elif f.default is not dataclasses.MISSING:
             out[f.name] = jsonable(f.default)
@@ -92,3 +104,44 @@ def config_differences(old: Any, new: Any, defaults: Any = NO_DEFAULT, path: str
                 out.extend(config_differences(old[k], new[k], d, sub))
         return out
     return [] if old == new else [f"{path}: {old!r} -> {new!r}"]
+
+
+def dataclass_from_record(cls: type, record: dict) -> Any:
+    """Rebuild the (nested, frozen) dataclass ``cls`` from ``record``, as :func:`jsonable` wrote it.
+
+    Fields that ``record`` lacks take their defaults (fields added to the code after the record
+    was written); a key that ``cls`` has no field for raises ``ValueError`` naming it.  Types come
+    from the annotations: dataclass fields recurse, ``Path`` (also ``Path | None``) and tuple
+    fields get their types back.  The result written out again equals ``record`` on every key
+    ``record`` has, or ``ValueError`` says where it does not (a type this rule does not know)."""
+    def build(tp, value, path):
+        if value is None:
+            return None
+        origin = typing.get_origin(tp)
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if origin in (typing.Union, types.UnionType) and len(args) == 1:
+            return build(args[0], value, path)
+        if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+            if not isinstance(value, dict):
+                raise ValueError(f"{path or cls.__name__}: expected a record of {tp.__name__}, got {value!r}")
+            hints = typing.get_type_hints(tp)
+            names = {f.name for f in dataclasses.fields(tp)}
+            unknown = sorted(set(value) - names)
+            if unknown:
+                raise ValueError(f"{path or cls.__name__}: {tp.__name__} has no field {', '.join(unknown)}")
+            return tp(**{k: build(hints[k], v, f"{path}.{k}" if path else k) for k, v in value.items()})
+        if tp is Path:
+            return Path(value)
+        if origin is tuple and isinstance(value, list):
+            if len(args) == 2 and args[1] is Ellipsis:
+                return tuple(build(args[0], v, path) for v in value)
+            if len(args) == len(value):
+                return tuple(build(a, v, path) for a, v in zip(args, value))
+            return tuple(value)
+        return value
+
+    obj = build(cls, record, "")
+    diffs = config_differences(record, jsonable(obj), field_defaults(obj))
+    if diffs:
+        raise ValueError(f"{cls.__name__}: the record does not round-trip: {'; '.join(diffs)}")
+    return obj

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kltnet_jax import geometry, losses
-from kltnet_jax.io import cached_array
+from kltnet_jax.io import cached_array, read_params_metadata
 from kltnet_jax.models import RefinerConfig, TriPatchRefiner, Unrolled, init_refiner, refine_sequence, refine_sequences
 from kltnet_jax.ops import to_gray
 from kltnet_jax.train._config import LoopConfig, OptimConfig
@@ -361,36 +361,87 @@ def train_refiner(
     (tests use it); ``flow_id`` then names its flow cache and ``flow_sha256`` (the SHA-256 of the
     weights behind ``flow_fn``, if any) is recorded in the export's metadata: a refiner is only
     meaningful with the coarse flow it was trained on."""
-    from kltnet_jax.io import save_params
-
-    flow_meta: dict = {}
-    if flow_fn is None:
-        from kltnet_jax.pretrained import SHIPPED, FlowPredictor, read_weights
-
-        path = cfg.flow_weights or SHIPPED["coarse_flow"]
-        flow_fn = FlowPredictor.load(path).pair_flow
-        flow_meta = read_weights(path)[1]
-        flow_id = flow_meta["sha256"][:16]
+    flow_fn, flow_id, flow_sha256 = _flow(cfg, flow_fn, flow_id, flow_sha256)
     source = SequenceSource(cfg, flow_fn, flow_id)
     model, params = init_refiner(jax.random.key(cfg.seed), cfg.model_config)
     result = fit(
         make_loss_fn(model, cfg), params, source.batch, cfg.workdir, optim=cfg.optim, loop=cfg.loop, config=cfg,
         eval_fn=None if eval_fn_for is None else eval_fn_for(model),
     )
-    med = median_scale(model, result.params, source, cfg.median_sequences)
+    if is_primary():
+        path = _export(cfg, model, result.params, source, Path(cfg.workdir) / "refiner.msgpack",
+                       cfg.optim.total_steps, result.wall_time_s, flow_sha256)
+        med = read_params_metadata(path)["median_scale"]
+        (Path(cfg.workdir) / "median_scale.json").write_text(json.dumps({"median_scale": med}))
+    return result
+
+
+def _flow(cfg: RefinerTrainConfig, flow_fn, flow_id: str, flow_sha256: str | None):
+    """``(flow_fn, flow_id, flow_sha256)``: the given flow, or the CoarseFlowNet of ``cfg.flow_weights``."""
+    if flow_fn is not None:
+        return flow_fn, flow_id, flow_sha256
+    from kltnet_jax.pretrained import SHIPPED, FlowPredictor, read_weights
+
+    path = cfg.flow_weights or SHIPPED["coarse_flow"]
+    sha = read_weights(path)[1]["sha256"]
+    return FlowPredictor.load(path).pair_flow, sha[:16], sha
+
+
+def _export(cfg: RefinerTrainConfig, model, params, source: SequenceSource, path: Path, steps: int,
+            wall_time_s: float | None, flow_sha256: str | None, extra: dict | None = None) -> Path:
+    """Write ``path`` (+ sidecar) with the median scale measured on ``source`` and the run's provenance."""
+    from kltnet_jax.io import save_params
+
+    med = median_scale(model, params, source, cfg.median_sequences)
     meta = {
         "kind": "refiner",
         "model_config": dataclasses.asdict(cfg.model_config),
         "strategy": cfg.strategy,
         "median_scale": med,
-        "steps": cfg.optim.total_steps,
+        "steps": steps,
         "seed": cfg.seed,
         "data": str(cfg.data),
         "data_manifest_seed": source.ds.manifest.get("seed"),
-        "flow_weights_sha256": flow_meta.get("sha256", flow_sha256),
-        "train_wall_time_s": result.wall_time_s,
+        "flow_weights_sha256": flow_sha256,
+        "train_wall_time_s": wall_time_s,
+        **(extra or {}),
     }
-    if is_primary():
-        save_params(Path(cfg.workdir) / "refiner.msgpack", result.params, meta)
-        (Path(cfg.workdir) / "median_scale.json").write_text(json.dumps({"median_scale": med}))
-    return result
+    save_params(path, params, meta)
+    return path
+
+
+def export_checkpoint(workdir: str | Path, out: str | Path, *, step: int | None = None,
+                      flow_fn=None, flow_id: str = "custom", flow_sha256: str | None = None) -> Path:
+    """Export one checkpoint of a stage-2 run directory (default: the latest) as a weights file
+    like the one :func:`train_refiner` writes at the end, to look at a run while it trains.
+
+    The run's own ``config.json`` gives the experiment (its refiner, data and median-scale
+    sequences); ``flow_fn`` as in :func:`train_refiner`.  The metadata's ``steps`` is the
+    checkpoint's step, ``total_steps`` the run's budget, ``train_wall_time_s`` the checkpoint's
+    cumulative wall time.  Raises ``FileNotFoundError`` for a directory without ``config.json``
+    or checkpoints and ``ValueError`` for a step that is not on disk."""
+    from kltnet_jax.io import dataclass_from_record
+
+    from ._checkpoint import RunCheckpoints, load_params
+
+    workdir = Path(workdir)
+    if not (workdir / "config.json").is_file():
+        raise FileNotFoundError(f"{workdir}: no config.json (not a train-refiner run directory)")
+    record = json.loads((workdir / "config.json").read_text())
+    cfg = dataclass_from_record(RefinerTrainConfig, record["experiment"])
+    with RunCheckpoints(workdir, read_only=True) as ckpts:
+        steps = ckpts.all_steps()
+        step = steps[-1] if step is None and steps else step
+        if step is None:
+            raise FileNotFoundError(f"{workdir}: no checkpoints")
+        if step not in steps:
+            raise ValueError(f"{workdir}: no checkpoint at step {step} (on disk: {steps})")
+        wall = ckpts.restore_meta(step).get("wall_time_s")
+    model, init = init_refiner(jax.random.key(cfg.seed), cfg.model_config)
+    params = load_params(workdir, init, step=step)
+    flow_fn, flow_id, flow_sha256 = _flow(cfg, flow_fn, flow_id, flow_sha256)
+    source = SequenceSource(cfg, flow_fn, flow_id)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return _export(cfg, model, params, source, out, step, wall, flow_sha256,
+                   {"total_steps": cfg.optim.total_steps, "exported_from": str(workdir)})

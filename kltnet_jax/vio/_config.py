@@ -6,6 +6,8 @@ import dataclasses
 import math
 from typing import Literal
 
+from kltnet_jax.io import UNRECORDED
+
 
 @dataclasses.dataclass(frozen=True)
 class VioConfig:
@@ -50,15 +52,17 @@ class VioConfig:
     tolerances may stop it earlier).  Incremental: iSAM2 updates per keyframe (each relinearises
     and re-solves the affected part of the tree once).  Starting from the IMU prediction, 3 reach
     the ATE of 6 on the synthetic benchmark at 1.5x the speed."""
-    lambda_initial: float = 1e-5
-    """Batch: Levenberg-Marquardt's initial damping (GTSAM's default, 1e-5).  Larger damping makes
+    lambda_initial: float = dataclasses.field(default=0.1, metadata={UNRECORDED: 1e-5})
+    """Batch: Levenberg-Marquardt's initial damping (GTSAM's default is 1e-5).  Larger damping makes
     each window's linear system better conditioned, so GTSAM's Cholesky declares fewer false
     indeterminant systems and fewer updates need the QR re-solve (each ~25x a normal update).
     Measured 2026-12-17 with the shipped tracker (R6-lk), 3 IMU seeds: 0.1 instead of 1e-5 took
-    the re-solves 60 -> 6 / 10 -> 0 / 0 -> 0 on ``vio_fast`` / ``vio_lowtex`` / ``vio`` at the same
-    ATE within the seed spread (0.61 / 3.24 -> 3.16 / 2.32 -> 2.28 cm), and on ``kltnet bench vio``'s
-    sequence the back end 212 -> 53 ms/frame (docs/BENCHMARKS.md).  The default stays GTSAM's
-    until the committed VIO tables are rerun with 0.1 (``--vio.lambda-initial 0.1``)."""
+    the re-solves 60 -> 6 / 10 -> 0 / 0 -> 0 on ``vio_fast`` / ``vio_lowtex`` / ``vio`` and, on
+    ``kltnet bench vio``'s sequence, the back end 212 -> 53 ms/frame (docs/BENCHMARKS.md); every
+    row of the VIO ablation (13 rows x 3 sequences x 3 seeds) then moved within its seed spread
+    (experiments/results/vio_ablation_2026-12-17/).  The default since then; VIO records written
+    before this field existed ran at 1e-5 (the ``UNRECORDED`` metadata), so they count as
+    another setting."""
 
     # --- Visual factors --------------------------------------------------------------------
     robust_kernel: Literal["huber", "cauchy", "none"] = "cauchy"

@@ -31,14 +31,22 @@ def test_klt_row_table_and_resume(tmp_path, monkeypatch):
     with pytest.raises(AssertionError):  # other seeds are another run
         vio_ablation.main([*argv[:5], "1", "--only", "KLT"])
     with pytest.raises(AssertionError):  # so are other back-end settings
-        vio_ablation.main([*argv, "--lambda-initial", "0.1"])
+        vio_ablation.main([*argv, "--lambda-initial", "1e-5"])
     # A record written before a VioConfig field existed is the same run while the field keeps
-    # its default.
+    # the value such records ran at: its default, or the value its UNRECORDED metadata names
+    # where the default changed later (lambda_initial: GTSAM's 1e-5, before the default became 0.1).
     path = tmp_path / "out" / "vio" / "KLT" / "metrics.json"
     rec = json.loads(path.read_text())
-    del rec["args"]["vio"]["lambda_initial"]
+    assert rec["args"]["vio"]["lambda_initial"] == 0.1
+    del rec["args"]["vio"]["robust_kernel"]  # a field kept at its default
     path.write_text(json.dumps(rec))
     assert vio_ablation.main(argv) == 0
+    del rec["args"]["vio"]["lambda_initial"]
+    path.write_text(json.dumps(rec))
+    with pytest.raises(AssertionError):  # stands for 1e-5: another run than the default 0.1
+        vio_ablation.main(argv)
+    path.write_text(json.dumps(rec))
+    assert vio_ablation.main([*argv, "--lambda-initial", "1e-5"]) == 0
 
 
 def test_unknown_row_is_an_error(tmp_path):

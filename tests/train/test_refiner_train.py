@@ -148,3 +148,27 @@ def test_lk_weight_gain_moves_the_median_trace_to_the_target(dataset, tmp_path):
     assert median_scale(tuned, params, src, 2, spread=True) == pytest.approx(4.0, rel=1e-4)
     with pytest.raises(ValueError, match="hessian"):
         calibrate_lk_weight_gain(TriPatchRefiner(dataclasses.replace(rcfg, lk_weights="learned")), params, src, 4.0, 2)
+
+
+def test_export_checkpoint_writes_any_saved_step_as_weights(probed_run, tmp_path):
+    """A checkpoint of a run directory exported on its own: the last one equals the run's final
+    export (parameters and median scale), an earlier one differs, and bad requests say why."""
+    from kltnet_jax.io import load_exported_params
+    from kltnet_jax.train.refiner import export_checkpoint
+
+    cfg, _ = probed_run
+    final = load_exported_params(cfg.workdir / "refiner.msgpack")
+    last = export_checkpoint(cfg.workdir, tmp_path / "last.msgpack", flow_fn=zero_flow, flow_id="zero")
+    meta = read_params_metadata(last)
+    assert meta["steps"] == 4 and meta["total_steps"] == 4
+    assert meta["median_scale"] == read_params_metadata(cfg.workdir / "refiner.msgpack")["median_scale"]
+    for a, b in zip(jax.tree.leaves(load_exported_params(last)), jax.tree.leaves(final)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    early = export_checkpoint(cfg.workdir, tmp_path / "early.msgpack", step=2, flow_fn=zero_flow, flow_id="zero")
+    assert read_params_metadata(early)["steps"] == 2
+    assert any(not np.array_equal(np.asarray(a), np.asarray(b))
+               for a, b in zip(jax.tree.leaves(load_exported_params(early)), jax.tree.leaves(final)))
+    with pytest.raises(ValueError, match=r"no checkpoint at step 3 \(on disk: \[2, 4\]\)"):
+        export_checkpoint(cfg.workdir, tmp_path / "x.msgpack", step=3, flow_fn=zero_flow, flow_id="zero")
+    with pytest.raises(FileNotFoundError, match="no config.json"):
+        export_checkpoint(tmp_path, tmp_path / "x.msgpack")

@@ -282,8 +282,8 @@ def test_config_rejects_underdetermined_landmarks():
 
 def test_lambda_initial_reaches_the_smoother():
     """The batch smoother's Levenberg-Marquardt starts from ``VioConfig.lambda_initial``."""
-    assert _backend._make_smoother(VioConfig()).params().getlambdaInitial() == pytest.approx(1e-5)
-    assert _backend._make_smoother(VioConfig(lambda_initial=0.1)).params().getlambdaInitial() == pytest.approx(0.1)
+    assert _backend._make_smoother(VioConfig()).params().getlambdaInitial() == pytest.approx(0.1)
+    assert _backend._make_smoother(VioConfig(lambda_initial=1e-5)).params().getlambdaInitial() == pytest.approx(1e-5)
 
 
 def test_frames_without_tracks(scene):

@@ -99,6 +99,10 @@ def load_flow(cfg: ExperimentConfig, out: Path):
     return FlowPredictor.load(path), read_params_metadata(path)["sha256"]
 
 
+SEEDED_RECORD = "seeded_from.json"
+"""Marks a training directory whose weights were placed there rather than trained by its row."""
+
+
 def train_row(row: Row, cfg: ExperimentConfig, out: Path, flow, flow_sha: str):
     """Train (or resume, or reuse) the refiner of a kltnet row; returns ``(model, params, median_scale)``."""
     from kltnet_jax.pretrained import load_refiner
@@ -113,6 +117,12 @@ def train_row(row: Row, cfg: ExperimentConfig, out: Path, flow, flow_sha: str):
         from kltnet_jax.train import read_params_metadata
 
         done = read_params_metadata(weights).get("steps") == tcfg.optim.total_steps
+        # Weights put here by ``experiments.seed_from_shipped --r6/--r2`` (another run's export):
+        # evaluated as they are; the tables report their own step count.
+        seeded = wd / SEEDED_RECORD
+        if not done and seeded.exists():
+            _log(f"{row.name}: evaluating seeded weights ({json.loads(seeded.read_text())['source']})")
+            done = True
     if not done:
         wd.mkdir(parents=True, exist_ok=True)
         # One flow cache for all rows: train_refiner keeps its own under workdir/flow_cache/<flow_id>.

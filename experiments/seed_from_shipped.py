@@ -17,10 +17,13 @@ hash); the data themselves are not read when the training is found finished.
 from __future__ import annotations
 
 import dataclasses
+import json
 import shutil
 from pathlib import Path
 
 from experiments import configs
+from experiments.run import SEEDED_RECORD
+from kltnet_jax.io import read_params_metadata
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,6 +56,13 @@ def seed(args: Args) -> list[Path]:
         wd.mkdir(parents=True, exist_ok=True)
         for ext in (".msgpack", ".json"):
             shutil.copy(src.with_suffix(ext), wd / ("refiner" + ext))
+        record = wd / SEEDED_RECORD
+        if given is None:
+            record.unlink(missing_ok=True)  # the shipped files were made by this very row
+        else:
+            meta = read_params_metadata(src)
+            record.write_text(json.dumps({"source": str(src.absolute()), "sha256": meta.get("sha256"),
+                                          "steps": meta.get("steps")}, indent=2) + "\n")
         made.append(wd)
         print(f"{row}: {wd}")
     return made

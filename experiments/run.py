@@ -103,14 +103,20 @@ SEEDED_RECORD = "seeded_from.json"
 """Marks a training directory whose weights were placed there rather than trained by its row."""
 
 
+def training_dir(out: Path, row: Row, train_data: Path) -> Path:
+    """Where the runner keeps ``row``'s training under run directory ``out`` (keyed by its config,
+    with ``train_data`` the path given as ``--train-data``)."""
+    tcfg = dataclasses.replace(row.train, data=train_data, workdir=Path("."))
+    return Path(out) / "train" / f"{tcfg.strategy}-{config_hash(tcfg)}"
+
+
 def train_row(row: Row, cfg: ExperimentConfig, out: Path, flow, flow_sha: str):
     """Train (or resume, or reuse) the refiner of a kltnet row; returns ``(model, params, median_scale)``."""
     from kltnet_jax.pretrained import load_refiner
     from kltnet_jax.train.refiner import train_refiner
 
-    tcfg = dataclasses.replace(row.train, data=cfg.train_data, workdir=Path("."))
-    wd = out / "train" / f"{tcfg.strategy}-{config_hash(tcfg)}"
-    tcfg = dataclasses.replace(tcfg, workdir=wd)
+    wd = training_dir(out, row, cfg.train_data)
+    tcfg = dataclasses.replace(row.train, data=cfg.train_data, workdir=wd)
     weights = wd / "refiner.msgpack"
     done = False
     if weights.exists():

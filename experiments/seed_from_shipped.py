@@ -22,7 +22,7 @@ import shutil
 from pathlib import Path
 
 from experiments import configs
-from experiments.run import SEEDED_RECORD
+from experiments.run import SEEDED_RECORD, training_dir
 from kltnet_jax.io import read_params_metadata
 
 
@@ -51,8 +51,7 @@ def seed(args: Args) -> list[Path]:
         src = SHIPPED[key] if given is None else Path(given)
         if not src.is_file() or not src.with_suffix(".json").is_file():
             raise FileNotFoundError(f"{src}: need the weights file and its .json sidecar")
-        t = dataclasses.replace(rows[row].train, data=cfg.train_data, workdir=Path("."))
-        wd = Path(args.out).absolute() / "train" / f"{t.strategy}-{configs.config_hash(t)}"
+        wd = training_dir(Path(args.out).absolute(), rows[row], cfg.train_data)
         wd.mkdir(parents=True, exist_ok=True)
         for ext in (".msgpack", ".json"):
             shutil.copy(src.with_suffix(ext), wd / ("refiner" + ext))

@@ -18,7 +18,11 @@ Rows (front ends; every KLTNet row uses the shipped CoarseFlowNet):
   (``lk_scale="learned"``): exactly the tracks of ``R6-lk`` / ``R2-lk``, only W differs;
 - ``N100`` / ``N50`` / ``N25`` (the paper's R7-R9): ``R6-lk`` with at most 100 / 50 / 25 features.
 
-``P-two`` (no reference patch) has no shipped weights and is not a row here.  Resumable: a
+``R3`` / ``R4`` / ``R5`` / ``P-two`` (isotropic / anisotropic W with the reprojection NLL,
+isotropic W with the triangulation loss, R6 without the reference patch) have no shipped weights:
+with ``--runner-out DIR --runner-train-data PATH`` they are the refiners that
+``experiments.run --preset cpu --out DIR --train-data PATH`` trained for those rows, paper readout
+(like ``R2`` / ``R6``).  Resumable: a
 (sequence, row) whose ``metrics.json`` records the same seeds and back-end settings is skipped
 (``--lambda-initial``: the back end's initial damping, ``VioConfig.lambda_initial``).  Writes
 ``vio_ablation.json`` and ``vio_ablation.md`` in ``--out``.
@@ -52,12 +56,35 @@ ROWS: dict[str, dict] = {
     "N25": dict(refiner="refiner", max_features=25),
 }
 """Row name -> ``VioArgs`` overrides."""
+RUNNER_ROWS = ("R3", "R4", "R5", "P-two")
+"""Rows whose weights come from a runner directory (``--runner-out``)."""
+
+
+def runner_rows(runner_out: Path, train_data: Path) -> dict[str, dict]:
+    """``VioArgs`` overrides for :data:`RUNNER_ROWS`: the refiner each trained in ``runner_out``;
+    raises ``FileNotFoundError`` naming the row whose training has not finished there."""
+    from experiments import configs
+    from experiments.run import training_dir
+    from kltnet_jax.io import read_params_metadata
+    from kltnet_jax.pretrained import SHIPPED
+
+    cfg = configs.make_experiment("cpu", runner_out, train_data=train_data, eval_data=Path("unused"),
+                                  flow_weights=SHIPPED["coarse_flow"])
+    rows = configs.make_rows(cfg.base)
+    out = {}
+    for name in RUNNER_ROWS:
+        w = training_dir(Path(runner_out), rows[name], cfg.train_data) / "refiner.msgpack"
+        if not w.is_file() or read_params_metadata(w).get("steps") != rows[name].train.optim.total_steps:
+            raise FileNotFoundError(f"{name}: no finished training at {w} (run experiments.run --only {name} first)")
+        out[name] = dict(refiner=str(w))
+    return out
 
 _METRICS = (("keyframes/ate_se3_rmse_m", "ATE SE(3) cm"), ("keyframes/ate_4dof_rmse_m", "ATE 4-DoF cm"),
             ("keyframes/rpe_trans_rmse_m", "RPE 1 s cm"))
 
 
-def run_row(seq: Path, row: str, seeds: tuple[int, ...], out: Path, vio: VioConfig = VioConfig()) -> dict:
+def run_row(seq: Path, row: str, seeds: tuple[int, ...], out: Path, vio: VioConfig = VioConfig(),
+            overrides: dict | None = None) -> dict:
     """``kltnet vio`` for one row on one sequence over ``seeds``, or its stored summary when that
     was made with the same seeds and back-end settings (fields added to ``VioConfig`` since then
     count as the same while they keep their defaults)."""
@@ -67,7 +94,8 @@ def run_row(seq: Path, row: str, seeds: tuple[int, ...], out: Path, vio: VioConf
         stored = m.get("args", {}).get("vio", {})
         if m.get("imu_noise_seeds") == list(seeds) and not config_differences(stored, jsonable(vio), field_defaults(vio)):
             return m
-    return run_vio_command(VioArgs(sequence=seq, out=out, imu_noise_seeds=seeds, vio=vio, **ROWS[row]))
+    return run_vio_command(VioArgs(sequence=seq, out=out, imu_noise_seeds=seeds, vio=vio,
+                                   **(ROWS[row] if overrides is None else overrides)))
 
 
 def table(results: dict[str, dict[str, dict]]) -> str:
@@ -91,10 +119,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", default=",".join(ROWS), help=f"comma-separated rows of {list(ROWS)}")
     ap.add_argument("--lambda-initial", type=float, default=VioConfig().lambda_initial,
                     help="the back end's initial Levenberg-Marquardt damping (VioConfig.lambda_initial)")
+    ap.add_argument("--runner-out", type=Path, help=f"run directory of experiments.run --preset cpu with rows {list(RUNNER_ROWS)}")
+    ap.add_argument("--runner-train-data", type=Path, default=Path("data/train"), help="the --train-data that run was given")
     a = ap.parse_args(argv)
     rows = [r.strip() for r in a.only.split(",") if r.strip()]
-    if unknown := sorted(set(rows) - set(ROWS)):
-        raise SystemExit(f"python -m experiments.vio_ablation: unknown rows {unknown}; choose from {list(ROWS)}")
+    known = {**ROWS, **{r: None for r in RUNNER_ROWS}}
+    if unknown := sorted(set(rows) - set(known)):
+        raise SystemExit(f"python -m experiments.vio_ablation: unknown rows {unknown}; choose from {list(known)}")
+    table_rows = dict(ROWS)
+    if wanted := [r for r in rows if r in RUNNER_ROWS]:
+        if a.runner_out is None:
+            raise SystemExit(f"python -m experiments.vio_ablation: rows {wanted} need --runner-out (they have no shipped weights)")
+        try:
+            table_rows.update(runner_rows(a.runner_out, a.runner_train_data))
+        except FileNotFoundError as e:
+            raise SystemExit(f"python -m experiments.vio_ablation: {e}") from None
     seeds = tuple(dict.fromkeys(a.seeds))
     vio = VioConfig(lambda_initial=a.lambda_initial)
     results: dict[str, dict[str, dict]] = {}
@@ -102,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     for row in rows:
         for seq in a.data:
             name = seq.parent.name if seq.name.startswith("seq_") else seq.name
-            m = run_row(seq, row, seeds, a.out / name / row, vio)
+            m = run_row(seq, row, seeds, a.out / name / row, vio, table_rows[row])
             results.setdefault(name, {})[row] = m
             print(f"{name} {row}: ATE SE(3) {100 * m['stats']['keyframes/ate_se3_rmse_m']['mean']:.2f} cm "
                   f"(seeds {list(seeds)})", flush=True)

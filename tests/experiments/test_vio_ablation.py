@@ -52,3 +52,40 @@ def test_klt_row_table_and_resume(tmp_path, monkeypatch):
 def test_unknown_row_is_an_error(tmp_path):
     with pytest.raises(SystemExit, match="unknown rows"):
         vio_ablation.main(["--out", str(tmp_path), "--data", str(tmp_path), "--only", "R42"])
+
+
+def test_runner_rows_need_a_finished_runner_training(tmp_path):
+    """R3 / R4 / R5 / P-two come from a runner directory: without one, or before its training
+    finished, the error names the row and what to run."""
+    argv = ["--out", str(tmp_path / "out"), "--data", str(tmp_path), "--only", "R4"]
+    with pytest.raises(SystemExit, match=r"\['R4'\] need --runner-out"):
+        vio_ablation.main(argv)
+    with pytest.raises(SystemExit, match="R3: no finished training at .*experiments.run --only R3"):
+        vio_ablation.main([*argv, "--runner-out", str(tmp_path / "runner")])
+
+
+def test_runner_rows_resolve_to_the_runner_trainings(tmp_path):
+    """Each runner row maps to the refiner its own training directory holds (the runner's path
+    rule, ``experiments.run.training_dir``), and only a finished one is taken."""
+    import shutil
+
+    from experiments import configs
+    from experiments.run import training_dir
+    from kltnet_jax.pretrained import SHIPPED
+
+    runner, train_data = tmp_path / "runner", tmp_path / "train"
+    cfg = configs.make_experiment("cpu", runner, train_data=train_data, eval_data=tmp_path, flow_weights=SHIPPED["coarse_flow"])
+    rows = configs.make_rows(cfg.base)
+    dirs = {}
+    for name in vio_ablation.RUNNER_ROWS:
+        dirs[name] = training_dir(runner, rows[name], cfg.train_data)
+        dirs[name].mkdir(parents=True)
+        for ext in (".msgpack", ".json"):  # any finished 400-step export
+            shutil.copy(SHIPPED["refiner_fixed"].with_suffix(ext), dirs[name] / ("refiner" + ext))
+    assert len(set(dirs.values())) == 4
+    got = vio_ablation.runner_rows(runner, train_data)
+    assert got == {n: {"refiner": str(dirs[n] / "refiner.msgpack")} for n in vio_ablation.RUNNER_ROWS}
+    side = dirs["P-two"] / "refiner.json"
+    side.write_text(json.dumps({**json.loads(side.read_text()), "steps": 399}))
+    with pytest.raises(FileNotFoundError, match="P-two: no finished training"):
+        vio_ablation.runner_rows(runner, train_data)

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kltnet_jax import geometry, losses
-from kltnet_jax.io import cached_array, read_params_metadata
+from kltnet_jax.io import cached_array
 from kltnet_jax.models import RefinerConfig, TriPatchRefiner, Unrolled, init_refiner, refine_sequence, refine_sequences
 from kltnet_jax.ops import to_gray
 from kltnet_jax.train._config import LoopConfig, OptimConfig
@@ -368,10 +368,10 @@ def train_refiner(
         make_loss_fn(model, cfg), params, source.batch, cfg.workdir, optim=cfg.optim, loop=cfg.loop, config=cfg,
         eval_fn=None if eval_fn_for is None else eval_fn_for(model),
     )
+    # Every process measures the median scale (the parameters are global arrays), process 0 writes.
+    med = _export(cfg, model, result.params, source, Path(cfg.workdir) / "refiner.msgpack",
+                  cfg.optim.total_steps, result.wall_time_s, flow_sha256)
     if is_primary():
-        path = _export(cfg, model, result.params, source, Path(cfg.workdir) / "refiner.msgpack",
-                       cfg.optim.total_steps, result.wall_time_s, flow_sha256)
-        med = read_params_metadata(path)["median_scale"]
         (Path(cfg.workdir) / "median_scale.json").write_text(json.dumps({"median_scale": med}))
     return result
 
@@ -388,8 +388,9 @@ def _flow(cfg: RefinerTrainConfig, flow_fn, flow_id: str, flow_sha256: str | Non
 
 
 def _export(cfg: RefinerTrainConfig, model, params, source: SequenceSource, path: Path, steps: int,
-            wall_time_s: float | None, flow_sha256: str | None, extra: dict | None = None) -> Path:
-    """Write ``path`` (+ sidecar) with the median scale measured on ``source`` and the run's provenance."""
+            wall_time_s: float | None, flow_sha256: str | None, extra: dict | None = None) -> float:
+    """Measure the median scale on ``source`` and (process 0) write ``path`` + sidecar with it and
+    the run's provenance; returns the median scale."""
     from kltnet_jax.io import save_params
 
     med = median_scale(model, params, source, cfg.median_sequences)
@@ -406,8 +407,9 @@ def _export(cfg: RefinerTrainConfig, model, params, source: SequenceSource, path
         "train_wall_time_s": wall_time_s,
         **(extra or {}),
     }
-    save_params(path, params, meta)
-    return path
+    if is_primary():
+        save_params(path, params, meta)
+    return med
 
 
 def export_checkpoint(workdir: str | Path, out: str | Path, *, step: int | None = None,
@@ -443,5 +445,6 @@ def export_checkpoint(workdir: str | Path, out: str | Path, *, step: int | None 
     source = SequenceSource(cfg, flow_fn, flow_id)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    return _export(cfg, model, params, source, out, step, wall, flow_sha256,
-                   {"total_steps": cfg.optim.total_steps, "exported_from": str(workdir)})
+    _export(cfg, model, params, source, out, step, wall, flow_sha256,
+            {"total_steps": cfg.optim.total_steps, "exported_from": str(workdir)})
+    return out

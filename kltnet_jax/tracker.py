@@ -303,6 +303,8 @@ class Tracker:
         new_pos[slots] = pts[: len(slots)]
         ids[slots] = state.next_id + np.arange(len(slots), dtype=np.int32)
         positions[slots], alive[slots] = new_pos[slots], True
+        if len(slots) == 0:  # nothing to start: the device state stays as it is (saves a call per frame)
+            return state, {"alive": alive, "positions": positions, "ids": ids}, new_mask
         new_pos_d, new_mask_d, ids_d = jax.device_put((new_pos, new_mask, ids))
         x0, pos, prev, alive_j = self._spawn(state.gray, state.x0, state.positions, state.prev_positions, state.alive, new_pos_d, new_mask_d)
         state = state._replace(x0=x0, positions=pos, prev_positions=prev, alive=alive_j, ids=ids_d, next_id=state.next_id + len(slots))

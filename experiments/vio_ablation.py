@@ -22,7 +22,8 @@ Rows (front ends; every KLTNet row uses the shipped CoarseFlowNet):
 isotropic W with the triangulation loss, R6 without the reference patch) have no shipped weights:
 with ``--runner-out DIR --runner-train-data PATH`` they are the refiners that
 ``experiments.run --preset cpu --out DIR --train-data PATH`` trained for those rows, paper readout
-(like ``R2`` / ``R6``).  Resumable: a
+(like ``R2`` / ``R6``); or, with ``--runner-weights DIR``, the exported files ``DIR/<row>.msgpack``
+(``experiments/results/runner_rows_2026-12-17/weights/`` holds the ones of the committed table).  Resumable: a
 (sequence, row) whose ``metrics.json`` records the same seeds and back-end settings is skipped
 (``--lambda-initial``: the back end's initial damping, ``VioConfig.lambda_initial``).  Writes
 ``vio_ablation.json`` and ``vio_ablation.md`` in ``--out``.
@@ -79,6 +80,22 @@ def runner_rows(runner_out: Path, train_data: Path) -> dict[str, dict]:
         out[name] = dict(refiner=str(w))
     return out
 
+
+def runner_weight_files(folder: Path) -> dict[str, dict]:
+    """``VioArgs`` overrides for :data:`RUNNER_ROWS` from exported refiners ``folder/<row>.msgpack``
+    (each with its JSON sidecar); raises ``FileNotFoundError`` naming the first row without them."""
+    from kltnet_jax.io import metadata_path
+
+    out = {}
+    for name in RUNNER_ROWS:
+        w = Path(folder) / f"{name}.msgpack"
+        for f in (w, metadata_path(w)):
+            if not f.is_file():
+                raise FileNotFoundError(f"{name}: no exported refiner at {w} ({f.name} is missing)")
+        out[name] = dict(refiner=str(w))
+    return out
+
+
 _METRICS = (("keyframes/ate_se3_rmse_m", "ATE SE(3) cm"), ("keyframes/ate_4dof_rmse_m", "ATE 4-DoF cm"),
             ("keyframes/rpe_trans_rmse_m", "RPE 1 s cm"))
 
@@ -121,6 +138,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="the back end's initial Levenberg-Marquardt damping (VioConfig.lambda_initial)")
     ap.add_argument("--runner-out", type=Path, help=f"run directory of experiments.run --preset cpu with rows {list(RUNNER_ROWS)}")
     ap.add_argument("--runner-train-data", type=Path, default=Path("data/train"), help="the --train-data that run was given")
+    ap.add_argument("--runner-weights", type=Path,
+                    help=f"instead of --runner-out: a folder of exported refiners <row>.msgpack for {list(RUNNER_ROWS)}")
     a = ap.parse_args(argv)
     rows = [r.strip() for r in a.only.split(",") if r.strip()]
     known = {**ROWS, **{r: None for r in RUNNER_ROWS}}
@@ -128,10 +147,12 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"python -m experiments.vio_ablation: unknown rows {unknown}; choose from {list(known)}")
     table_rows = dict(ROWS)
     if wanted := [r for r in rows if r in RUNNER_ROWS]:
-        if a.runner_out is None:
-            raise SystemExit(f"python -m experiments.vio_ablation: rows {wanted} need --runner-out (they have no shipped weights)")
+        if (a.runner_out is None) == (a.runner_weights is None):
+            raise SystemExit(f"python -m experiments.vio_ablation: rows {wanted} need --runner-out or --runner-weights, "
+                             "one of the two (they have no shipped weights)")
         try:
-            table_rows.update(runner_rows(a.runner_out, a.runner_train_data))
+            table_rows.update(runner_weight_files(a.runner_weights) if a.runner_weights else
+                              runner_rows(a.runner_out, a.runner_train_data))
         except FileNotFoundError as e:
             raise SystemExit(f"python -m experiments.vio_ablation: {e}") from None
     seeds = tuple(dict.fromkeys(a.seeds))

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
 import data_gen as dg
 from experiments import vio_ablation
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_klt_row_table_and_resume(tmp_path, monkeypatch):
@@ -58,8 +61,10 @@ def test_runner_rows_need_a_finished_runner_training(tmp_path):
     """R3 / R4 / R5 / P-two come from a runner directory: without one, or before its training
     finished, the error names the row and what to run."""
     argv = ["--out", str(tmp_path / "out"), "--data", str(tmp_path), "--only", "R4"]
-    with pytest.raises(SystemExit, match=r"\['R4'\] need --runner-out"):
+    with pytest.raises(SystemExit, match=r"\['R4'\] need --runner-out or --runner-weights"):
         vio_ablation.main(argv)
+    with pytest.raises(SystemExit, match="one of the two"):
+        vio_ablation.main([*argv, "--runner-out", str(tmp_path / "runner"), "--runner-weights", str(tmp_path)])
     with pytest.raises(SystemExit, match="R3: no finished training at .*experiments.run --only R3"):
         vio_ablation.main([*argv, "--runner-out", str(tmp_path / "runner")])
 
@@ -89,3 +94,26 @@ def test_runner_rows_resolve_to_the_runner_trainings(tmp_path):
     side.write_text(json.dumps({**json.loads(side.read_text()), "steps": 399}))
     with pytest.raises(FileNotFoundError, match="P-two: no finished training"):
         vio_ablation.runner_rows(runner, train_data)
+
+
+def test_runner_rows_from_exported_weights(tmp_path):
+    """``--runner-weights DIR`` takes ``DIR/<row>.msgpack`` with its sidecar for every runner row
+    (the committed weights of the table resolve); a missing file or sidecar is named with its row."""
+    import shutil
+
+    from kltnet_jax.pretrained import SHIPPED
+
+    committed = REPO / "experiments/results/runner_rows_2026-12-17/weights"
+    got = vio_ablation.runner_weight_files(committed)
+    assert got == {n: {"refiner": str(committed / f"{n}.msgpack")} for n in vio_ablation.RUNNER_ROWS}
+    for n in vio_ablation.RUNNER_ROWS:
+        for ext in (".msgpack", ".json"):
+            shutil.copy(SHIPPED["refiner_fixed"].with_suffix(ext), tmp_path / (n + ext))
+    assert set(vio_ablation.runner_weight_files(tmp_path)) == set(vio_ablation.RUNNER_ROWS)
+    (tmp_path / "R5.json").unlink()
+    with pytest.raises(FileNotFoundError, match=r"R5: no exported refiner .*R5.json is missing"):
+        vio_ablation.runner_weight_files(tmp_path)
+    (tmp_path / "R4.msgpack").unlink()
+    argv = ["--out", str(tmp_path / "out"), "--data", str(tmp_path), "--only", "R4", "--runner-weights", str(tmp_path)]
+    with pytest.raises(SystemExit, match=r"R4: no exported refiner .*R4.msgpack is missing"):
+        vio_ablation.main(argv)

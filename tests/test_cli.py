@@ -23,30 +23,48 @@ def test_bench_unknown_section_exits(tmp_path):
         main(["bench", "nope", "--out", str(tmp_path / "b.json")])
 
 
-def test_bench_all_other_sections_quick(tmp_path, capsys):
-    """Every section besides triangulation (above) runs at its quick size, into one table and one
-    JSON file whose rows name the device, and whose ratios compare rows of the same run."""
+# Per section: the keys whose value must be positive, and (row, base row) pairs whose ratio must
+# be the quotient of their values.  One test per group, so the pytest-xdist workers share them.
+_BENCH_CHECKS = {
+    "tracker": ([("tracker", "kltnet_ms_per_frame_25"), ("tracker", "kltnet_ms_per_frame_50"),
+                 ("tracker", "opencv_klt_ms_per_frame_50"), ("tracker", "first_call_s_cold"), ("tracker", "peak_rss_mb"),
+                 ("tracker", "refiner_ms")],
+                [("kltnet_ms_per_frame_50", "opencv_klt_ms_per_frame_50")]),
+    "flow": ([("flow", "tracker_pair_ms")], [("tracker_pair_ms", "pair_ms")]),
+    "data_gen": ([("data_gen", "GT flow 320x240")], []),
+    "training": ([("training", "stage1_pairs_per_s_float32"), ("training", "stage2_tracks_per_s_float32"),
+                  ("training", "stage2_step_memory_MB_float32"), ("training", "stage2_fit_ms_per_step_prefetch2")],
+                 [("stage2_fit_ms_per_step_prefetch2", "stage2_fit_ms_per_step_prefetch0")]),
+    "profile": ([("profile", "tracker_device_step"), ("profile", "stage2_loss_forward_backward")],
+                [("tracker_device_step", "tracker_step_total")]),
+}
+
+
+@pytest.mark.parametrize("sections", [("tracker",), ("flow", "data_gen"), ("training",), ("profile",)], ids="+".join)
+def test_bench_other_sections_quick(sections, tmp_path, capsys):
+    """Every section besides triangulation (above) runs at its quick size; the sections of one
+    call go into one table and one JSON file, whose rows name the device and whose ratios compare
+    rows of the same run."""
     out = tmp_path / "bench.json"
-    main(["bench", "tracker", "flow", "data_gen", "training", "profile", "--quick", "--out", str(out)])
+    main(["bench", *sections, "--quick", "--out", str(out)])
     payload = json.loads(out.read_text())
     rows = {(r["section"], r["name"]): r for r in payload["rows"]}
-    assert {r["section"] for r in payload["rows"]} == {"tracker", "flow", "data_gen", "training", "profile"}
+    assert {r["section"] for r in payload["rows"]} == set(sections)
     assert all(r["device"] and r["backend"] == payload["info"]["backend"] for r in payload["rows"])
-    for key in [("tracker", "kltnet_ms_per_frame_25"), ("tracker", "kltnet_ms_per_frame_50"),
-                ("tracker", "opencv_klt_ms_per_frame_50"), ("tracker", "first_call_s_cold"), ("tracker", "peak_rss_mb"),
-                ("tracker", "refiner_ms"), ("flow", "tracker_pair_ms"),
-                ("training", "stage1_pairs_per_s_float32"), ("training", "stage2_tracks_per_s_float32"),
-                ("training", "stage2_step_memory_MB_float32"), ("training", "stage2_fit_ms_per_step_prefetch2"),
-                ("profile", "tracker_device_step"), ("profile", "stage2_loss_forward_backward")]:
-        assert rows[key]["value"] > 0, key
-    # A second fresh process loads every program of the first call from the cache the first filled.
-    assert rows[("tracker", "first_call_compiled_warm")]["value"] == 0
-    r = rows[("tracker", "kltnet_ms_per_frame_50")]
-    assert r["ratio"] == pytest.approx(r["value"] / rows[("tracker", "opencv_klt_ms_per_frame_50")]["value"])
-    r = rows[("training", "stage2_fit_ms_per_step_prefetch2")]
-    assert r["ratio"] == pytest.approx(r["value"] / rows[("training", "stage2_fit_ms_per_step_prefetch0")]["value"])
+    for section in sections:
+        keys, ratios = _BENCH_CHECKS[section]
+        for key in keys:
+            assert rows[key]["value"] > 0, key
+        for name, base in ratios:
+            r = rows[(section, name)]
+            assert r["ratio_to"] == base
+            assert r["ratio"] == pytest.approx(r["value"] / rows[(section, base)]["value"]), name
+    if "tracker" in sections:
+        # A second fresh process loads every program of the first call from the cache the first filled.
+        assert rows[("tracker", "first_call_compiled_warm")]["value"] == 0
     text = capsys.readouterr().out
-    assert "stage2_tracks_per_s_float32" in text and "tracker_redetect_host" in text
+    for section in sections:
+        assert _BENCH_CHECKS[section][0][0][1] in text, section
 
 
 @pytest.mark.parametrize("argv, names", [

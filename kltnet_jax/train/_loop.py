@@ -116,15 +116,22 @@ class FitResult:
         return self.state.params
 
 
+def _without_workdir(section: Any) -> Any:
+    return {k: v for k, v in section.items() if k != "workdir"} if isinstance(section, dict) else section
+
+
 def _check_and_write_config(
     workdir: Path, record: dict[str, Any], allow_change: bool, defaults: Any = NO_DEFAULT
 ) -> None:
     path = workdir / CONFIG_FILE
     if path.exists() and not allow_change:
         old = json.loads(path.read_text())
-        # Loop settings other than the seed (logging, progress bar, ...) may change on resume.
+        # Loop settings other than the seed (logging, progress bar, ...) may change on resume, and
+        # so may the experiment's ``workdir``: it is where this file lies, not part of what was
+        # run, so a run directory moved or restored elsewhere (experiments/campaign.py) resumes.
         keys = ("optim", "experiment")
-        diffs = config_differences({k: old.get(k) for k in keys}, {k: record.get(k) for k in keys}, defaults)
+        diffs = config_differences({k: _without_workdir(old.get(k)) for k in keys},
+                                   {k: _without_workdir(record.get(k)) for k in keys}, defaults)
         if old.get("loop", {}).get("seed") != record["loop"]["seed"]:
             diffs.append(f"loop.seed: {old.get('loop', {}).get('seed')!r} -> {record['loop']['seed']!r}")
         if diffs:

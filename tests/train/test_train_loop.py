@@ -251,6 +251,30 @@ def test_resume_accepts_fields_added_with_their_defaults(tiny, optim, loop, tmp_
     assert json.loads(path.read_text())["experiment"]["inner"]["readout"] == "paper"  # rewritten in full
 
 
+
+@dataclasses.dataclass(frozen=True)
+class _Located:
+    workdir: str
+    width: int = 16
+
+
+def test_resume_from_a_moved_workdir(tiny, optim, loop, tmp_path):
+    """A run directory moved elsewhere (or restored from a snapshot into another path) resumes:
+    the experiment's ``workdir`` says where the run lies, not what it runs; every other
+    experiment field still has to match."""
+    import shutil
+
+    short = dataclasses.replace(optim, total_steps=4)
+    first, moved = tmp_path / "first", tmp_path / "elsewhere" / "moved"
+    _run(tiny, first, short, loop, config=_Located(str(first)))
+    moved.parent.mkdir()
+    shutil.move(first, moved)
+    with pytest.raises(ConfigMismatchError, match=r"experiment\.width: 16 -> 8"):
+        _run(tiny, moved, short, loop, config=_Located(str(moved), width=8))
+    res = _run(tiny, moved, short, loop, config=_Located(str(moved)))
+    assert res.resumed_from == 4 and res.steps_run == 0 and int(res.state.step) == 4
+    assert json.loads((moved / "config.json").read_text())["experiment"]["workdir"] == str(moved)
+
 def test_schedule_shapes():
     for decay in ("cosine", "linear"):
         cfg = OptimConfig(total_steps=100, lr=1.0, warmup_steps=10, decay=decay, final_lr_factor=0.1)

@@ -38,7 +38,7 @@ _LOOP = LoopConfig(seed=3, checkpoint_every=4, keep_checkpoints=2, progress=Fals
 
 def _fit(workdir, batch_fn=_batch):
     params = _Mlp().init(jax.random.key(0), jnp.zeros((1, 3)))["params"]
-    return fit(_loss, params, batch_fn, workdir, optim=_OPTIM, loop=_LOOP, config={"campaign": "test"})
+    return fit(_loss, params, batch_fn, workdir, optim=_OPTIM, loop=_LOOP, config={"campaign": "test", "workdir": str(workdir)})
 
 
 def _stopped_run(workdir):
@@ -86,6 +86,12 @@ def test_restore_keeps_newer_state_refuses_other_experiments_and_damage(tmp_path
     (other / "config.json").write_text(json.dumps({"experiment": {"campaign": "another"}}))
     with pytest.raises(ValueError, match="another experiment"):
         restore(tmp_path / "snap", other)
+    # The same experiment recorded at another workdir (a moved run directory) is restored into.
+    moved = tmp_path / "moved"
+    moved.mkdir()
+    rec = json.loads((tmp_path / "snap" / "config.json").read_text())
+    (moved / "config.json").write_text(json.dumps({**rec, "experiment": {**rec["experiment"], "workdir": "elsewhere"}}))
+    assert restore(tmp_path / "snap", moved) == 8
     # A damaged file is named, and nothing is restored.
     victim = next(p for p in sorted((tmp_path / "snap" / "checkpoints").rglob("*")) if p.is_file())
     victim.write_bytes(victim.read_bytes() + b"\0")

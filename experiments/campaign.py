@@ -98,15 +98,6 @@ def read_manifest(snap: Path) -> dict:
     return manifest
 
 
-def _identity(record: dict) -> dict:
-    """A run's ``config.json`` less the experiment's ``workdir``: where a run lies is not what it
-    runs (``fit`` leaves it out of its resume check as well)."""
-    exp = record.get("experiment")
-    if isinstance(exp, dict):
-        record = {**record, "experiment": {k: v for k, v in exp.items() if k != "workdir"}}
-    return record
-
-
 def restore(snap: Path, workdir: Path, /) -> int:
     """Put snapshot ``snap`` into run directory ``workdir``; returns the step the run resumes from.
 
@@ -120,9 +111,11 @@ def restore(snap: Path, workdir: Path, /) -> int:
     if have is not None and have >= step:
         return have
     if (workdir / "config.json").is_file():
+        from kltnet_jax.train import run_identity  # a moved run directory is the same run
+
         ours = json.loads((workdir / "config.json").read_text())
         theirs = json.loads((snap / "config.json").read_text())
-        if _identity(ours) != _identity(theirs):
+        if run_identity(ours) != run_identity(theirs):
             raise ValueError(f"{workdir / 'config.json'} records another experiment than {snap / 'config.json'}; "
                              "restore into an empty run directory")
     workdir.mkdir(parents=True, exist_ok=True)

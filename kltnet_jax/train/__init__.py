@@ -28,6 +28,7 @@ from ._loop import TrainState as TrainState
 from ._loop import compiled_train_step as compiled_train_step
 from ._loop import fit as fit
 from ._loop import make_train_step as make_train_step
+from ._loop import run_identity as run_identity
 from ._metrics import MetricsWriter as MetricsWriter
 from ._metrics import read_metrics as read_metrics
 from ._optim import make_optimizer as make_optimizer

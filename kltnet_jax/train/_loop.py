@@ -116,8 +116,14 @@ class FitResult:
         return self.state.params
 
 
-def _without_workdir(section: Any) -> Any:
-    return {k: v for k, v in section.items() if k != "workdir"} if isinstance(section, dict) else section
+def run_identity(record: dict[str, Any]) -> dict[str, Any]:
+    """A run's ``config.json`` record less the experiment's ``workdir``: where a run lies is not
+    what it runs, so a run directory moved or restored elsewhere is the same run (``fit``'s resume
+    check and ``experiments.campaign restore`` both compare this)."""
+    exp = record.get("experiment")
+    if isinstance(exp, dict) and "workdir" in exp:
+        record = {**record, "experiment": {k: v for k, v in exp.items() if k != "workdir"}}
+    return record
 
 
 def _check_and_write_config(
@@ -127,11 +133,10 @@ def _check_and_write_config(
     if path.exists() and not allow_change:
         old = json.loads(path.read_text())
         # Loop settings other than the seed (logging, progress bar, ...) may change on resume, and
-        # so may the experiment's ``workdir``: it is where this file lies, not part of what was
-        # run, so a run directory moved or restored elsewhere (experiments/campaign.py) resumes.
+        # so may the experiment's workdir (run_identity).
         keys = ("optim", "experiment")
-        diffs = config_differences({k: _without_workdir(old.get(k)) for k in keys},
-                                   {k: _without_workdir(record.get(k)) for k in keys}, defaults)
+        old_id, new_id = run_identity(old), run_identity(record)
+        diffs = config_differences({k: old_id.get(k) for k in keys}, {k: new_id.get(k) for k in keys}, defaults)
         if old.get("loop", {}).get("seed") != record["loop"]["seed"]:
             diffs.append(f"loop.seed: {old.get('loop', {}).get('seed')!r} -> {record['loop']['seed']!r}")
         if diffs:

@@ -15,7 +15,6 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from ._sampling import bilinear_sample
 
 
 def patch_offsets(size: int = 31, dtype=jnp.float32) -> Float[Array, "r r 2"]:
@@ -43,16 +42,33 @@ def extract_patches(
     patch lies outside ``[0, W-1] x [0, H-1]`` (or the centre is not finite), which is where the
     replicated border makes the patch untrustworthy.
 
-    One gather of ``4 * P * size^2`` taps: 150 patches of 31x31 cost well under a millisecond on CPU.
+    Every sample of a patch shares its centre's sub-pixel fraction, so a patch is one contiguous
+    ``(size + 1)^2`` block of the edge-padded image and a bilinear blend of four shifted slices of
+    it (as ``shifted_window`` does inside a patch): ~2.5x faster on XLA:CPU than gathering the
+    ``4 * size^2`` taps one by one (0.36-0.44 vs 0.90-1.0 ms for 150 patches of 31x31 at 640x480).
     """
     if image.ndim != 2:
         raise ValueError(f"extract_patches: image must be (H, W) grayscale, got shape {image.shape}")
     if centres.ndim != 2 or centres.shape[-1] != 2:
         raise ValueError(f"extract_patches: centres must be (P, 2), got shape {centres.shape}")
-    offsets = patch_offsets(size, centres.dtype)
-    points = centres[:, None, None, :] + offsets[None]
-    patches, _ = bilinear_sample(image, points, mode="edge")
-    return patches, patch_inside(centres, *image.shape, size)
+    patch_offsets(size)  # validates size
+    H, W = image.shape
+    h = (size - 1) // 2
+    # Edge padding by m = size + 1 makes every sample in [-m, W-1+m] read what clamping to the
+    # image would; a centre beyond h + 1 px outside the image has every sample clamped to the
+    # same border row/column, so clamping the centre there first changes nothing.
+    m = size + 1
+    padded = jnp.pad(image, m, mode="edge")
+    cx = jnp.clip(centres[:, 0], -h - 1, W + h)
+    cy = jnp.clip(centres[:, 1], -h - 1, H + h)
+    x0, y0 = jnp.floor(cx), jnp.floor(cy)
+    fx, fy = (cx - x0)[:, None, None], (cy - y0)[:, None, None]
+    sx = x0.astype(jnp.int32) - h + m
+    sy = y0.astype(jnp.int32) - h + m
+    block = jax.vmap(lambda a, b: jax.lax.dynamic_slice(padded, (a, b), (size + 1, size + 1)))(sy, sx)
+    top = block[:, :-1, :-1] * (1 - fx) + block[:, :-1, 1:] * fx
+    bottom = block[:, 1:, :-1] * (1 - fx) + block[:, 1:, 1:] * fx
+    return top * (1 - fy) + bottom * fy, patch_inside(centres, H, W, size)
 
 
 def patch_inside(centres: Float[Array, "*P 2"], height: int, width: int, size: int = 31) -> Bool[Array, "*P"]:

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import cv2
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kltnet_jax.ops import extract_patches
+from kltnet_jax.ops import bilinear_sample, extract_patches
+from kltnet_jax.ops._patches import patch_offsets
 
 
 def _cv_patches(image: np.ndarray, centres: np.ndarray, size: int) -> np.ndarray:
@@ -23,6 +25,39 @@ def test_matches_getrectsubpix_at_subpixel_positions(rng, size):
     patches, _ = extract_patches(jnp.asarray(image), jnp.asarray(centres), size=size)
     assert patches.shape == (200, size, size) and patches.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(patches), _cv_patches(image, centres, size), atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("size", [31, 5])
+def test_far_outside_and_nonfinite_centres_match_per_tap_sampling(rng, size):
+    """The block form clamps centres that lie beyond the padded border; there every sample of the
+    patch is the border row/column, as per-tap edge sampling (the definition) gives. A NaN centre
+    gives a NaN patch either way."""
+    image = rng.random((40, 30)).astype(np.float32)
+    far = np.stack([rng.uniform(-300, 330, 300), rng.uniform(-300, 340, 300)], -1)
+    edges = np.array([[-size - 0.5, 10.3], [29 + size + 0.5, 10.3], [12.7, -size - 3.2], [12.7, 39 + size + 3.2],
+                      [-1e6, 1e6], [1e6, -1e6]])
+    centres = jnp.asarray(np.concatenate([far, edges]), jnp.float32)
+    patches, _ = extract_patches(jnp.asarray(image), centres, size=size)
+    points = centres[:, None, None, :] + patch_offsets(size)[None]
+    expected, _ = bilinear_sample(jnp.asarray(image), points, mode="edge")
+    np.testing.assert_allclose(np.asarray(patches), np.asarray(expected), atol=1e-5, rtol=0)
+    nan_patch, nan_valid = extract_patches(jnp.asarray(image), jnp.asarray([[np.nan, 5.0]], jnp.float32), size=size)
+    assert np.all(np.isnan(np.asarray(nan_patch))) and not bool(nan_valid[0])
+
+
+def test_gradient_in_the_centre_matches_per_tap_sampling(rng):
+    """Differentiable in the centre like the per-tap definition (the refiner's training can
+    differentiate the cut position)."""
+    image = jnp.asarray(rng.random((50, 60)), jnp.float32)
+    centres = jnp.asarray(np.stack([rng.uniform(-5, 65, 20), rng.uniform(-5, 55, 20)], -1), jnp.float32)
+    w = jnp.asarray(rng.standard_normal((20, 31, 31)), jnp.float32)
+
+    def per_tap(c):
+        v, _ = bilinear_sample(image, c[:, None, None, :] + patch_offsets(31)[None], mode="edge")
+        return jnp.sum(w * v)
+
+    got = jax.grad(lambda c: jnp.sum(w * extract_patches(image, c)[0]))(centres)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(jax.grad(per_tap)(centres)), atol=1e-3, rtol=1e-4)
 
 
 def test_integer_centre_is_a_plain_crop(rng):

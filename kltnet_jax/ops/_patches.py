@@ -10,10 +10,13 @@ the image at ``(p_x - h + j, p_y - h + i)`` with ``h = (size - 1) / 2``, exactly
 from __future__ import annotations
 
 import functools
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
+
+from ._sampling import bilinear_sample
 
 
 
@@ -29,11 +32,12 @@ def patch_offsets(size: int = 31, dtype=jnp.float32) -> Float[Array, "r r 2"]:
 
 # Jitted here because eager dispatch of the gather's dozen small ops costs seconds on CPU;
 # inside a caller's jit this is inlined as usual.
-@functools.partial(jax.jit, static_argnames="size")
+@functools.partial(jax.jit, static_argnames=("size", "method"))
 def extract_patches(
     image: Float[Array, "H W"],
     centres: Float[Array, "P 2"],
     size: int = 31,
+    method: Literal["auto", "block", "taps"] = "auto",
 ) -> tuple[Float[Array, "P r r"], Bool[Array, "P"]]:
     """Bilinear ``size x size`` patches of ``image`` centred at sub-pixel ``centres`` (x, y).
 
@@ -42,22 +46,41 @@ def extract_patches(
     patch lies outside ``[0, W-1] x [0, H-1]`` (or the centre is not finite), which is where the
     replicated border makes the patch untrustworthy.
 
-    Every sample of a patch shares its centre's sub-pixel fraction, so a patch is one contiguous
-    ``(size + 1)^2`` block of the edge-padded image and a bilinear blend of four shifted slices of
-    it (as ``shifted_window`` does inside a patch): ~2.5x faster on XLA:CPU than gathering the
-    ``4 * size^2`` taps one by one (0.36-0.44 vs 0.90-1.0 ms for 150 patches of 31x31 at 640x480).
+    Two computations of the same values (to float32 rounding), chosen by ``method``:
+
+    - ``"taps"``: one gather of the ``4 * size^2`` bilinear taps of every patch;
+    - ``"block"``: every sample of a patch shares its centre's sub-pixel fraction, so a patch is
+      one contiguous ``(size + 1)^2`` block of the edge-padded image and a blend of four shifted
+      slices of it (as ``shifted_window`` does inside a patch); it pays for padding the image once.
+    - ``"auto"`` (default): ``"block"`` when the taps outnumber the padded image's pixels.
+      Measured on XLA:CPU at 640x480: 150 patches of 31x31 take 0.33-0.35 ms as blocks vs
+      0.59-0.61 ms as taps; 32 patches per image 0.39-0.46 vs 0.26 ms (the pad dominates).
     """
     if image.ndim != 2:
         raise ValueError(f"extract_patches: image must be (H, W) grayscale, got shape {image.shape}")
     if centres.ndim != 2 or centres.shape[-1] != 2:
         raise ValueError(f"extract_patches: centres must be (P, 2), got shape {centres.shape}")
-    patch_offsets(size)  # validates size
+    if method not in ("auto", "block", "taps"):
+        raise ValueError(f"extract_patches: method must be 'auto', 'block' or 'taps', got {method!r}")
+    offsets = patch_offsets(size, centres.dtype)
+    H, W = image.shape
+    valid = patch_inside(centres, H, W, size)
+    # Edge padding by m = size + 1 (see _block_patches).
+    m = size + 1
+    if method == "auto":
+        method = "block" if 4 * centres.shape[0] * size * size >= (H + 2 * m) * (W + 2 * m) else "taps"
+    if method == "taps":
+        patches, _ = bilinear_sample(image, centres[:, None, None, :] + offsets[None], mode="edge")
+        return patches, valid
+    return _block_patches(image, centres, size, m), valid
+
+
+def _block_patches(image: Float[Array, "H W"], centres: Float[Array, "P 2"], size: int, m: int) -> Float[Array, "P r r"]:
+    # Padding by m = size + 1 makes every sample in [-m, W-1+m] read what clamping to the image
+    # would; a centre beyond h + 1 px outside the image has every sample clamped to the same
+    # border row/column, so clamping the centre there first changes nothing.
     H, W = image.shape
     h = (size - 1) // 2
-    # Edge padding by m = size + 1 makes every sample in [-m, W-1+m] read what clamping to the
-    # image would; a centre beyond h + 1 px outside the image has every sample clamped to the
-    # same border row/column, so clamping the centre there first changes nothing.
-    m = size + 1
     padded = jnp.pad(image, m, mode="edge")
     cx = jnp.clip(centres[:, 0], -h - 1, W + h)
     cy = jnp.clip(centres[:, 1], -h - 1, H + h)
@@ -68,7 +91,7 @@ def extract_patches(
     block = jax.vmap(lambda a, b: jax.lax.dynamic_slice(padded, (a, b), (size + 1, size + 1)))(sy, sx)
     top = block[:, :-1, :-1] * (1 - fx) + block[:, :-1, 1:] * fx
     bottom = block[:, 1:, :-1] * (1 - fx) + block[:, 1:, 1:] * fx
-    return top * (1 - fy) + bottom * fy, patch_inside(centres, H, W, size)
+    return top * (1 - fy) + bottom * fy
 
 
 def patch_inside(centres: Float[Array, "*P 2"], height: int, width: int, size: int = 31) -> Bool[Array, "*P"]:

@@ -16,13 +16,14 @@ def _cv_patches(image: np.ndarray, centres: np.ndarray, size: int) -> np.ndarray
     return np.stack([cv2.getRectSubPix(image, (size, size), (float(x), float(y))) for x, y in centres])
 
 
+@pytest.mark.parametrize("method", ["block", "taps", "auto"])
 @pytest.mark.parametrize("size", [31, 7])
-def test_matches_getrectsubpix_at_subpixel_positions(rng, size):
+def test_matches_getrectsubpix_at_subpixel_positions(rng, size, method):
     """Inside the image both are the same bilinear interpolation; outside, both replicate the
     border, so the patches agree everywhere (float32 rounding only)."""
     image = rng.random((60, 80)).astype(np.float32)
     centres = np.stack([rng.uniform(-10, 90, 200), rng.uniform(-10, 70, 200)], -1).astype(np.float32)
-    patches, _ = extract_patches(jnp.asarray(image), jnp.asarray(centres), size=size)
+    patches, _ = extract_patches(jnp.asarray(image), jnp.asarray(centres), size=size, method=method)
     assert patches.shape == (200, size, size) and patches.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(patches), _cv_patches(image, centres, size), atol=1e-4, rtol=0)
 
@@ -37,12 +38,14 @@ def test_far_outside_and_nonfinite_centres_match_per_tap_sampling(rng, size):
     edges = np.array([[-size - 0.5, 10.3], [29 + size + 0.5, 10.3], [12.7, -size - 3.2], [12.7, 39 + size + 3.2],
                       [-1e6, 1e6], [1e6, -1e6]])
     centres = jnp.asarray(np.concatenate([far, edges]), jnp.float32)
-    patches, _ = extract_patches(jnp.asarray(image), centres, size=size)
+    patches, _ = extract_patches(jnp.asarray(image), centres, size=size, method="block")
     points = centres[:, None, None, :] + patch_offsets(size)[None]
     expected, _ = bilinear_sample(jnp.asarray(image), points, mode="edge")
     np.testing.assert_allclose(np.asarray(patches), np.asarray(expected), atol=1e-5, rtol=0)
-    nan_patch, nan_valid = extract_patches(jnp.asarray(image), jnp.asarray([[np.nan, 5.0]], jnp.float32), size=size)
-    assert np.all(np.isnan(np.asarray(nan_patch))) and not bool(nan_valid[0])
+    for method in ("block", "taps"):
+        nan_patch, nan_valid = extract_patches(jnp.asarray(image), jnp.asarray([[np.nan, 5.0]], jnp.float32), size=size,
+                                               method=method)
+        assert np.all(np.isnan(np.asarray(nan_patch))) and not bool(nan_valid[0])
 
 
 def test_gradient_in_the_centre_matches_per_tap_sampling(rng):
@@ -56,14 +59,24 @@ def test_gradient_in_the_centre_matches_per_tap_sampling(rng):
         v, _ = bilinear_sample(image, c[:, None, None, :] + patch_offsets(31)[None], mode="edge")
         return jnp.sum(w * v)
 
-    got = jax.grad(lambda c: jnp.sum(w * extract_patches(image, c)[0]))(centres)
+    got = jax.grad(lambda c: jnp.sum(w * extract_patches(image, c, method="block")[0]))(centres)
     np.testing.assert_allclose(np.asarray(got), np.asarray(jax.grad(per_tap)(centres)), atol=1e-3, rtol=1e-4)
 
 
-def test_integer_centre_is_a_plain_crop(rng):
+def test_auto_cuts_blocks_only_when_the_taps_outnumber_the_padded_image():
+    """The tracker's 150 patches in a 640x480 frame are cut as blocks (one padded image), a
+    training step's 32 per image as taps (the pad would cost more than the gather)."""
+    def pads(P):
+        jaxpr = jax.make_jaxpr(lambda i, c: extract_patches(i, c))(jnp.zeros((480, 640)), jnp.zeros((P, 2)))
+        return "pad" in str(jaxpr)
+    assert pads(150) and not pads(32)
+
+
+@pytest.mark.parametrize("method", ["block", "taps"])
+def test_integer_centre_is_a_plain_crop(rng, method):
     """At an integer centre no interpolation happens: the patch is image[y-15:y+16, x-15:x+16]."""
     image = rng.random((50, 50)).astype(np.float32)
-    patches, valid = extract_patches(jnp.asarray(image), jnp.asarray([[20.0, 25.0]], jnp.float32))
+    patches, valid = extract_patches(jnp.asarray(image), jnp.asarray([[20.0, 25.0]], jnp.float32), method=method)
     np.testing.assert_array_equal(np.asarray(patches[0]), image[10:41, 5:36])
     assert bool(valid[0])
 
@@ -100,3 +113,5 @@ def test_rejects_bad_shapes():
         extract_patches(jnp.zeros((10, 10)), jnp.zeros((2,)))
     with pytest.raises(ValueError, match="odd"):
         extract_patches(jnp.zeros((10, 10)), jnp.zeros((1, 2)), size=4)
+    with pytest.raises(ValueError, match="method"):
+        extract_patches(jnp.zeros((10, 10)), jnp.zeros((1, 2)), method="fast")

@@ -11,6 +11,7 @@ the plot only, matplotlib; nothing of the tracker, models or training.
 
 from ._backend import VioFailure as VioFailure
 from ._backend import VioResult as VioResult
+from ._backend import VioStream as VioStream
 from ._backend import run_vio as run_vio
 from ._config import VioConfig as VioConfig
 from ._metrics import AteResult as AteResult

@@ -94,13 +94,17 @@ def _robust_noise(W_px: np.ndarray, config: VioConfig):
     return gtsam.noiseModel.Robust.Create(kernel.Create(k), base)
 
 
-def _validate(observations, imu, calib, noise, init_state, config) -> np.ndarray:
+def _check_types(imu, calib, noise, init_state, config) -> None:
     for name, value, kind in (
         ("imu", imu, ImuData), ("calib", calib, Calibration), ("noise", noise, ImuNoise),
         ("init_state", init_state, VioState), ("config", config, VioConfig),
     ):
         if not isinstance(value, kind):
             raise ValueError(f"run_vio: {name} must be a {kind.__name__}, got {type(value).__name__}")
+
+
+def _validate(observations, imu, calib, noise, init_state, config) -> np.ndarray:
+    _check_types(imu, calib, noise, init_state, config)
     if len(observations) == 0:
         raise ValueError("run_vio: observations is empty")
     for i, o in enumerate(observations):
@@ -404,71 +408,135 @@ def run_vio(
 
     Raises ValueError, naming the problem, for non-monotonic frame times, an IMU that leaves a
     frame interval empty or does not span the frames, an initial state at another time, and (from
-    the input types) non-SPD ``W`` or non-monotonic IMU times.
+    the input types) non-SPD ``W`` or non-monotonic IMU times.  The whole sequence is checked
+    before any work; :class:`VioStream` is the same estimator fed one frame at a time.
     """
-    frame_t = _validate(observations, imu, calib, noise, init_state, config)
-    est = _Estimator(imu, calib, noise, config)
-    F = len(observations)
-    frame_T = np.zeros((F, 4, 4))
-    frame_kf = np.zeros(F, bool)
-    frame_time = np.zeros(F)
-    kf_frames: list[int] = []
-    online: list[np.ndarray] = []
-    active: list[int] = []
+    _validate(observations, imu, calib, noise, init_state, config)
+    stream = VioStream(imu, calib, noise, init_state, config)
+    for o in observations:
+        stream.push(o)
+    return stream.result()
 
-    t0 = time.perf_counter()
-    est.start(0, init_state, observations[0])
-    kf_frames.append(0)
-    online.append(est.states[0][0])
-    active.append(len(est.points))
-    frame_T[0], frame_kf[0] = est.states[0][0], True
-    frame_time[0] = time.perf_counter() - t0
 
-    def new_pim(kf: int):
-        _, _, bg, ba = est.states[kf]
-        return gtsam.PreintegratedCombinedMeasurements(est.params, gtsam.imuBias.ConstantBias(ba, bg))
+class VioStream:
+    """:func:`run_vio` one frame at a time, for a front end that produces frames while the back
+    end runs (a live camera, or a tracker in another thread): ``push`` each frame's
+    observations as they come, ``result`` at the end.  The same frames in the same order give
+    exactly :func:`run_vio`'s result.
 
-    pim = new_pim(0)
-    for f in range(1, F):
+    Each frame is checked when pushed (a FrameObservations, later than the previous frame, IMU
+    samples in the interval since it and up to it; the first frame at ``init_state``'s time);
+    a bad frame raises ValueError and leaves the stream as it was.
+    """
+
+    def __init__(self, imu: ImuData, calib: Calibration, noise: ImuNoise, init_state: VioState,
+                 config: VioConfig = VioConfig()):
+        _check_types(imu, calib, noise, init_state, config)
+        self._imu, self._calib, self._config, self._init = imu, calib, config, init_state
+        self._est = _Estimator(imu, calib, noise, config)
+        self._frame_t: list[float] = []
+        self._frame_T: list[np.ndarray] = []
+        self._frame_kf: list[bool] = []
+        self._frame_time: list[float] = []
+        self._kf_frames: list[int] = []
+        self._online: list[np.ndarray] = []
+        self._active: list[int] = []
+        self._last_obs: dict[int, FrameObservations] = {}
+        self._pim = None
+
+    @property
+    def frames(self) -> int:
+        """Frames pushed so far."""
+        return len(self._frame_t)
+
+    def _new_pim(self, kf: int):
+        _, _, bg, ba = self._est.states[kf]
+        return gtsam.PreintegratedCombinedMeasurements(self._est.params, gtsam.imuBias.ConstantBias(ba, bg))
+
+    def _check(self, o: FrameObservations) -> None:
+        f = len(self._frame_t)
+        if not isinstance(o, FrameObservations):
+            raise ValueError(f"VioStream.push: frame {f} must be FrameObservations, got {type(o).__name__}")
+        if f == 0:
+            if abs(self._init.t_s - o.t_s) > _TIME_TOLERANCE_S:
+                raise ValueError(
+                    f"run_vio: init_state.t_s = {self._init.t_s:.6f} s must be the first frame's time {o.t_s:.6f} s")
+            check_imu_covers(self._imu, np.array([o.t_s]), _TIME_TOLERANCE_S)
+            return
+        t_prev = self._frame_t[-1]
+        if not o.t_s > t_prev:
+            raise ValueError(f"VioStream.push: frame timestamps must be strictly increasing (non-monotonic timestamps): "
+                             f"frame {f} at {o.t_s:.9f} s follows frame {f - 1} at {t_prev:.9f} s")
+        try:
+            check_imu_covers(self._imu, np.array([t_prev, o.t_s]), _TIME_TOLERANCE_S)
+        except ValueError as e:
+            raise ValueError(f"VioStream.push: frame {f}: {e}") from None
+
+    def push(self, o: FrameObservations) -> None:
+        """Add the next frame's observations (and run the update if it becomes a keyframe)."""
+        self._check(o)
+        est, calib, config = self._est, self._calib, self._config
+        f = len(self._frame_t)
         t0 = time.perf_counter()
-        integrate(pim, imu, frame_t[f - 1], frame_t[f])
-        kf = len(kf_frames) - 1
+        self._frame_t.append(o.t_s)
+        if f == 0:
+            est.start(0, self._init, o)
+            self._kf_frames.append(0)
+            self._online.append(est.states[0][0])
+            self._active.append(len(est.points))
+            self._frame_T.append(np.array(est.states[0][0]))  # a copy, as run_vio's array held
+            self._frame_kf.append(True)
+            self._last_obs[0] = o
+            self._pim = self._new_pim(0)
+            self._frame_time.append(time.perf_counter() - t0)
+            return
+        pim = self._pim
+        integrate(pim, self._imu, self._frame_t[-2], o.t_s)
+        kf = len(self._kf_frames) - 1
         # Camera rotation since the last keyframe, from the gyro alone.
         R_ic = calib.T_imu_cam[:3, :3]
         R_cam_kfcam = R_ic.T @ pim.deltaRij().matrix().T @ R_ic
-        if is_keyframe(f, kf_frames[-1], observations[f], observations[kf_frames[-1]], R_cam_kfcam, calib.K, config):
-            est.add(kf + 1, frame_t[f], pim, observations[f])
-            kf_frames.append(f)
-            online.append(est.states[kf + 1][0])
-            active.append(len(est.points))
-            frame_T[f], frame_kf[f] = est.states[kf + 1][0], True
-            pim = new_pim(kf + 1)
+        if is_keyframe(f, self._kf_frames[-1], o, self._last_obs[self._kf_frames[-1]], R_cam_kfcam, calib.K, config):
+            est.add(kf + 1, o.t_s, pim, o)
+            self._kf_frames.append(f)
+            self._last_obs = {f: o}
+            self._online.append(est.states[kf + 1][0])
+            self._active.append(len(est.points))
+            self._frame_T.append(np.array(est.states[kf + 1][0]))
+            self._frame_kf.append(True)
+            self._pim = self._new_pim(kf + 1)
         else:
             T_prev, v_prev, bg, ba = est.states[kf]
             pred = pim.predict(gtsam.NavState(gtsam.Pose3(T_prev), v_prev), gtsam.imuBias.ConstantBias(ba, bg))
-            frame_T[f] = pred.pose().matrix()
-        frame_time[f] = time.perf_counter() - t0
+            self._frame_T.append(pred.pose().matrix())
+            self._frame_kf.append(False)
+        self._frame_time.append(time.perf_counter() - t0)
 
-    K = len(kf_frames)
-    states = [est.states[k] for k in range(K)]
-    c = est.counts
-    return VioResult(
-        t_s=frame_t[kf_frames],
-        frame_index=np.array(kf_frames, np.int64),
-        T_world_imu=np.array([s[0] for s in states]),
-        v_world=np.array([s[1] for s in states]),
-        bias_gyro=np.array([s[2] for s in states]),
-        bias_accel=np.array([s[3] for s in states]),
-        T_world_imu_online=np.array(online),
-        active_landmarks=np.array(active, np.int64),
-        frame_t_s=frame_t,
-        frame_is_keyframe=frame_kf,
-        frame_T_world_imu=frame_T,
-        frame_time_s=frame_time,
-        num_landmarks=c["landmarks"],
-        num_landmarks_rejected=c["rejected"],
-        num_projection_factors=c["projections"],
-        num_imu_factors=c["imu"],
-        num_outliers=c["outliers"],
-        failures=tuple(est.failures),
-    )
+    def result(self) -> VioResult:
+        """The estimate over the frames pushed so far (smoothed keyframes, causal frames)."""
+        if not self._frame_t:
+            raise ValueError("VioStream.result: no frame pushed yet")
+        est, kf_frames = self._est, self._kf_frames
+        states = [est.states[k] for k in range(len(kf_frames))]
+        c = est.counts
+        frame_t = np.array(self._frame_t)
+        return VioResult(
+            t_s=frame_t[kf_frames],
+            frame_index=np.array(kf_frames, np.int64),
+            T_world_imu=np.array([s[0] for s in states]),
+            v_world=np.array([s[1] for s in states]),
+            bias_gyro=np.array([s[2] for s in states]),
+            bias_accel=np.array([s[3] for s in states]),
+            T_world_imu_online=np.array(self._online),
+            active_landmarks=np.array(self._active, np.int64),
+            frame_t_s=frame_t,
+            frame_is_keyframe=np.array(self._frame_kf, bool),
+            frame_T_world_imu=np.array(self._frame_T),
+            frame_time_s=np.array(self._frame_time),
+            num_landmarks=c["landmarks"],
+            num_landmarks_rejected=c["rejected"],
+            num_projection_factors=c["projections"],
+            num_imu_factors=c["imu"],
+            num_outliers=c["outliers"],
+            failures=tuple(est.failures),
+        )

@@ -300,3 +300,59 @@ def test_frames_without_tracks(scene):
     assert res.failures == ()
     assert res.frame_is_keyframe[20:30].all()  # fewer shared tracks than keyframe_min_shared_tracks
     assert _ate(res, scene, "none") < 1e-3
+
+
+# --- streaming ---------------------------------------------------------------------------
+
+
+def test_stream_gives_run_vios_result_frame_by_frame(scene, perfect_run):
+    """VioStream fed the same frames one by one is run_vio: every array equal (the same
+    computation in the same order), and a partial result covers the frames pushed so far."""
+    from kltnet_jax.vio import VioStream
+
+    obs = scene.observations()
+    stream = VioStream(scene.imu, scene.calib, scene.noise, scene.init)
+    for o in obs[:10]:
+        stream.push(o)
+    part = stream.result()
+    assert stream.frames == 10 and len(part.frame_t_s) == 10
+    for o in obs[10:]:
+        stream.push(o)
+    res = stream.result()
+    for field in dataclasses.fields(res):
+        a, b = getattr(res, field.name), getattr(perfect_run, field.name)
+        if field.name == "frame_time_s":
+            assert a.shape == b.shape
+        elif isinstance(a, np.ndarray):
+            np.testing.assert_array_equal(a, b, err_msg=field.name)
+        else:
+            assert a == b, field.name
+    np.testing.assert_array_equal(part.frame_T_world_imu, res.frame_T_world_imu[:10])
+
+
+def test_stream_rejects_a_bad_frame_and_keeps_going(scene):
+    """A frame out of order or with no IMU since the previous one is refused when pushed, with
+    the frame named; the stream is unchanged and takes the right frame next."""
+    from kltnet_jax.vio import ImuData, VioStream
+
+    obs = scene.observations()
+    stream = VioStream(scene.imu, scene.calib, scene.noise, scene.init)
+    for o in obs[:6]:
+        stream.push(o)
+    with pytest.raises(ValueError, match="non-monotonic timestamps.*frame 6"):
+        stream.push(obs[4])
+    with pytest.raises(ValueError, match="frame 6 must be FrameObservations"):
+        stream.push(None)
+    stream.push(obs[6])
+    assert stream.frames == 7
+    keep = (scene.imu.t_s <= 1.0) | (scene.imu.t_s > 1.2)
+    gap = VioStream(ImuData(scene.imu.t_s[keep], scene.imu.gyro[keep], scene.imu.accel[keep]),
+                    scene.calib, scene.noise, scene.init)
+    for o in obs[:21]:
+        gap.push(o)
+    with pytest.raises(ValueError, match="frame 21: empty IMU"):
+        gap.push(obs[21])
+    with pytest.raises(ValueError, match="init_state.t_s"):
+        VioStream(scene.imu, scene.calib, scene.noise, VioState(0.5, scene.init.T_world_imu, scene.init.v_world)).push(obs[0])
+    with pytest.raises(ValueError, match="no frame pushed"):
+        VioStream(scene.imu, scene.calib, scene.noise, scene.init).result()

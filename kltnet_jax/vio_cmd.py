@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import queue
+import threading
 import time
 from pathlib import Path
-from typing import Literal
+from typing import Iterable, Iterator, Literal, NamedTuple
 
 import numpy as np
 
@@ -56,6 +58,11 @@ class VioArgs:
     along the causal estimate of the first run."""
     vio: VioConfig = VioConfig()
     """Back-end settings."""
+    pipeline: bool = True
+    """Run the front end in a thread while the back end takes each frame as it comes
+    (``vio.VioStream``), as a live system would: the real-time factor is then the sequence's
+    duration over the wall time of both together.  Off: the front end over every frame, then
+    the back end.  The estimate is the same either way (same frames, same order)."""
 
 
 def _frontend(args: VioArgs):
@@ -117,36 +124,104 @@ def run_vio_command(args: VioArgs, frontend=None) -> dict:
 
 
 def _run(args: VioArgs, seq, frames: list[int], gt_row: int, t0_ns: int, frontend, rec) -> dict:
-    observations, front_s = _track(args, seq, frames, t0_ns, frontend, rec)
-    # Warm time: the first init and the first step (where the step is traced, compiled or loaded
-    # from the cache: ~1.4 s here) are not what the front end costs per frame.
-    front_ms = 1e3 * float(np.mean(front_s[2:] if len(front_s) > 2 else front_s))
     tracker = args.tracker if args.tracker == "klt" else f"kltnet:{args.refiner}"
     trajectories: dict = {}
+    imus: list[tuple[int | None, tuple]] = []
     if not args.imu_noise_seeds:
-        imu = (seq.imu_t_ns, seq.gyro, seq.accel, seq.gt_bias_gyro[gt_row], seq.gt_bias_accel[gt_row])
-        m = _estimate(args, seq, frames, gt_row, t0_ns, observations, front_ms, imu, tracker, Path(args.out),
-                      trajectories=trajectories)
-        _log_trajectories(rec, seq, trajectories)
-        return m
-    from data_gen import resimulate_imu
+        imus.append((None, (seq.imu_t_ns, seq.gyro, seq.accel, seq.gt_bias_gyro[gt_row], seq.gt_bias_accel[gt_row])))
+    else:
+        from data_gen import resimulate_imu
+
+        for k in args.imu_noise_seeds:
+            sim = resimulate_imu(args.sequence, k)
+            i0 = int(np.searchsorted(sim.t_ns, seq.gt_t_ns[gt_row]))
+            if i0 >= len(sim.t_ns) or sim.t_ns[i0] != seq.gt_t_ns[gt_row]:
+                raise ValueError(f"{args.sequence}: the resimulated IMU has no sample at the first ground-truth time")
+            imus.append((k, (sim.t_ns, sim.gyro, sim.accel, sim.bias_gyro[i0], sim.bias_accel[i0])))
+
+    # The first back-end run takes the front end's frames as they come (args.pipeline) or after
+    # it has finished; later runs (other IMU seeds) reuse the same observations.
+    observations: list = []
+    front_s: list[float] = []
+    track = _track_frames(args, seq, frames, t0_ns, frontend, rec)
+    if args.pipeline:
+        source = _in_thread(track, observations, front_s)
+    else:
+        for o, dt in track:
+            observations.append(o)
+            front_s.append(dt)
+        source = observations
+    t = time.perf_counter()
+    try:
+        result, back_s = _backend(args, seq, frames, gt_row, t0_ns, imus[0][1], source)
+    finally:
+        if args.pipeline:
+            source.close()  # stops and joins the worker at once if the back end failed
+    wall_s = time.perf_counter() - t
+    # Warm time: the first init and the first step (where the step is traced, compiled or loaded
+    # from the cache: ~1.4 s here) are not what the front end costs per frame.
+    warm = front_s[2:] if len(front_s) > 2 else front_s
+    front_ms = 1e3 * float(np.mean(warm))
+    pipelined_wall = wall_s - sum(front_s[: len(front_s) - len(warm)]) if args.pipeline else None
 
     runs = []
-    for k in args.imu_noise_seeds:
-        sim = resimulate_imu(args.sequence, k)
-        i0 = int(np.searchsorted(sim.t_ns, seq.gt_t_ns[gt_row]))
-        if i0 >= len(sim.t_ns) or sim.t_ns[i0] != seq.gt_t_ns[gt_row]:
-            raise ValueError(f"{args.sequence}: the resimulated IMU has no sample at the first ground-truth time")
-        imu = (sim.t_ns, sim.gyro, sim.accel, sim.bias_gyro[i0], sim.bias_accel[i0])
-        m = _estimate(args, seq, frames, gt_row, t0_ns, observations, front_ms, imu, tracker,
-                      Path(args.out) / f"imu_seed_{k}", noise_seed=k, trajectories=trajectories)
-        runs.append(m)
+    for i, (k, imu) in enumerate(imus):
+        if i > 0:
+            result, back_s = _backend(args, seq, frames, gt_row, t0_ns, imu, observations)
+        out = Path(args.out) if k is None else Path(args.out) / f"imu_seed_{k}"
+        runs.append(_score(args, seq, frames, t0_ns, result, observations, front_ms, back_s, tracker, out,
+                           noise_seed=k, trajectories=trajectories,
+                           pipelined_wall_s=pipelined_wall if i == 0 else None, warm_frames=len(warm)))
     _log_trajectories(rec, seq, trajectories)
+    if not args.imu_noise_seeds:
+        return runs[0]
     summary = _summarise(runs, args)
     out = Path(args.out)
     (out / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out / "metrics.md").write_text(_summary_table(summary))
     return summary
+
+
+class _Failed(NamedTuple):
+    error: BaseException
+
+
+def _in_thread(track: Iterator, observations: list, front_s: list[float]) -> Iterator:
+    """Run the generator ``track`` of ``(observations, seconds)`` in a worker thread and yield
+    its observations as they arrive, collecting both into the lists; an exception in the worker
+    is raised here.  JAX, XLA and OpenCV release the GIL while they compute, so the back end
+    (GTSAM, in this thread) runs meanwhile."""
+    q: queue.Queue = queue.Queue()
+    done = object()
+    stop = threading.Event()
+
+    def work():
+        try:
+            for item in track:
+                if stop.is_set():
+                    break
+                q.put(item)
+        except BaseException as e:  # noqa: BLE001 -- handed to the consumer, which raises it
+            q.put(_Failed(e))
+        finally:
+            q.put(done)
+
+    worker = threading.Thread(target=work, name="kltnet-vio-frontend", daemon=True)
+    worker.start()
+    try:
+        while True:
+            item = q.get()
+            if item is done:
+                return
+            if isinstance(item, _Failed):
+                raise item.error
+            o, dt = item
+            observations.append(o)
+            front_s.append(dt)
+            yield o
+    finally:
+        stop.set()
+        worker.join()
 
 
 def _log_trajectories(rec, seq, trajectories: dict) -> None:
@@ -160,66 +235,85 @@ def _log_trajectories(rec, seq, trajectories: dict) -> None:
     log_vio_trajectories(rec, gt, trajectories, frame_poses=cams)
 
 
-def _track(args: VioArgs, seq, frames: list[int], t0_ns: int, frontend, rec=None) -> tuple[list, list[float]]:
-    """Run the front end over ``frames``: per-frame observations (undistorted pixels, W in pixel
-    information units) and the front end's seconds per frame; each frame and its observations
-    (distorted pixels, as tracked) go to ``rec`` when given."""
+def _track_frames(args: VioArgs, seq, frames: list[int], t0_ns: int, frontend, rec=None) -> Iterator:
+    """Run the front end over ``frames``, yielding per frame its observations (undistorted
+    pixels, W in pixel information units) and the front end's seconds for it; each frame and its
+    observations (distorted pixels, as tracked) go to ``rec`` when given."""
     from kltnet_jax import vio
 
     distorted = seq.calib.distortion_model != "none" and np.any(seq.calib.distortion != 0)
-    observations, front_s = [], []
     state = None
-    for j in frames:
+    for i, j in enumerate(frames):
         frame = seq.frame(j)
         t = time.perf_counter()
         state, o = frontend.init(frame) if state is None else frontend.step(state, frame)
-        front_s.append(time.perf_counter() - t)
+        dt = time.perf_counter() - t
         live = np.flatnonzero(o.valid)
         if rec is not None:
             from kltnet_jax.viz import log_vio_frame
 
-            log_vio_frame(rec, len(front_s) - 1, frame, o.ids[live], o.positions[live],
-                          K=seq.calib.K if len(front_s) == 1 else None)
+            log_vio_frame(rec, i, frame, o.ids[live], o.positions[live], K=seq.calib.K if i == 0 else None)
         uv = o.positions[live].astype(np.float64)
         if distorted:
             uv = seq.calib.undistort(uv)
         W = vio.pixel_information(None if args.tracker == "klt" else o.weights[live], (len(live),), args.sigma_px)
-        observations.append(vio.FrameObservations((int(seq.cam_t_ns[j]) - t0_ns) * 1e-9, o.ids[live].astype(np.int64), uv, W))
-    return observations, front_s
+        yield vio.FrameObservations((int(seq.cam_t_ns[j]) - t0_ns) * 1e-9, o.ids[live].astype(np.int64), uv, W), dt
 
 
-def _estimate(
-    args: VioArgs, seq, frames: list[int], gt_row: int, t0_ns: int, observations: list, front_ms: float,
-    imu: tuple, tracker: str, out: Path, noise_seed: int | None = None, trajectories: dict | None = None,
-) -> dict:
-    """The back end on ``observations`` and ``imu = (t_ns, gyro, accel, bias_gyro0, bias_accel0)``;
-    scores, writes ``out``, returns the metrics.  ``trajectories`` (for the recording) receives the
-    4-DoF aligned keyframe estimate under the run's label, and the ground truth and aligned causal
-    frame poses of the first run."""
+def _backend(args: VioArgs, seq, frames: list[int], gt_row: int, t0_ns: int, imu: tuple, source: Iterable):
+    """The back end over the frames of ``source`` and ``imu = (t_ns, gyro, accel, bias_gyro0,
+    bias_accel0)``; returns the result and the seconds spent in the back end itself (waits for
+    the front end left out)."""
     from kltnet_jax import vio
-
-    def seconds(t_ns):
-        return (np.asarray(t_ns, np.int64) - t0_ns) * 1e-9
 
     imu_t_ns, gyro, accel, bg0, ba0 = imu
     end_ns = int(seq.cam_t_ns[frames[-1]])
     imu_keep = (imu_t_ns >= t0_ns - 50_000_000) & (imu_t_ns <= end_ns + 50_000_000)
-    imu_data = vio.ImuData(seconds(imu_t_ns[imu_keep]), gyro[imu_keep], accel[imu_keep])
+    imu_data = vio.ImuData(_seconds(imu_t_ns[imu_keep], t0_ns), gyro[imu_keep], accel[imu_keep])
     c = seq.calib
     noise = vio.ImuNoise(c.gyro_noise_density, c.accel_noise_density, c.gyro_random_walk, c.accel_random_walk)
     init = vio.VioState(0.0, seq.gt_T_world_imu[gt_row], seq.gt_v_world[gt_row], bg0, ba0)
-    t = time.perf_counter()
-    result = vio.run_vio(observations, imu_data, vio.Calibration(c.K, seq.T_imu_cam), noise, init, args.vio)
-    back_s = time.perf_counter() - t
+    stream = vio.VioStream(imu_data, vio.Calibration(c.K, seq.T_imu_cam), noise, init, args.vio)
+    back_s = 0.0
+    for o in source:
+        t = time.perf_counter()
+        stream.push(o)
+        back_s += time.perf_counter() - t
+    if stream.frames != len(frames):
+        raise RuntimeError(f"the front end delivered {stream.frames} of {len(frames)} frames")
+    return stream.result(), back_s
 
+
+def _seconds(t_ns, t0_ns: int):
+    return (np.asarray(t_ns, np.int64) - t0_ns) * 1e-9
+
+
+def _score(
+    args: VioArgs, seq, frames: list[int], t0_ns: int, result, observations: list, front_ms: float, back_s: float,
+    tracker: str, out: Path, noise_seed: int | None = None, trajectories: dict | None = None,
+    pipelined_wall_s: float | None = None, warm_frames: int = 0,
+) -> dict:
+    """Scores a back-end ``result``, writes ``out``, returns the metrics.  ``trajectories`` (for
+    the recording) receives the 4-DoF aligned keyframe estimate under the run's label, and the
+    ground truth and aligned causal frame poses of the first run.  ``pipelined_wall_s``: the wall
+    time of front and back end running together over the last ``warm_frames`` frames (the run
+    that took the frames as the front end made them)."""
+    from kltnet_jax import vio
+
+    end_ns = int(seq.cam_t_ns[frames[-1]])
     gt_keep = (seq.gt_t_ns >= t0_ns) & (seq.gt_t_ns <= end_ns)
-    gt_t, gt_T = seconds(seq.gt_t_ns[gt_keep]), seq.gt_T_world_imu[gt_keep]
+    gt_t, gt_T = _seconds(seq.gt_t_ns[gt_keep], t0_ns), seq.gt_T_world_imu[gt_keep]
     out.mkdir(parents=True, exist_ok=True)
     vio.write_tum(out / "estimate.tum", result.t_s, result.T_world_imu)
     vio.write_tum(out / "estimate_frames.tum", result.frame_t_s, result.frame_T_world_imu)
     vio.write_tum(out / "groundtruth.tum", gt_t, gt_T)
-    duration = float(seconds(end_ns))
+    duration = float(_seconds(end_ns, t0_ns))
     back_ms = 1e3 * back_s / len(frames)
+    serial = duration / (len(frames) * (front_ms + back_ms) * 1e-3) if duration > 0 else None
+    pipelined = None
+    if pipelined_wall_s is not None and duration > 0 and warm_frames > 0 and pipelined_wall_s > 0:
+        # The warm frames' share of the sequence over the time both ends took for them.
+        pipelined = duration * warm_frames / (len(frames) - 1) / pipelined_wall_s
     metrics = {
         "sequence": str(args.sequence),
         "tracker": tracker,
@@ -230,7 +324,10 @@ def _estimate(
         "frames_causal": vio.trajectory_metrics(result.frame_t_s, result.frame_T_world_imu, gt_t, gt_T),
         "frontend_ms_per_frame": front_ms,
         "backend_ms_per_frame": back_ms,
-        "realtime_factor": duration / (len(frames) * (front_ms + back_ms) * 1e-3) if duration > 0 else None,
+        "pipelined": pipelined is not None,
+        "wall_ms_per_frame": None if pipelined is None else 1e3 * pipelined_wall_s / warm_frames,
+        "realtime_factor": pipelined if pipelined is not None else serial,
+        "realtime_factor_serial": serial,
         "mean_observations_per_frame": float(np.mean([len(o.track_ids) for o in observations])),
         "landmarks": result.num_landmarks,
         "projection_factors": result.num_projection_factors,
@@ -270,6 +367,8 @@ def _summarise(runs: list[dict], args: VioArgs) -> dict:
         "stats": stats,
         "frontend_ms_per_frame": first["frontend_ms_per_frame"],
         "backend_ms_per_frame": float(np.mean([r["backend_ms_per_frame"] for r in runs])),
+        "realtime_factor": first["realtime_factor"], "realtime_factor_serial": first["realtime_factor_serial"],
+        "pipelined": first["pipelined"],
         "failures": int(sum(len(r["failures"]) for r in runs)),
         "args": jsonable(args),
     }
@@ -294,7 +393,10 @@ def _table(m: dict) -> str:
         ("RPE translation RMSE over 1 s (m)", f"{k['rpe_trans_rmse_m']:.4f}"),
         ("path length (m)", f"{k['path_length_m']:.2f}"),
         ("front end / back end (ms per frame)", f"{m['frontend_ms_per_frame']:.1f} / {m['backend_ms_per_frame']:.1f}"),
-        ("real-time factor", "n/a" if m["realtime_factor"] is None else f"{m['realtime_factor']:.2f}x"),
+        ("real-time factor" + (" (front and back end together)" if m["pipelined"] else ""),
+         "n/a" if m["realtime_factor"] is None else f"{m['realtime_factor']:.2f}x"),
+        ("real-time factor, one end after the other",
+         "n/a" if m["realtime_factor_serial"] is None else f"{m['realtime_factor_serial']:.2f}x"),
         ("observations per frame", f"{m['mean_observations_per_frame']:.0f}"),
         ("back-end failures recovered", str(len(m["failures"]))),
     ]

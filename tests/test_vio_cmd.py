@@ -60,6 +60,45 @@ def test_command_writes_every_output(sequence, tmp_path, tracker):
     assert (out / "top_view.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_pipelined_run_equals_one_end_after_the_other(sequence, tmp_path):
+    """``pipeline`` (default): the back end takes each frame while the front end, in a thread,
+    makes the next; the estimate is the same as running the front end first (same frames, same
+    order), and the metrics say how the ends ran."""
+    a = run_vio_command(VioArgs(sequence=sequence, out=tmp_path / "pipe"), frontend=_oracle(sequence, noise_px=0.5))
+    b = run_vio_command(VioArgs(sequence=sequence, out=tmp_path / "serial", pipeline=False),
+                        frontend=_oracle(sequence, noise_px=0.5))
+    for name in ("estimate.tum", "estimate_frames.tum"):
+        assert (tmp_path / "pipe" / name).read_text() == (tmp_path / "serial" / name).read_text()
+    assert a["pipelined"] and not b["pipelined"]
+    assert a["wall_ms_per_frame"] > 0 and b["wall_ms_per_frame"] is None
+    assert b["realtime_factor"] == b["realtime_factor_serial"]
+    assert a["realtime_factor"] > 0 and a["realtime_factor_serial"] > 0
+
+
+class _FailingFrontEnd:
+    """The oracle front end, failing at its ``fail_at``-th step."""
+
+    def __init__(self, inner, fail_at):
+        self.inner, self.fail_at, self.steps = inner, fail_at, 0
+
+    def init(self, frame):
+        return self.inner.init(frame)
+
+    def step(self, state, frame):
+        self.steps += 1
+        if self.steps == self.fail_at:
+            raise RuntimeError("front end broke at step 5")
+        return self.inner.step(state, frame)
+
+
+@pytest.mark.parametrize("pipeline", [True, False])
+def test_a_front_end_error_reaches_the_caller(sequence, tmp_path, pipeline):
+    fe = _FailingFrontEnd(_oracle(sequence), 5)
+    with pytest.raises(RuntimeError, match="front end broke at step 5"):
+        run_vio_command(VioArgs(sequence=sequence, out=tmp_path / "x", pipeline=pipeline), frontend=fe)
+    assert fe.steps == 5, "the front end stops at the error"
+
+
 def test_bad_input_is_a_clear_error(tmp_path, sequence):
     with pytest.raises(SystemExit, match="kltnet vio"):
         main(["vio", str(tmp_path / "missing"), "--out", str(tmp_path / "o")])
@@ -116,7 +155,7 @@ def test_bench_vio_quick_compares_kltnet_with_klt(tmp_path, capsys):
     main(["bench", "vio", "--quick", "--out", str(out)])
     rows = {r["name"]: r for r in json.loads(out.read_text())["rows"] if r["section"] == "vio"}
     for tracker in ("klt", "kltnet"):
-        for q in ("frontend_ms_per_frame", "backend_ms_per_frame", "realtime_factor"):
+        for q in ("frontend_ms_per_frame", "backend_ms_per_frame", "realtime_factor", "realtime_factor_serial"):
             assert rows[f"{tracker}_{q}"]["value"] > 0, (tracker, q)
     r = rows["kltnet_realtime_factor"]
     assert r["ratio_to"] == "klt_realtime_factor"

@@ -10,7 +10,10 @@ took; KLTNet's rows carry their ratio to KLT's.  The back end's notes say how ma
 it rejected and how many updates it had to re-solve with QR after a Cholesky failure (one costs
 about 25 normal updates here; ``VioConfig.lambda_initial``): both depend on the tracks, so the
 back-end time is partly the front end's doing.
-The goal of the VIO issue is a real-time factor >= 1 with 150 tracks.
+The command runs the front end in a thread while the back end takes each frame as it comes
+(``VioArgs.pipeline``), so ``realtime_factor`` is the sequence's duration over the wall time of
+both together; ``realtime_factor_serial`` adds the two ends' times instead (the figure before
+the pipeline).  The goal of the VIO issue is a real-time factor >= 1 with 150 tracks.
 """
 
 from __future__ import annotations
@@ -51,7 +54,11 @@ def run(quick: bool = False) -> list[Row]:
                           f"{len(m['failures'])} updates re-solved by QR"),
                 Row(SECTION, f"{tracker}_realtime_factor", m["realtime_factor"], "x real time",
                     ratio_to=None if base else "klt_realtime_factor",
-                    notes=f"ATE SE(3) {100 * m['keyframes']['ate_se3_rmse_m']:.2f} cm (not a benchmark: one sequence, one IMU draw)"),
+                    notes=f"front end in a thread, back end on each frame as it comes ({m['wall_ms_per_frame']:.1f} ms/frame); "
+                          f"ATE SE(3) {100 * m['keyframes']['ate_se3_rmse_m']:.2f} cm (not a benchmark: one sequence, one IMU draw)"),
+                Row(SECTION, f"{tracker}_realtime_factor_serial", m["realtime_factor_serial"], "x real time",
+                    ratio_to=None if base else "klt_realtime_factor_serial",
+                    notes="the same run's front-end and back-end times added (one end after the other)"),
             ]
         return rows
     finally:

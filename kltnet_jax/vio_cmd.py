@@ -309,7 +309,9 @@ def _score(
     vio.write_tum(out / "groundtruth.tum", gt_t, gt_T)
     duration = float(_seconds(end_ns, t0_ns))
     back_ms = 1e3 * back_s / len(frames)
-    serial = duration / (len(frames) * (front_ms + back_ms) * 1e-3) if duration > 0 else None
+    # One end after the other; not defined for a pipelined run, whose per-frame times were
+    # measured while the two ends shared the cores.
+    serial = duration / (len(frames) * (front_ms + back_ms) * 1e-3) if duration > 0 and not args.pipeline else None
     pipelined = None
     if pipelined_wall_s is not None and duration > 0 and warm_frames > 0 and pipelined_wall_s > 0:
         # The warm frames' share of the sequence over the time both ends took for them.
@@ -326,7 +328,7 @@ def _score(
         "backend_ms_per_frame": back_ms,
         "pipelined": pipelined is not None,
         "wall_ms_per_frame": None if pipelined is None else 1e3 * pipelined_wall_s / warm_frames,
-        "realtime_factor": pipelined if pipelined is not None else serial,
+        "realtime_factor": pipelined if args.pipeline else serial,
         "realtime_factor_serial": serial,
         "mean_observations_per_frame": float(np.mean([len(o.track_ids) for o in observations])),
         "landmarks": result.num_landmarks,

@@ -71,8 +71,8 @@ def test_pipelined_run_equals_one_end_after_the_other(sequence, tmp_path):
         assert (tmp_path / "pipe" / name).read_text() == (tmp_path / "serial" / name).read_text()
     assert a["pipelined"] and not b["pipelined"]
     assert a["wall_ms_per_frame"] > 0 and b["wall_ms_per_frame"] is None
-    assert b["realtime_factor"] == b["realtime_factor_serial"]
-    assert a["realtime_factor"] > 0 and a["realtime_factor_serial"] > 0
+    assert b["realtime_factor"] == b["realtime_factor_serial"] > 0
+    assert a["realtime_factor"] > 0 and a["realtime_factor_serial"] is None, "shared cores: no serial figure"
 
 
 class _FailingFrontEnd:
@@ -155,7 +155,8 @@ def test_bench_vio_quick_compares_kltnet_with_klt(tmp_path, capsys):
     main(["bench", "vio", "--quick", "--out", str(out)])
     rows = {r["name"]: r for r in json.loads(out.read_text())["rows"] if r["section"] == "vio"}
     for tracker in ("klt", "kltnet"):
-        for q in ("frontend_ms_per_frame", "backend_ms_per_frame", "realtime_factor", "realtime_factor_serial"):
+        for q in ("frontend_ms_per_frame", "backend_ms_per_frame", "realtime_factor", "realtime_factor_serial",
+                  "backend_ms_per_frame_pipelined"):
             assert rows[f"{tracker}_{q}"]["value"] > 0, (tracker, q)
     r = rows["kltnet_realtime_factor"]
     assert r["ratio_to"] == "klt_realtime_factor"

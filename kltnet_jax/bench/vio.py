@@ -2,18 +2,17 @@
 
 One freshly generated ``vio``-preset sequence (EuRoC layout, 20 Hz camera; 640x480 and 200 frames,
 10 s, in full; 160x128 and 24 frames with ``--quick``) goes through the command's own path
-(``vio_cmd.run_vio_command``: front end, GTSAM fixed-lag back end, evo) once per front end, 150
-track slots (40 in quick).  Rows per front end: front-end and back-end milliseconds per frame
-(warm: the first two frames, where the step is compiled or loaded, are left out, as in the
-command's own metrics) and the real-time factor, the sequence's duration over the time both ends
-took; KLTNet's rows carry their ratio to KLT's.  The back end's notes say how many observations
-it rejected and how many updates it had to re-solve with QR after a Cholesky failure (one costs
-about 25 normal updates here; ``VioConfig.lambda_initial``): both depend on the tracks, so the
-back-end time is partly the front end's doing.
-The command runs the front end in a thread while the back end takes each frame as it comes
-(``VioArgs.pipeline``), so ``realtime_factor`` is the sequence's duration over the wall time of
-both together; ``realtime_factor_serial`` adds the two ends' times instead (the figure before
-the pipeline).  The goal of the VIO issue is a real-time factor >= 1 with 150 tracks.
+(``vio_cmd.run_vio_command``: front end, GTSAM fixed-lag back end, evo) twice per front end, 150
+track slots (40 in quick): once one end after the other (``pipeline=False``), for each end's
+milliseconds per frame alone and ``realtime_factor_serial`` (the sequence's duration over the two
+added), and once as the command runs by default, the front end in a thread while the back end
+takes each frame as it comes (``VioArgs.pipeline``): ``realtime_factor`` is the duration over the
+wall time of both together.  Per-frame times are warm: the first two frames, where the step is
+compiled or loaded, are left out, as in the command's own metrics.  KLTNet's rows carry their
+ratio to KLT's.  The back end's notes say how many observations it rejected and how many updates
+it had to re-solve with QR after a Cholesky failure (one costs about 25 normal updates here;
+``VioConfig.lambda_initial``): both depend on the tracks, so the back-end time is partly the
+front end's doing.  The goal of the VIO issue is a real-time factor >= 1 with 150 tracks.
 """
 
 from __future__ import annotations
@@ -41,24 +40,32 @@ def run(quick: bool = False) -> list[Row]:
         what = f"{width}x{height}, {frames} frames at 20 Hz, {slots} track slots"
         rows: list[Row] = []
         for tracker in ("klt", "kltnet"):
-            m = run_vio_command(VioArgs(sequence=seq, out=root / tracker, tracker=tracker,
-                                        max_features=slots, min_distance=min_dist))
+            runs = {pipe: run_vio_command(VioArgs(sequence=seq, out=root / f"{tracker}_{pipe}", tracker=tracker,
+                                                  max_features=slots, min_distance=min_dist, pipeline=pipe))
+                    for pipe in (False, True)}
+            m, p = runs[False], runs[True]
             base = tracker == "klt"
+            ratio = (lambda name: None) if base else (lambda name: f"klt_{name}")  # noqa: E731
             rows += [
                 Row(SECTION, f"{tracker}_frontend_ms_per_frame", m["frontend_ms_per_frame"], "ms",
-                    ratio_to=None if base else "klt_frontend_ms_per_frame", notes=what),
+                    ratio_to=ratio("frontend_ms_per_frame"), notes=f"{what}; front end alone"),
                 Row(SECTION, f"{tracker}_backend_ms_per_frame", m["backend_ms_per_frame"], "ms",
-                    ratio_to=None if base else "klt_backend_ms_per_frame",
-                    notes=f"GTSAM fixed lag, {m['mean_observations_per_frame']:.0f} observations/frame, "
+                    ratio_to=ratio("backend_ms_per_frame"),
+                    notes=f"back end alone, GTSAM fixed lag, {m['mean_observations_per_frame']:.0f} observations/frame, "
                           f"{m['outliers']} of {m['projection_factors']} factors rejected, "
                           f"{len(m['failures'])} updates re-solved by QR"),
-                Row(SECTION, f"{tracker}_realtime_factor", m["realtime_factor"], "x real time",
-                    ratio_to=None if base else "klt_realtime_factor",
-                    notes=f"front end in a thread, back end on each frame as it comes ({m['wall_ms_per_frame']:.1f} ms/frame); "
-                          f"ATE SE(3) {100 * m['keyframes']['ate_se3_rmse_m']:.2f} cm (not a benchmark: one sequence, one IMU draw)"),
                 Row(SECTION, f"{tracker}_realtime_factor_serial", m["realtime_factor_serial"], "x real time",
-                    ratio_to=None if base else "klt_realtime_factor_serial",
-                    notes="the same run's front-end and back-end times added (one end after the other)"),
+                    ratio_to=ratio("realtime_factor_serial"),
+                    notes=f"one end after the other; ATE SE(3) {100 * m['keyframes']['ate_se3_rmse_m']:.2f} cm "
+                          "(not a benchmark: one sequence, one IMU draw)"),
+                Row(SECTION, f"{tracker}_realtime_factor", p["realtime_factor"], "x real time",
+                    ratio_to=ratio("realtime_factor"),
+                    notes=f"front end in a thread, back end on each frame as it comes: {p['wall_ms_per_frame']:.1f} ms/frame "
+                          f"wall (vs {m['frontend_ms_per_frame'] + m['backend_ms_per_frame']:.1f} one after the other)"),
+                Row(SECTION, f"{tracker}_backend_ms_per_frame_pipelined", p["backend_ms_per_frame"], "ms",
+                    ratio_to=f"{tracker}_backend_ms_per_frame",
+                    notes=f"the back end's own time while the front end ran beside it (front end "
+                          f"{p['frontend_ms_per_frame']:.1f} ms/frame there)"),
             ]
         return rows
     finally:

@@ -58,11 +58,15 @@ class VioArgs:
     along the causal estimate of the first run."""
     vio: VioConfig = VioConfig()
     """Back-end settings."""
-    pipeline: bool = True
+    pipeline: bool = False
     """Run the front end in a thread while the back end takes each frame as it comes
     (``vio.VioStream``), as a live system would: the real-time factor is then the sequence's
-    duration over the wall time of both together.  Off: the front end over every frame, then
-    the back end.  The estimate is the same either way (same frames, same order)."""
+    duration over the wall time of both together.  Off (default): the front end over every
+    frame, then the back end, and the factor is the duration over the two ends' times added.
+    The estimate is the same either way (same frames, same order).  On this project's 2-core
+    machine the two ends compete for the cores (XLA already uses both), so the pipeline gains
+    little or loses: 105-126 ms/frame of wall time vs 111-113 ms one after the other (KLTNet,
+    150 tracks, `kltnet bench vio`); it pays where the back end has a core of its own."""
 
 
 def _frontend(args: VioArgs):

@@ -61,12 +61,12 @@ def test_command_writes_every_output(sequence, tmp_path, tracker):
 
 
 def test_pipelined_run_equals_one_end_after_the_other(sequence, tmp_path):
-    """``pipeline`` (default): the back end takes each frame while the front end, in a thread,
-    makes the next; the estimate is the same as running the front end first (same frames, same
-    order), and the metrics say how the ends ran."""
-    a = run_vio_command(VioArgs(sequence=sequence, out=tmp_path / "pipe"), frontend=_oracle(sequence, noise_px=0.5))
-    b = run_vio_command(VioArgs(sequence=sequence, out=tmp_path / "serial", pipeline=False),
+    """``pipeline``: the back end takes each frame while the front end, in a thread, makes the
+    next; the estimate is the same as running the front end first (the default: same frames,
+    same order), and the metrics say how the ends ran."""
+    a = run_vio_command(VioArgs(sequence=sequence, out=tmp_path / "pipe", pipeline=True),
                         frontend=_oracle(sequence, noise_px=0.5))
+    b = run_vio_command(VioArgs(sequence=sequence, out=tmp_path / "serial"), frontend=_oracle(sequence, noise_px=0.5))
     for name in ("estimate.tum", "estimate_frames.tum"):
         assert (tmp_path / "pipe" / name).read_text() == (tmp_path / "serial" / name).read_text()
     assert a["pipelined"] and not b["pipelined"]

@@ -5,9 +5,8 @@ One freshly generated ``vio``-preset sequence (EuRoC layout, 20 Hz camera; 640x4
 (``vio_cmd.run_vio_command``: front end, GTSAM fixed-lag back end, evo) twice per front end, 150
 track slots (40 in quick): once one end after the other (``pipeline=False``), for each end's
 milliseconds per frame alone and ``realtime_factor_serial`` (the sequence's duration over the two
-added), and once as the command runs by default, the front end in a thread while the back end
-takes each frame as it comes (``VioArgs.pipeline``): ``realtime_factor`` is the duration over the
-wall time of both together.  Per-frame times are warm: the first two frames, where the step is
+added), and once with ``VioArgs.pipeline``, the front end in a thread while the back end takes
+each frame as it comes: ``realtime_factor`` is the duration over the wall time of both together.  Per-frame times are warm: the first two frames, where the step is
 compiled or loaded, are left out, as in the command's own metrics.  KLTNet's rows carry their
 ratio to KLT's.  The back end's notes say how many observations it rejected and how many updates
 it had to re-solve with QR after a Cholesky failure (one costs about 25 normal updates here;

@@ -128,8 +128,12 @@ def lk_align_batch(
     lo = (r - window) // 2
     limit = float(lo)
     g = _window_weights(window, sigma, dtype)
+    g_flat = g.reshape(-1)
+
     def wsum(v):  # weighted sum over the window
-        return jnp.sum(g.reshape((1,) * (v.ndim - 2) + g.shape) * v, axis=(-2, -1))
+        # A matvec: XLA:CPU runs it as a dot, where a multiply-and-reduce over the window became
+        # one slow small reduction fusion per call (LK with 150 tracks 2.3-2.8 vs 3.1-3.3 ms).
+        return v.reshape(v.shape[:-2] + (-1,)) @ g_flat
 
     # Template windows and their central-difference gradients, normalised like the samples will be.
     c, c_left, c_right = slice(lo, lo + window), slice(lo - 1, lo + window - 1), slice(lo + 1, lo + window + 1)

@@ -268,8 +268,16 @@ def _soft_argmax(module: nn.Module, corr, cfg: CoarseFlowConfig):
     log_t = module.param("sa_log_temp", nn.initializers.zeros, (cfg.levels,))
     lead = (1,) * (corr.ndim - 1)  # explicit broadcast shapes (the tests forbid rank promotion)
     c = corr.reshape(corr.shape[:-1] + (cfg.levels, k * k)) * jnp.exp(log_t).reshape(lead + (cfg.levels, 1))
-    p = jax.nn.softmax(c, axis=-1)  # (..., levels, k*k)
-    outs = [p[..., lvl, :] @ jnp.asarray(off * 2.0**lvl) for lvl in range(cfg.levels)]  # (..., 2) each
+    # softmax(c) @ off as one matmul of the unnormalised weights against [off, 1] (numerators and
+    # normaliser at once): on XLA:CPU this replaces softmax's sum reduction and two small matmuls
+    # (0.17-0.21 vs 0.26-0.38 ms per update at 640x480).  The max shift changes no value or
+    # gradient (softmax is shift-invariant), so it carries none.
+    e = jnp.exp(c - jax.lax.stop_gradient(jnp.max(c, axis=-1, keepdims=True)))
+    ones = np.ones((k * k, 1), np.float32)
+    outs = []
+    for lvl in range(cfg.levels):
+        r_ = e[..., lvl, :] @ jnp.asarray(np.concatenate([off * 2.0**lvl, ones], -1))  # (..., 3)
+        outs.append(r_[..., :2] / r_[..., 2:])
     return jnp.concatenate(outs, -1)
 
 

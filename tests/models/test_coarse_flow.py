@@ -204,3 +204,38 @@ def test_soft_argmax_reads_window_offsets_in_level0_pixels():
     out = np.asarray(m.apply(m.init(jax.random.key(0), c), c))
     np.testing.assert_allclose(out[0, 1, 2], [2.0, 0.0, 2.0, -6.0], atol=1e-5)
     np.testing.assert_allclose(out[0, 0, 0], 0.0, atol=1e-5)  # flat window: no preferred offset
+
+
+def test_soft_argmax_equals_softmax_expectation_values_and_gradients(rng):
+    """The fused form (one matmul against [offsets, 1]) is softmax(t * corr) @ offsets per level:
+    values and gradients (corr and the learned temperature) to float32 rounding."""
+    import flax.linen as nn
+
+    from kltnet_jax.models._coarse_flow import _soft_argmax
+
+    cfg = CoarseFlowConfig()
+    r, k = cfg.radius, 2 * cfg.radius + 1
+    d = np.arange(-r, r + 1, dtype=np.float32)
+    off = np.stack(np.meshgrid(d, d, indexing="xy"), -1).reshape(k * k, 2)
+
+    class M(nn.Module):
+        @nn.compact
+        def __call__(self, c):
+            return _soft_argmax(self, c, cfg)
+
+    def reference(params, c):
+        t = jnp.exp(params["params"]["sa_log_temp"])
+        z = c.reshape(c.shape[:-1] + (cfg.levels, k * k)) * t.reshape(1, 1, 1, cfg.levels, 1)
+        p = jax.nn.softmax(z, axis=-1)
+        return jnp.concatenate([p[..., lvl, :] @ (off * 2.0**lvl) for lvl in range(cfg.levels)], -1)
+
+    c = jnp.asarray(rng.normal(0, 4, (2, 5, 6, cfg.levels * k * k)).astype(np.float32))
+    m = M()
+    params = m.init(jax.random.key(0), c)
+    params = jax.tree.map(lambda a: a + 0.3, params)  # a temperature other than 1
+    w = jnp.asarray(rng.normal(size=(2, 5, 6, 2 * cfg.levels)).astype(np.float32))
+    np.testing.assert_allclose(np.asarray(m.apply(params, c)), np.asarray(reference(params, c)), atol=2e-6, rtol=1e-5)
+    ga = jax.grad(lambda p, c: jnp.sum(w * m.apply(p, c)), (0, 1))(params, c)
+    gb = jax.grad(lambda p, c: jnp.sum(w * reference(p, c)), (0, 1))(params, c)
+    for a, b in zip(jax.tree.leaves(ga), jax.tree.leaves(gb)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5, rtol=1e-4)

@@ -69,8 +69,9 @@ def detect_features(
     mask = np.full((H, W), 255, np.uint8)
     if margin > 0:
         mask[:margin], mask[-margin:], mask[:, :margin], mask[:, -margin:] = 0, 0, 0, 0
-    for x, y in existing:
-        cv2.circle(mask, (int(round(x)), int(round(y))), min_distance, 0, -1)
+    # np.rint rounds half to even, as round() did; one array op instead of two calls per point.
+    for x, y in np.rint(np.asarray(existing, np.float64)).astype(np.int64).tolist():
+        cv2.circle(mask, (x, y), min_distance, 0, -1)
     pts = cv2.goodFeaturesToTrack(gray_u8, n, quality_level, min_distance, mask=mask)
     return np.zeros((0, 2), np.float32) if pts is None else pts.reshape(-1, 2).astype(np.float32)
 

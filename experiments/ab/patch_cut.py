@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import time
 
 import jax
 import numpy as np
@@ -32,6 +31,8 @@ def main() -> None:
     from kltnet_jax.bench.tracker import _frames
     from kltnet_jax.ops import extract_patches
 
+    from experiments.ab.tracker_speed import time_online
+
     frames = _frames(480, 640, args.frames + 2)
     trackers = {}
     for name, method in (("taps", "taps"), ("auto", "auto")):
@@ -46,14 +47,7 @@ def main() -> None:
     unroll.extract_patches = tracker_mod.extract_patches = extract_patches
 
     def run(tr):
-        state, _ = tr.init(frames[0])
-        state, _ = tr.step(state, frames[1])
-        jax.block_until_ready(state.positions)
-        t0 = time.perf_counter()
-        for f in frames[2:]:
-            state, out = tr.step(state, f)
-        jax.block_until_ready(state.positions)
-        return 1e3 * (time.perf_counter() - t0) / (len(frames) - 2), out
+        return time_online(tr, frames)
 
     ms = {k: [] for k in trackers}
     for r in range(args.rounds):

@@ -21,6 +21,19 @@ import jax
 import numpy as np
 
 
+def time_online(tr, frames):
+    """ms/frame of ``init`` + ``step`` over ``frames`` after the first two (compile, warm-up),
+    and the last step's output."""
+    state, _ = tr.init(frames[0])
+    state, _ = tr.step(state, frames[1])
+    jax.block_until_ready(state.positions)
+    t0 = time.perf_counter()
+    for f in frames[2:]:
+        state, out = tr.step(state, f)
+    jax.block_until_ready(state.positions)
+    return 1e3 * (time.perf_counter() - t0) / (len(frames) - 2), out
+
+
 def main() -> None:
     import kltnet_jax
     from kltnet_jax import Tracker
@@ -30,14 +43,7 @@ def main() -> None:
     tr = Tracker.pretrained()
 
     def online() -> float:
-        state, _ = tr.init(frames[0])
-        state, _ = tr.step(state, frames[1])
-        jax.block_until_ready(state.positions)
-        t0 = time.perf_counter()
-        for f in frames[2:]:
-            state, _ = tr.step(state, f)
-        jax.block_until_ready(state.positions)
-        return 1e3 * (time.perf_counter() - t0) / (len(frames) - 2)
+        return time_online(tr, frames)[0]
 
     gray = cv2.cvtColor(frames[0], cv2.COLOR_RGB2GRAY) if frames.ndim == 4 else frames[0]
     p0 = cv2.goodFeaturesToTrack(gray, 150, 0.01, 30).reshape(-1, 2)

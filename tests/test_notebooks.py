@@ -22,10 +22,6 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 jupytext = pytest.importorskip("jupytext")
 
-# 03 reads the session's smoke run (built once per process): same pytest-xdist worker as the
-# runner's tests.
-pytestmark = pytest.mark.xdist_group("smoke_ablation")
-
 NOTEBOOK_DIR = Path(__file__).resolve().parents[1] / "notebooks"
 SOURCES = sorted(NOTEBOOK_DIR.glob("*.py"))
 NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
@@ -101,11 +97,19 @@ def test_notebook_stored_without_outputs(path):
 
 
 # Notebooks that read an ablation run directory get the suite's shared smoke run (see
-# tests/conftest.py) instead of running the smoke preset again inside the kernel.
+# tests/conftest.py) instead of running the smoke preset again inside the kernel.  The smoke run
+# is built once per process, so these run on the pytest-xdist worker of the runner's tests; the
+# others are free to run beside them (one group holding every notebook made that worker the
+# suite's last by a minute).
 NEEDS_ABLATION_RUN = {"03_weight_supervision"}
 
 
-@pytest.mark.parametrize("path", SOURCES, ids=_ids(SOURCES))
+def _execution_params(paths):
+    return [pytest.param(p, id=p.name, marks=[pytest.mark.xdist_group("smoke_ablation")] if p.stem in NEEDS_ABLATION_RUN else [])
+            for p in paths]
+
+
+@pytest.mark.parametrize("path", _execution_params(SOURCES))
 def test_notebook_executes(path, kernel_name, request, monkeypatch):
     if path.stem in NEEDS_ABLATION_RUN:
         monkeypatch.setenv("KLTNET_RUN_DIR", str(request.getfixturevalue("smoke_ablation")))

@@ -387,10 +387,14 @@ class CoarseFlowNet(nn.Module):
 def init_coarse_flow(
     key: jax.Array, config: CoarseFlowConfig = CoarseFlowConfig(), image_shape: tuple[int, int] = (64, 64)
 ) -> tuple[CoarseFlowNet, dict]:
-    """The module and its parameters, initialised on one dummy grayscale pair of ``image_shape``."""
+    """The module and its parameters, initialised on one dummy grayscale pair of ``image_shape``.
+
+    ``model.init`` is jitted: eagerly it dispatches (and, in a fresh process, compiles) some
+    hundreds of single operations, 11 s against 3 s on the project's 2-core CPU.  The values are
+    those of eager initialisation up to float rounding (measured: at most 1.5e-8)."""
     model = CoarseFlowNet(config)
     x = jnp.zeros((1, *image_shape), jnp.float32)
-    return model, model.init(key, x, x)
+    return model, jax.jit(model.init)(key, x, x)
 
 
 def count_params(params) -> int:

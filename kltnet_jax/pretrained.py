@@ -24,6 +24,7 @@ SHIPPED = {
     "coarse_flow": WEIGHTS_DIR / "coarse_flow.msgpack",
     "refiner": WEIGHTS_DIR / "refiner_tri_aniso.msgpack",
     "refiner_fixed": WEIGHTS_DIR / "refiner_fixed.msgpack",
+    "refiner_mix": WEIGHTS_DIR / "refiner_tri_aniso_mix.msgpack",
 }
 
 
@@ -44,6 +45,8 @@ PRETRAINED_REFINERS: dict[str, tuple[str, dict[str, Any]]] = {
     "refiner_paper": ("refiner", {}),
     "refiner_fixed": ("refiner_fixed", LK_READOUT),
     "refiner_fixed_paper": ("refiner_fixed", {}),
+    "refiner_mix": ("refiner_mix", LK_READOUT),
+    "refiner_mix_paper": ("refiner_mix", {}),
     # Gains from ``python -m experiments.calibrate_lk_weights --data data/train_mix --sequences 24
     # [--refiner refiner_fixed]`` (2026-12-16): the median trace of W at gain 1 is 6.62 / 6.60
     # over 24 train_mix sequences, the weights files' median scales 4.00 / 1.00.
@@ -58,7 +61,9 @@ PRETRAINED_REFINERS: dict[str, tuple[str, dict[str, Any]]] = {
 """Shipped tracker refiners: name -> (weights in ``SHIPPED``, readout overrides).  ``refiner`` is
 the paper's R6 weights (anisotropic W, triangulation loss) with the LK readout, ``refiner_paper``
 the same weights with the paper's single-shot readout; ``refiner_fixed[_paper]`` likewise for R2
-(W = I); ``refiner[_fixed]_hessian`` the LK readout with W from the LK estimate's information
+(W = I); ``refiner_mix[_paper]`` the R6 campaign's weights (the same configuration, 8,000 steps of
+128 tracks on the ``train_mix`` data instead of 400 of 64 on ``train``;
+``experiments/campaigns/r6_mix``); ``refiner[_fixed]_hessian`` the LK readout with W from the LK estimate's information
 (``lk_weights="hessian"``) instead of the learned one, ``refiner[_fixed]_hessian_w`` the same W with
 the learned scale for the tracker's drop test (the tracks of ``refiner[_fixed]``, another W).  The readout owns no parameters, so one
 weights file serves all of them."""

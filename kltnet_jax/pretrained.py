@@ -52,20 +52,23 @@ PRETRAINED_REFINERS: dict[str, tuple[str, dict[str, Any]]] = {
     # over 24 train_mix sequences, the weights files' median scales 4.00 / 1.00.
     "refiner_hessian": ("refiner", {**LK_READOUT, **HESSIAN_WEIGHTS, "lk_weight_gain": 0.6037}),
     "refiner_fixed_hessian": ("refiner_fixed", {**LK_READOUT, **HESSIAN_WEIGHTS, "lk_weight_gain": 0.1514}),
+    # ``... --refiner refiner_mix`` (2026-12-17): median trace 4.80 at gain 1, median scale 259.86.
+    "refiner_mix_hessian": ("refiner_mix", {**LK_READOUT, **HESSIAN_WEIGHTS, "lk_weight_gain": 54.15}),
     # The same W, but the learned scale decides which observations the tracker drops, so the
     # tracks are exactly those of ``refiner`` / ``refiner_fixed`` and only W differs.
     "refiner_hessian_w": ("refiner", {**LK_READOUT, **HESSIAN_WEIGHTS, "lk_weight_gain": 0.6037, "lk_scale": "learned"}),
     "refiner_fixed_hessian_w": ("refiner_fixed", {**LK_READOUT, **HESSIAN_WEIGHTS, "lk_weight_gain": 0.1514,
                                                   "lk_scale": "learned"}),
+    "refiner_mix_hessian_w": ("refiner_mix", {**LK_READOUT, **HESSIAN_WEIGHTS, "lk_weight_gain": 54.15, "lk_scale": "learned"}),
 }
 """Shipped tracker refiners: name -> (weights in ``SHIPPED``, readout overrides).  ``refiner`` is
 the paper's R6 weights (anisotropic W, triangulation loss) with the LK readout, ``refiner_paper``
 the same weights with the paper's single-shot readout; ``refiner_fixed[_paper]`` likewise for R2
 (W = I); ``refiner_mix[_paper]`` the R6 campaign's weights (the same configuration, 8,000 steps of
 128 tracks on the ``train_mix`` data instead of 400 of 64 on ``train``;
-``experiments/campaigns/r6_mix``); ``refiner[_fixed]_hessian`` the LK readout with W from the LK estimate's information
-(``lk_weights="hessian"``) instead of the learned one, ``refiner[_fixed]_hessian_w`` the same W with
-the learned scale for the tracker's drop test (the tracks of ``refiner[_fixed]``, another W).  The readout owns no parameters, so one
+``experiments/campaigns/r6_mix``); ``refiner[_fixed|_mix]_hessian`` the LK readout with W from the LK estimate's information
+(``lk_weights="hessian"``) instead of the learned one, ``refiner[_fixed|_mix]_hessian_w`` the same W with
+the learned scale for the tracker's drop test (the tracks of ``refiner[_fixed|_mix]``, another W).  The readout owns no parameters, so one
 weights file serves all of them."""
 
 

@@ -28,9 +28,10 @@ def test_readout_overrides_change_only_the_readout():
 
 
 def test_hessian_refiners_are_the_lk_readout_with_calibrated_hessian_weights():
-    """``refiner[_fixed]_hessian``: the shipped LK readout with W from the LK information and a
+    """``refiner[_fixed|_mix]_hessian``: the shipped LK readout with W from the LK information and a
     positive gain (calibrated by ``experiments.calibrate_lk_weights``); each loads."""
-    for name, base in (("refiner_hessian", "refiner"), ("refiner_fixed_hessian", "refiner_fixed")):
+    for name, base in (("refiner_hessian", "refiner"), ("refiner_fixed_hessian", "refiner_fixed"),
+                       ("refiner_mix_hessian", "refiner_mix")):
         path, ov = pretrained_refiner(name)
         assert path == pretrained_refiner(base)[0]
         assert {k: v for k, v in ov.items() if k in LK_READOUT} == LK_READOUT

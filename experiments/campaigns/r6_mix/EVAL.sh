@@ -5,23 +5,10 @@
 #   bash experiments/campaigns/r6_mix/EVAL.sh [STEP] [OUT]     (default: the latest checkpoint)
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
+. experiments/campaigns/eval_common.sh
 WORK=${WORK:-runs/campaign_r6_mix}
-STEP=${1:-}
 OUT=${2:-runs/campaign_r6_mix_eval}
-mkdir -p "$OUT"
-python -m data_gen --out data/train --preset train --sequences 60 --seed 0
-python -m data_gen --out data/eval2 --preset eval --sequences 8 --seed 0
-python -m data_gen --out data/eval_fast --preset eval_fast --sequences 8 --seed 0
-python -m data_gen --out data/lowtex --preset lowtex --sequences 4 --seed 0
-W="$OUT/r6${STEP:+_step$STEP}.msgpack"
-python - "$WORK" "$W" "$STEP" <<'PY'
-import sys
-from kltnet_jax.train.refiner import export_checkpoint
-export_checkpoint(sys.argv[1], sys.argv[2], step=int(sys.argv[3]) if sys.argv[3] else None)
-PY
-kltnet probe-refiner --refiner "$W" --data data/eval2 --sequences 4 --frames 40 --out "$OUT/probe_paper.json"
-kltnet probe-refiner --refiner "$W" --lk-iterations 5 --lk-template joint --data data/eval2 --sequences 4 \
-    --frames 40 --out "$OUT/probe_lk.json"
+eval_export_and_probe "$WORK" "$OUT" r6 "${1:-}"
 for e in eval2 eval_fast lowtex; do
   d="$OUT/rows_$e"
   python -m experiments.seed_from_shipped --out "$d" --r6 "$W"

@@ -133,9 +133,22 @@ class Tracker:
         self.refiner = refiner
         # On the device once: host (NumPy) parameters would be copied again at every frame.
         self.refiner_params = jax.device_put(refiner_params)
-        self.median_scale = float(median_scale)
         self.config = config
+        self.median_scale = median_scale
         self._build()
+
+    @property
+    def median_scale(self) -> float:
+        """The refiner's median predicted scale: W is divided by it, and an observation whose
+        ``s / median_scale`` falls below ``config.min_scale`` is dropped."""
+        return self._median_scale
+
+    @median_scale.setter
+    def median_scale(self, value: float) -> None:
+        # An argument of the compiled step, not a constant inside it: trackers that differ only in
+        # it (another refiner's weights, a test's scale) run the same program.
+        self._median_scale = float(value)
+        self._scales = jax.device_put(np.array([self._median_scale, self.config.min_scale], np.float32))
 
     @classmethod
     def pretrained(cls, refiner: str = "refiner", config: TrackerConfig = TrackerConfig()) -> "Tracker":
@@ -186,7 +199,6 @@ class Tracker:
 
     def _build(self):
         flow, model, r = self.flow, self.refiner, self.patch_size
-        med, min_scale = self.median_scale, self.config.min_scale
         fmodel = flow.model
         stride, downsample = fmodel.config.stride, fmodel.config.downsample
 
@@ -196,7 +208,7 @@ class Tracker:
             hidden, ctx = fmodel.apply(params, padded, method=type(fmodel).context)
             return feat, hidden, ctx
 
-        def step(fp, rp, arrays: tuple[jax.Array, ...], frame_u8):
+        def step(fp, rp, arrays: tuple[jax.Array, ...], frame_u8, scales):
             # The one per-frame step of both APIs: ``track`` runs it in a loop without redetection,
             # so online and offline tracking are the same computation, compiled once per
             # (image size, capacity) for any sequence length.
@@ -209,6 +221,7 @@ class Tracker:
                 state.gray[None], gray[None], out.flows[-1], patch_size=r, flow_scale=downsample,
             )
             u = jax.tree.map(lambda a: a[0], u)
+            med, min_scale = scales[0], scales[1]
             alive = state.alive & observation_valid(u, med, min_scale)
             # Slots that died this frame lose their id before anything is born in them.
             ids = jnp.where(alive, state.ids, -1)
@@ -273,7 +286,7 @@ class Tracker:
             arrays = state._replace(x0=x0, positions=pos, prev_positions=prev, alive=alive).device_arrays
             outs = []
             for frame in frames[1:]:  # dispatched asynchronously: one fetch at the end
-                arrays, Wn = self._step(self._fparams, self.refiner_params, arrays, jax.device_put(frame))
+                arrays, Wn = self._step(self._fparams, self.refiner_params, arrays, jax.device_put(frame), self._scales)
                 st = TrackerState(*arrays, next_id=0, frame_index=0)
                 outs.append((st.positions, st.alive, Wn))
             pos, ok, Wn = (np.stack(x)[:, :P] for x in zip(*jax.device_get(outs)))
@@ -339,7 +352,7 @@ class Tracker:
         frame = self._check_online_frame(state, frame)
         # The only transfers of a frame: the image in, one fetch of the per-slot outputs (which
         # redetection needs on the host anyway), and the new detections back in.
-        arrays, W = self._step(self._fparams, self.refiner_params, state.device_arrays, jax.device_put(frame))
+        arrays, W = self._step(self._fparams, self.refiner_params, state.device_arrays, jax.device_put(frame), self._scales)
         state = TrackerState(*arrays, next_id=state.next_id, frame_index=state.frame_index + 1)
         alive, positions, ids, W = jax.device_get((state.alive, state.positions, state.ids, W))
         host = {"alive": alive, "positions": positions, "ids": ids}

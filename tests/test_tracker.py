@@ -100,10 +100,19 @@ def test_online_without_redetection_equals_offline(long_sequence):
 def test_min_scale_drops_observations(sequence):
     p0 = np.array([[40.0, 40.0], [80.0, 60.0], [120.0, 80.0]], np.float32)
     frames = sequence.frames
-    kept = _random_tracker(median_scale=1e-6).track(frames, p0)
+    tracker = _random_tracker(median_scale=1e-6)
+    kept = tracker.track(frames, p0)
     assert kept.valid[1:].all()
-    dropped = _random_tracker(median_scale=1e9).track(frames, p0)
+    # The median scale is an argument of the compiled step, not a constant in it: a new value
+    # takes effect at once and compiles nothing, and a tracker built with it runs the same program.
+    tracker.median_scale = 1e9
+    dropped = tracker.track(frames, p0)
     assert not dropped.valid[1:].any()
+    assert tracker._step._cache_size() == 1
+    other = _random_tracker(median_scale=1e9)
+    args = lambda tr: (tr._fparams, tr.refiner_params, tr._empty_state(frames[0], 32).device_arrays,  # noqa: E731
+                       jax.device_put(frames[1]), tr._scales)
+    assert other._step.lower(*args(other)).as_text() == tracker._step.lower(*args(tracker)).as_text()
     # The weights are divided by the median scale.
     np.testing.assert_allclose(kept.weights[1] * 1e-6, dropped.weights[1] * 1e9, rtol=1e-4)
 
@@ -199,7 +208,7 @@ def test_online_step_has_no_hidden_transfers(tracker, sequence):
     with pytest.raises(Exception, match="[Dd]isallowed"):
         with jax.transfer_guard("disallow"):
             tracker._step(tracker._fparams, tracker.refiner_params, tuple(np.asarray(a) for a in state.device_arrays),
-                          jax.device_put(frames[1]))
+                          jax.device_put(frames[1]), tracker._scales)
 
 
 def test_from_files_warns_when_the_refiner_names_other_flow_weights(tmp_path):

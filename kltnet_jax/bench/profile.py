@@ -66,7 +66,7 @@ def _tracker_rows(quick: bool) -> list[Row]:
 
     sp = jax.jit(sparse)
     gray = to_gray(frame)
-    step_args = (fp, rp, arrays, frame)
+    step_args = (fp, rp, arrays, frame, tracker._scales)
     outs = tracker._step(*step_args)
     alive_h, pos_h = jax.device_get((state.alive, state.positions))
     gray_u8 = to_gray(frames[2], "uint8")

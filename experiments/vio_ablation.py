@@ -114,11 +114,27 @@ def run_row(seq: Path, row: str, seeds: tuple[int, ...], out: Path, vio: VioConf
     path = out / "metrics.json"
     if path.exists():
         m = json.loads(path.read_text())
+        if "sequence" in m and Path(m["sequence"]).resolve() != Path(seq).resolve():
+            raise ValueError(f"{out} holds the results of {m['sequence']}, not of {seq}: give another --out")
         stored = m.get("args", {}).get("vio", {})
         if m.get("imu_noise_seeds") == list(seeds) and not config_differences(stored, jsonable(vio), field_defaults(vio)):
             return m
     return run_vio_command(VioArgs(sequence=seq, out=out, imu_noise_seeds=seeds, vio=vio,
                                    **(ROWS[row] if overrides is None else overrides)))
+
+
+def sequence_labels(seqs: list[Path]) -> list[str]:
+    """Table labels (and result folder names) of the ``--data`` sequences: a data_gen sequence
+    ``DATASET/seq_NNNNN`` is ``DATASET`` when it is the only one of its dataset in the list,
+    ``DATASET_NNNNN`` otherwise; any other folder is its own name.  Raises on a repeated label."""
+    seqs = [Path(s) for s in seqs]
+    parents = [s.parent.name if s.name.startswith("seq_") else None for s in seqs]
+    labels = [s.name if p is None else p if parents.count(p) == 1 else f"{p}_{s.name[len('seq_'):]}"
+              for s, p in zip(seqs, parents)]
+    if len(set(labels)) != len(labels):
+        dup = sorted({x for x in labels if labels.count(x) > 1})
+        raise ValueError(f"sequences with the same label {dup}: give each sequence once")
+    return labels
 
 
 def table(results: dict[str, dict[str, dict]]) -> str:
@@ -164,10 +180,10 @@ def main(argv: list[str] | None = None) -> int:
     seeds = tuple(dict.fromkeys(a.seeds))
     vio = VioConfig(lambda_initial=a.lambda_initial)
     results: dict[str, dict[str, dict]] = {}
+    names = sequence_labels(a.data)
     # Row by row over every sequence, so a stopped run has whole rows.
     for row in rows:
-        for seq in a.data:
-            name = seq.parent.name if seq.name.startswith("seq_") else seq.name
+        for seq, name in zip(a.data, names):
             m = run_row(seq, row, seeds, a.out / name / row, vio, table_rows[row])
             results.setdefault(name, {})[row] = m
             print(f"{name} {row}: ATE SE(3) {100 * m['stats']['keyframes/ate_se3_rmse_m']['mean']:.2f} cm "

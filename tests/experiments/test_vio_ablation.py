@@ -52,6 +52,25 @@ def test_klt_row_table_and_resume(tmp_path, monkeypatch):
     assert vio_ablation.main([*argv, "--lambda-initial", "1e-5"]) == 0
 
 
+def test_sequences_of_one_dataset_are_rows_of_their_own(tmp_path):
+    """Two sequences of one dataset get a label each (and a result folder each), and a result
+    folder that holds another sequence's run is an error, never taken as this one's."""
+    data = tmp_path / "vio"
+    dg.write_euroc_dataset(data, dg.preset("vio", sequences=2, frames=24, width=160, height=128), preset="vio")
+    seqs = [str(data / "seq_00000"), str(data / "seq_00001")]
+    assert vio_ablation.main(["--out", str(tmp_path / "out"), "--data", *seqs, "--seeds", "0", "--only", "KLT"]) == 0
+    res = json.loads((tmp_path / "out" / "vio_ablation.json").read_text())
+    assert sorted(res) == ["vio_00000", "vio_00001"]
+    assert [res[k]["KLT"]["sequence"] for k in sorted(res)] == seqs
+    # Alone, a sequence is labelled by its dataset: seq_00001 would land in seq_00000's folder.
+    assert vio_ablation.main(["--out", str(tmp_path / "one"), "--data", seqs[0], "--seeds", "0", "--only", "KLT"]) == 0
+    with pytest.raises(ValueError, match="holds the results of .*seq_00000, not of .*seq_00001"):
+        vio_ablation.main(["--out", str(tmp_path / "one"), "--data", seqs[1], "--seeds", "0", "--only", "KLT"])
+    assert vio_ablation.sequence_labels([Path("a/seq_00003"), Path("b/seq_00003"), Path("euroc/MH_01")]) == ["a", "b", "MH_01"]
+    with pytest.raises(ValueError, match="same label"):
+        vio_ablation.sequence_labels([Path("a/seq_00003"), Path("a/seq_00003")])
+
+
 def test_unknown_row_is_an_error(tmp_path):
     with pytest.raises(SystemExit, match="unknown rows"):
         vio_ablation.main(["--out", str(tmp_path), "--data", str(tmp_path), "--only", "R42"])

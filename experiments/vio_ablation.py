@@ -28,7 +28,9 @@ with ``--runner-out DIR --runner-train-data PATH`` they are the refiners that
 (like ``R2`` / ``R6``); or, with ``--runner-weights DIR``, the exported files ``DIR/<row>.msgpack``
 (``experiments/results/runner_rows_2026-12-17/weights/`` holds the ones of the committed table).  Resumable: a
 (sequence, row) whose ``metrics.json`` records the same seeds and back-end settings is skipped
-(``--lambda-initial``: the back end's initial damping, ``VioConfig.lambda_initial``).  Writes
+(``--lambda-initial``: the back end's initial damping, ``VioConfig.lambda_initial``).  A sequence
+``DATASET/seq_NNNNN`` is labelled ``DATASET``, or ``DATASET_NNNNN`` where several of one dataset
+are given (``sequence_labels``); its results live in ``--out/<label>/<row>/``.  Writes
 ``vio_ablation.json`` and ``vio_ablation.md`` in ``--out``.
 """
 

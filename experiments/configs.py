@@ -46,12 +46,6 @@ LK = {"lk_iterations": 5}
 """LK iterations of the readout rows (as ``kltnet_jax.pretrained.LK_READOUT``)."""
 
 
-def _hessian_gain(name: str) -> float:
-    """The calibrated gain of a shipped Hessian-weights refiner (``kltnet_jax.pretrained``)."""
-    from kltnet_jax.pretrained import PRETRAINED_REFINERS
-
-    return PRETRAINED_REFINERS[name][1]["lk_weight_gain"]
-
 Preset = Literal["smoke", "cpu", "paper"]
 
 
@@ -177,21 +171,21 @@ def make_rows(base: RefinerTrainConfig) -> dict[str, Row]:
               ("R2-lk", "R2 + LK readout (X_{j-1} and X0 jointly)", "fixed", "joint"),
           )],
         # W from the LK estimate's own information (RefinerConfig.lk_weights="hessian"), with the
-        # gains of kltnet_jax.pretrained's refiner[_fixed]_hessian.
+        # gain calibrated for the row's weights, read from their sidecar by the runner
+        # (kltnet_jax.pretrained.hessian_gain; python -m experiments.calibrate_lk_weights --write).
         *[dataclasses.replace(kl(name, label, strategy=strategy),
-                              readout=tuple(LK.items()) + (("lk_template", "joint"), ("lk_weights", "hessian"), ("lk_weight_gain", gain)))
-          for name, label, strategy, gain in (
-              ("R6-lkH", "R6 + LK readout, W from the LK Hessian", "tri_aniso", _hessian_gain("refiner_hessian")),
-              ("R2-lkH", "R2 + LK readout, W from the LK Hessian", "fixed", _hessian_gain("refiner_fixed_hessian")),
+                              readout=tuple(LK.items()) + (("lk_template", "joint"), ("lk_weights", "hessian")))
+          for name, label, strategy in (
+              ("R6-lkH", "R6 + LK readout, W from the LK Hessian", "tri_aniso"),
+              ("R2-lkH", "R2 + LK readout, W from the LK Hessian", "fixed"),
           )],
         # The same W with the learned scale for the drop test (lk_scale="learned"): the tracks of
         # R6-lk / R2-lk exactly, so these rows differ from those only in W.
         *[dataclasses.replace(kl(name, label, strategy=strategy),
-                              readout=tuple(LK.items()) + (("lk_template", "joint"), ("lk_weights", "hessian"),
-                                                           ("lk_weight_gain", gain), ("lk_scale", "learned")))
-          for name, label, strategy, gain in (
-              ("R6-lkW", "R6 + LK readout, W from the LK Hessian, R6-lk's tracks", "tri_aniso", _hessian_gain("refiner_hessian_w")),
-              ("R2-lkW", "R2 + LK readout, W from the LK Hessian, R2-lk's tracks", "fixed", _hessian_gain("refiner_fixed_hessian_w")),
+                              readout=tuple(LK.items()) + (("lk_template", "joint"), ("lk_weights", "hessian"), ("lk_scale", "learned")))
+          for name, label, strategy in (
+              ("R6-lkW", "R6 + LK readout, W from the LK Hessian, R6-lk's tracks", "tri_aniso"),
+              ("R2-lkW", "R2 + LK readout, W from the LK Hessian, R2-lk's tracks", "fixed"),
           )],
         Row("KLT", "OpenCV KLT (VINS-Mono settings)", "klt"),
         Row("KLT-FB", "OpenCV KLT + forward-backward check", "klt_fb"),

@@ -143,6 +143,18 @@ def train_row(row: Row, cfg: ExperimentConfig, out: Path, flow, flow_sha: str):
     return model, params, float(meta.get("median_scale", 1.0)), meta
 
 
+def readout_fields(row: Row, meta: dict, weights: Path) -> dict:
+    """The RefinerConfig fields of ``row.readout``; a Hessian-W readout without a gain takes the
+    one calibrated for the row's weights (their sidecar ``meta``; an error naming the command
+    that measures it when there is none)."""
+    from kltnet_jax.pretrained import hessian_gain
+
+    fields = dict(row.readout)
+    if fields.get("lk_weights") == "hessian" and "lk_weight_gain" not in fields:
+        fields["lk_weight_gain"] = hessian_gain(meta, weights)
+    return fields
+
+
 def run_row(row: Row, cfg: ExperimentConfig, out: Path, seqs, flow, flow_sha: str, flows) -> dict:
     from .evaluate import evaluate, track_sequence
 
@@ -152,7 +164,8 @@ def run_row(row: Row, cfg: ExperimentConfig, out: Path, seqs, flow, flow_sha: st
     if row.method == "kltnet":
         model, params, med, meta = train_row(row, cfg, out, flow, flow_sha)
         if row.readout:
-            model = type(model)(dataclasses.replace(model.config, **dict(row.readout)))
+            model = type(model)(dataclasses.replace(model.config, **readout_fields(
+                row, meta, training_dir(out, row, cfg.train_data) / "refiner.msgpack")))
         refiner = (model, params, med)
         train_info = {"median_scale": med, "train_wall_time_s": meta.get("train_wall_time_s"), "steps": meta.get("steps")}
     t1 = time.time()

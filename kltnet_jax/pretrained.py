@@ -40,6 +40,22 @@ README "Readouts")."""
 HESSIAN_WEIGHTS: dict[str, Any] = {"lk_weights": "hessian"}
 """W from the LK estimate's own information instead of ConfDec (``RefinerConfig.lk_weights``)."""
 
+HESSIAN_GAIN_KEY = "lk_hessian_gain"
+"""Sidecar record of the Hessian-W gain calibrated for a refiner's weights: ``{"gain": float,
+...how it was measured}``, written by ``python -m experiments.calibrate_lk_weights --write``."""
+
+
+def hessian_gain(meta: dict[str, Any], path: str | Path) -> float:
+    """The calibrated Hessian-W gain recorded in the sidecar ``meta`` of weights ``path``."""
+    rec = meta.get(HESSIAN_GAIN_KEY)
+    if not rec or not rec.get("gain", 0) > 0:
+        raise ValueError(
+            f"{path}: its sidecar records no calibrated Hessian-W gain ({HESSIAN_GAIN_KEY}); measure one with "
+            f"`python -m experiments.calibrate_lk_weights --refiner {path} --data DATASET --workdir DIR --write`, "
+            "or pass lk_weight_gain with the readout"
+        )
+    return float(rec["gain"])
+
 PRETRAINED_REFINERS: dict[str, tuple[str, dict[str, Any]]] = {
     "refiner": ("refiner", LK_READOUT),
     "refiner_paper": ("refiner", {}),
@@ -47,19 +63,16 @@ PRETRAINED_REFINERS: dict[str, tuple[str, dict[str, Any]]] = {
     "refiner_fixed_paper": ("refiner_fixed", {}),
     "refiner_mix": ("refiner_mix", LK_READOUT),
     "refiner_mix_paper": ("refiner_mix", {}),
-    # Gains from ``python -m experiments.calibrate_lk_weights --data data/train_mix --sequences 24
-    # [--refiner refiner_fixed]`` (2026-12-16): the median trace of W at gain 1 is 6.62 / 6.60
-    # over 24 train_mix sequences, the weights files' median scales 4.00 / 1.00.
-    "refiner_hessian": ("refiner", {**LK_READOUT, **HESSIAN_WEIGHTS, "lk_weight_gain": 0.6037}),
-    "refiner_fixed_hessian": ("refiner_fixed", {**LK_READOUT, **HESSIAN_WEIGHTS, "lk_weight_gain": 0.1514}),
-    # ``... --refiner refiner_mix`` (2026-12-17): median trace 4.80 at gain 1, median scale 259.86.
-    "refiner_mix_hessian": ("refiner_mix", {**LK_READOUT, **HESSIAN_WEIGHTS, "lk_weight_gain": 54.15}),
+    # W from the LK information, its gain the one calibrated for these weights and recorded in
+    # their sidecar (``HESSIAN_GAIN_KEY``; ``python -m experiments.calibrate_lk_weights``).
+    "refiner_hessian": ("refiner", {**LK_READOUT, **HESSIAN_WEIGHTS}),
+    "refiner_fixed_hessian": ("refiner_fixed", {**LK_READOUT, **HESSIAN_WEIGHTS}),
+    "refiner_mix_hessian": ("refiner_mix", {**LK_READOUT, **HESSIAN_WEIGHTS}),
     # The same W, but the learned scale decides which observations the tracker drops, so the
     # tracks are exactly those of ``refiner`` / ``refiner_fixed`` and only W differs.
-    "refiner_hessian_w": ("refiner", {**LK_READOUT, **HESSIAN_WEIGHTS, "lk_weight_gain": 0.6037, "lk_scale": "learned"}),
-    "refiner_fixed_hessian_w": ("refiner_fixed", {**LK_READOUT, **HESSIAN_WEIGHTS, "lk_weight_gain": 0.1514,
-                                                  "lk_scale": "learned"}),
-    "refiner_mix_hessian_w": ("refiner_mix", {**LK_READOUT, **HESSIAN_WEIGHTS, "lk_weight_gain": 54.15, "lk_scale": "learned"}),
+    "refiner_hessian_w": ("refiner", {**LK_READOUT, **HESSIAN_WEIGHTS, "lk_scale": "learned"}),
+    "refiner_fixed_hessian_w": ("refiner_fixed", {**LK_READOUT, **HESSIAN_WEIGHTS, "lk_scale": "learned"}),
+    "refiner_mix_hessian_w": ("refiner_mix", {**LK_READOUT, **HESSIAN_WEIGHTS, "lk_scale": "learned"}),
 }
 """Shipped tracker refiners: name -> (weights in ``SHIPPED``, readout overrides).  ``refiner`` is
 the paper's R6 weights (anisotropic W, triangulation loss) with the LK readout, ``refiner_paper``
@@ -111,13 +124,18 @@ def load_refiner(
     path: str | Path | None = None, overrides: dict[str, Any] | None = None
 ) -> tuple[TriPatchRefiner, Any, dict[str, Any]]:
     """The refiner of an export; ``overrides`` replaces parameter-free config fields (the readout,
-    e.g. ``{"lk_iterations": 5}``); a field that would change the parameters' shapes is refused."""
-    params, meta = read_weights(path or SHIPPED["refiner"])
+    e.g. ``{"lk_iterations": 5}``); a field that would change the parameters' shapes is refused.
+    ``{"lk_weights": "hessian"}`` without ``lk_weight_gain`` takes the gain calibrated for these
+    weights from their sidecar (``hessian_gain``; an error if none was)."""
+    path = path or SHIPPED["refiner"]
+    params, meta = read_weights(path)
     config = _config_from(RefinerConfig, meta["model_config"])
     if overrides:
         bad = sorted(set(overrides) - READOUT_FIELDS)
         if bad:
             raise ValueError(f"refiner overrides may only change {sorted(READOUT_FIELDS)}, got {bad}")
+        if overrides.get("lk_weights") == "hessian" and "lk_weight_gain" not in overrides:
+            overrides = {**overrides, "lk_weight_gain": hessian_gain(meta, path)}
         config = dataclasses.replace(config, **overrides)
     return TriPatchRefiner(config), params, meta
 

@@ -19,3 +19,4 @@ from ._params import metadata_path as metadata_path
 from ._params import param_count as param_count
 from ._params import read_params_metadata as read_params_metadata
 from ._params import save_params as save_params
+from ._params import update_params_metadata as update_params_metadata

@@ -75,6 +75,18 @@ def save_params(path: str | os.PathLike, params, metadata: Mapping[str, Any] | N
     return side
 
 
+def update_params_metadata(path: str | os.PathLike, fields: Mapping[str, Any]) -> Path:
+    """Add or replace ``fields`` in the JSON sidecar of exported weights (numbers measured on them
+    after the export, e.g. a calibrated gain); the weights file and its SHA-256 stay as they are.
+    Written to a temporary name first, like ``save_params``."""
+    side = metadata_path(path)
+    meta = {**read_params_metadata(path), **dict(fields)}
+    tmp = side.with_name(side.name + ".tmp")
+    tmp.write_text(json.dumps(jsonable(meta), indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, side)
+    return side
+
+
 def read_params_metadata(path: str | os.PathLike) -> dict[str, Any]:
     """The JSON sidecar of an exported weights file."""
     side = metadata_path(path)

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Held-out evaluation of a checkpoint of this campaign, as r6_mix's EVAL.sh: export, precision
-# probes of both readouts, and the runner's rows R2 (paper readout), R2-lk (LK readout) and
-# OpenCV KLT on eval2 / eval_fast / lowtex; R6 and R6-lk ride along, seeded with the r6_mix
+# probes of both readouts, and the runner's rows R2 (paper readout), R2-lk (LK readout), R2-lkH
+# (LK readout, Hessian W) and OpenCV KLT on eval2 / eval_fast / lowtex; R6, R6-lk and R6-lkH ride
+# along, seeded with the r6_mix
 # campaign's shipped weights, so both campaigns are in one table.
 #   bash experiments/campaigns/r2_mix/EVAL.sh [STEP] [OUT]     (default: the latest checkpoint)
 set -euo pipefail
@@ -15,5 +16,5 @@ for e in eval2 eval_fast lowtex; do
   d="$OUT/rows_$e"
   python -m experiments.seed_from_shipped --out "$d" --r2 "$W" --r6 "$R6"
   python -m experiments.run --preset cpu --out "$d" --train-data data/train --eval-data data/$e \
-      --flow-weights kltnet_jax/weights/coarse_flow.msgpack --only R2,R2-lk,R6,R6-lk,KLT
+      --flow-weights kltnet_jax/weights/coarse_flow.msgpack --only R2,R2-lk,R2-lkH,R6,R6-lk,R6-lkH,KLT
 done

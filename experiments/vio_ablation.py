@@ -193,10 +193,29 @@ def main(argv: list[str] | None = None) -> int:
             a.out.mkdir(parents=True, exist_ok=True)
             (a.out / "vio_ablation.json").write_text(json.dumps(results, indent=2) + "\n")
             (a.out / "vio_ablation.md").write_text(table(results))
-    means = {row: float(np.mean([results[s][row]["stats"]["keyframes/ate_se3_rmse_m"]["mean"] for s in results]))
-             for row in rows}
-    print("mean ATE SE(3) over sequences (cm): " + ", ".join(f"{r} {100 * v:.2f}" for r, v in means.items()))
+    summ = summary(results, rows)
+    (a.out / "vio_ablation.md").write_text(table(results) + "\n" + summary_table(summ))
+    print("mean ATE SE(3) over sequences (cm): " + ", ".join(f"{r} {100 * v['mean']:.2f}" for r, v in summ.items()))
     return 0
+
+
+def summary(results: dict[str, dict[str, dict]], rows: list[str]) -> dict[str, dict[str, float]]:
+    """Per row, over the sequences (each the mean over its seeds) of ATE SE(3) in metres: mean,
+    median, worst, and on how many sequences the row has the lowest mean ATE of ``rows``."""
+    key = "keyframes/ate_se3_rmse_m"
+    ate = {row: np.array([results[s][row]["stats"][key]["mean"] for s in results]) for row in rows}
+    best = np.argmin(np.stack([ate[r] for r in rows]), axis=0)
+    return {row: {"mean": float(v.mean()), "median": float(np.median(v)), "max": float(v.max()),
+                  "lowest_on": int(np.sum(best == i)), "sequences": len(v)} for i, (row, v) in enumerate(ate.items())}
+
+
+def summary_table(summ: dict[str, dict[str, float]]) -> str:
+    """Markdown of ``summary``, in cm."""
+    n = next(iter(summ.values()))["sequences"] if summ else 0
+    head = (f"| row | mean ATE SE(3) over {n} sequences cm | median cm | worst cm | lowest on |\n"
+            "|---|---:|---:|---:|---:|\n")
+    return head + "".join(f"| {r} | {100 * v['mean']:.2f} | {100 * v['median']:.2f} | {100 * v['max']:.2f} | "
+                          f"{v['lowest_on']} of {v['sequences']} |\n" for r, v in summ.items())
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import data_gen as dg
@@ -62,6 +63,11 @@ def test_sequences_of_one_dataset_are_rows_of_their_own(tmp_path):
     res = json.loads((tmp_path / "out" / "vio_ablation.json").read_text())
     assert sorted(res) == ["vio_00000", "vio_00001"]
     assert [res[k]["KLT"]["sequence"] for k in sorted(res)] == seqs
+    ate = [res[k]["KLT"]["stats"]["keyframes/ate_se3_rmse_m"]["mean"] for k in sorted(res)]
+    assert ate[0] != ate[1]
+    md = (tmp_path / "out" / "vio_ablation.md").read_text()
+    assert (f"| KLT | {100 * np.mean(ate):.2f} | {100 * np.median(ate):.2f} | {100 * max(ate):.2f} | 2 of 2 |"
+            in md), md
     # Alone, a sequence is labelled by its dataset: seq_00001 would land in seq_00000's folder.
     assert vio_ablation.main(["--out", str(tmp_path / "one"), "--data", seqs[0], "--seeds", "0", "--only", "KLT"]) == 0
     with pytest.raises(ValueError, match="holds the results of .*seq_00000, not of .*seq_00001"):
@@ -136,3 +142,15 @@ def test_runner_rows_from_exported_weights(tmp_path):
     argv = ["--out", str(tmp_path / "out"), "--data", str(tmp_path), "--only", "R4", "--runner-weights", str(tmp_path)]
     with pytest.raises(SystemExit, match=r"R4: no exported refiner .*R4.msgpack is missing"):
         vio_ablation.main(argv)
+
+
+def test_summary_counts_the_lowest_row_per_sequence():
+    def rec(x):
+        return {"stats": {"keyframes/ate_se3_rmse_m": {"mean": x}}}
+
+    results = {"a": {"KLT": rec(0.02), "R6": rec(0.01)}, "b": {"KLT": rec(0.03), "R6": rec(0.05)},
+               "c": {"KLT": rec(0.04), "R6": rec(0.02)}}
+    summ = vio_ablation.summary(results, ["KLT", "R6"])
+    assert summ["KLT"] == {"mean": pytest.approx(0.03), "median": 0.03, "max": 0.04, "lowest_on": 1, "sequences": 3}
+    assert summ["R6"] == {"mean": pytest.approx(0.08 / 3), "median": 0.02, "max": 0.05, "lowest_on": 2, "sequences": 3}
+    assert "| R6 | 2.67 | 2.00 | 5.00 | 2 of 3 |" in vio_ablation.summary_table(summ)

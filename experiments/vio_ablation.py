@@ -13,7 +13,8 @@ Rows (front ends; every KLTNet row uses the shipped CoarseFlowNet):
   (``R6-lk`` is what ``Tracker.pretrained()`` runs);
 - ``R6mix`` / ``R6mix-lk``: R6 from the stage-2 campaign (``refiner_mix[_paper]``: 8,000 steps
   on ``train_mix``, ``experiments/campaigns/r6_mix``), paper / LK readout; ``R6mix-lkH``: its LK
-  readout with the Hessian W (``refiner_mix_hessian``);
+  readout with the Hessian W (``refiner_mix_hessian``), ``R6mix-lkW`` the same W with the learned
+  scale for the drop test (``refiner_mix_hessian_w``: the tracks of ``R6mix-lk``);
 - ``R6-lkH`` / ``R2-lkH``: the LK readout of those weights with W from the LK estimate's own
   information (``RefinerConfig.lk_weights="hessian"``) instead of the learned W / W = I;
   the tracker's drop test then reads the Hessian's scale too, so their tracks differ;
@@ -56,6 +57,7 @@ ROWS: dict[str, dict] = {
     "R6mix": dict(refiner="refiner_mix_paper"),
     "R6mix-lk": dict(refiner="refiner_mix"),
     "R6mix-lkH": dict(refiner="refiner_mix_hessian"),
+    "R6mix-lkW": dict(refiner="refiner_mix_hessian_w"),
     "R6-lkH": dict(refiner="refiner_hessian"),
     "R2-lkH": dict(refiner="refiner_fixed_hessian"),
     "R6-lkW": dict(refiner="refiner_hessian_w"),

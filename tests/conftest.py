@@ -6,6 +6,7 @@ import atexit
 import os
 import shutil
 import tempfile
+from pathlib import Path
 
 # Keep the suite from oversubscribing the two cores when XLA and OpenCV both spawn threads.
 os.environ.setdefault("OMP_NUM_THREADS", "2")
@@ -28,16 +29,23 @@ if os.environ.get("KLTNET_TESTS_JAX_CACHE", "on") != "off":
         os.environ[_k] = _v
 else:
     os.environ["KLTNET_JAX_CACHE_DIR"] = "off"
-# Compilation is most of this suite's time on a small CPU, and LLVM's optimisation of XLA:CPU's
-# code is most of compilation: level 0 halves a stage-2 training step's compile time (measured
-# 21 -> 12 s).  Results differ from the default level only by float rounding (operation order,
-# fused multiply-adds; no fast-math at either level), which tolerances built on outside oracles
-# absorb; a chaotic overfit amplifies it (tests/train/test_precision.py says how much).  What
-# ships runs at XLA's default level, and the benchmarks (``kltnet bench``) measure that, never the
-# tests.  KLTNET_TESTS_XLA_OPT=default runs the whole suite at the default level.
-TEST_XLA_FLAGS = "" if os.environ.get("KLTNET_TESTS_XLA_OPT") == "default" else "--xla_backend_optimization_level=0"
-if TEST_XLA_FLAGS and TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
+# Compilation is most of this suite's time on a small CPU (measured: 38% of the in-process test
+# time, tracing and lowering another 22%), and code generation is most of compilation.  Two
+# XLA:CPU settings make it cheaper: LLVM's optimisation at level 0 (a stage-2 training step's
+# compile 21 -> 12 s), and the older loop emitters instead of XLA:CPU's MLIR fusion emitters
+# (``--xla_cpu_use_fusion_emitters=false``; the tiny flow net's training step 12.3 -> 6.2 s at
+# level 0, the same loss to all printed digits; at the default level it saves nothing and its
+# programs run no faster, so only the tests use it).  Results differ from the shipped settings
+# only by float rounding (operation order, fused multiply-adds; no fast-math either way), which
+# tolerances built on outside oracles absorb; a chaotic overfit amplifies it
+# (tests/train/test_precision.py says how much).  What ships runs at XLA's defaults, and the
+# benchmarks (``kltnet bench``) measure that, never the tests.  KLTNET_TESTS_XLA_OPT=default runs
+# the whole suite at XLA's defaults.
+TEST_XLA_FLAGS = ([] if os.environ.get("KLTNET_TESTS_XLA_OPT") == "default" else
+                  ["--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"])
+for _flag in TEST_XLA_FLAGS:
+    if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_flag}".strip()
 
 import jax
 import numpy as np
@@ -93,3 +101,41 @@ def smoke_ablation(tmp_path_factory):
     out = tmp_path_factory.mktemp("ablation_smoke")
     assert run.main(["--preset", "smoke", "--out", str(out)]) == 0
     return out
+
+
+# Where the suite's time goes (opt-in): KLTNET_TESTS_COMPILE_PROFILE=DIR writes, per pytest
+# process, DIR/<worker>.json with each test's seconds of tracing, lowering and XLA compilation
+# (cache loads counted apart) besides its wall time.  Subprocesses a test starts are not seen.
+_PROFILE_DIR = os.environ.get("KLTNET_TESTS_COMPILE_PROFILE")
+if _PROFILE_DIR:
+    import json
+    import time
+
+    _EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace_s",
+               "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
+               "/jax/core/compile/backend_compile_duration": "compile_or_load_s",
+               "/jax/compilation_cache/cache_retrieval_time_sec": "load_s"}
+    _profile: dict[str, dict[str, float]] = {}
+    _current = {"test": "(collection)"}
+
+    def _on_duration(event: str, duration: float, **_):
+        if (name := _EVENTS.get(event)) is not None:
+            row = _profile.setdefault(_current["test"], {})
+            row[name] = row.get(name, 0.0) + duration
+            row[name[:-2] + "_n"] = row.get(name[:-2] + "_n", 0) + 1
+
+    jax.monitoring.register_event_duration_secs_listener(_on_duration)
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_protocol(item, nextitem):
+        _current["test"] = item.nodeid
+        t0 = time.perf_counter()
+        yield
+        _profile.setdefault(item.nodeid, {})["wall_s"] = time.perf_counter() - t0
+        _current["test"] = "(between tests)"
+
+    def pytest_sessionfinish(session):
+        out = Path(_PROFILE_DIR)
+        out.mkdir(parents=True, exist_ok=True)
+        worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+        (out / f"{worker}.json").write_text(json.dumps(_profile, indent=1) + "\n")

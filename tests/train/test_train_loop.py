@@ -203,7 +203,15 @@ def test_non_finite_stops_without_saving(tiny, optim, loop, tmp_path, where):
         assert ck.all_steps() == [4]
     ref = _run(tiny, tmp_path / "ref", optim, loop)
     del ref
-    _assert_trees_equal(load_params(tmp_path), load_params(tmp_path / "ref", step=4))
+    if where == "loss":
+        _assert_trees_equal(load_params(tmp_path), load_params(tmp_path / "ref", step=4))
+    else:
+        # The reference trains the loss without the extra (zero) term: another program, which XLA
+        # may round differently in the last bit (seen: 1 ulp with the tests' XLA flags).  The
+        # checkpoint of any other step would differ by ~lr, far beyond this tolerance.
+        ref4 = load_params(tmp_path / "ref", step=4)
+        for x, y in zip(jax.tree.leaves(load_params(tmp_path)), jax.tree.leaves(ref4)):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=0)
     assert [r["step"] for r in read_metrics(tmp_path)] == list(range(1, 7))
 
 

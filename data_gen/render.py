@@ -142,7 +142,11 @@ def _shade(forms, tex, n_active, w_near, table, offsets, u, v, step, size, level
     return jnp.where(hit[..., None], rgb * jnp.take(tex[:, 5], q)[..., None], 0.0)
 
 
-@functools.partial(jax.jit, static_argnames=("height", "width", "ss", "size", "levels"))
+# Compute-bound: compiled at XLA:CPU's full backend optimisation (its default, 3) whatever the
+# process-wide XLA_FLAGS say.  At level 0, which the test suite sets for its many
+# compile-bound programs, a 30-frame 320x240 sequence took 31 s to render instead of 6 s.
+@functools.partial(jax.jit, static_argnames=("height", "width", "ss", "size", "levels"),
+                   compiler_options={"xla_backend_optimization_level": 3})
 def _render(forms, tex, n_active, w_near, table, offsets, *, height, width, ss, size, levels):
     uc = jnp.arange(width, dtype=jnp.float32)[None]
     vc = jnp.arange(height, dtype=jnp.float32)[:, None]

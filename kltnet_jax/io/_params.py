@@ -45,6 +45,15 @@ def metadata_path(path: str | os.PathLike) -> Path:
     return Path(path).with_suffix(".json")
 
 
+def _write_sidecar(path: Path | str | os.PathLike, meta: Mapping[str, Any]) -> Path:
+    """The JSON sidecar of weights ``path``, written to a temporary name first."""
+    side = metadata_path(path)
+    tmp = side.with_name(side.name + ".tmp")
+    tmp.write_text(json.dumps(jsonable(meta), indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, side)
+    return side
+
+
 def save_params(path: str | os.PathLike, params, metadata: Mapping[str, Any] | None = None) -> Path:
     """Export ``params`` to one msgpack file plus a JSON sidecar; returns the sidecar's path.
 
@@ -68,23 +77,14 @@ def save_params(path: str | os.PathLike, params, metadata: Mapping[str, Any] | N
         "machine": machine_info(),
         **dict(metadata or {}),
     }
-    side = metadata_path(path)
-    tmp = side.with_name(side.name + ".tmp")
-    tmp.write_text(json.dumps(jsonable(meta), indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, side)
-    return side
+    return _write_sidecar(path, meta)
 
 
 def update_params_metadata(path: str | os.PathLike, fields: Mapping[str, Any]) -> Path:
     """Add or replace ``fields`` in the JSON sidecar of exported weights (numbers measured on them
     after the export, e.g. a calibrated gain); the weights file and its SHA-256 stay as they are.
     Written to a temporary name first, like ``save_params``."""
-    side = metadata_path(path)
-    meta = {**read_params_metadata(path), **dict(fields)}
-    tmp = side.with_name(side.name + ".tmp")
-    tmp.write_text(json.dumps(jsonable(meta), indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, side)
-    return side
+    return _write_sidecar(path, {**read_params_metadata(path), **dict(fields)})
 
 
 def read_params_metadata(path: str | os.PathLike) -> dict[str, Any]:

@@ -1,5 +1,7 @@
 from ._refiner import RefinerConfig as RefinerConfig
 from ._refiner import RefinerOutput as RefinerOutput
+from ._refiner import ReferencePatch as ReferencePatch
+from ._refiner import reference_patch as reference_patch
 from ._refiner import TriPatchRefiner as TriPatchRefiner
 from ._refiner import init_refiner as init_refiner
 from ._coarse_flow import CoarseFlowConfig as CoarseFlowConfig

@@ -152,6 +152,35 @@ class RefinerOutput(NamedTuple):
     """s = (1 + |s~|)^sign(s~); 1 when ``weights="none"``.  The tracker thresholds s / median(s)."""
 
 
+class ReferencePatch(NamedTuple):
+    """X0 with its FeatEnc features.  X0 is fixed for a track's whole life, so its features can be
+    computed once (:func:`reference_patch`) instead of at every frame; :class:`TriPatchRefiner`
+    takes either this or the bare patch as ``x0``, with the same result."""
+
+    patch: Float[Array, "*batch r r"]
+    feats: Float[Array, "*batch n n C"] | None
+    """FeatEnc(normalise(X0)); ``None`` for refiners that do not correlate against X0."""
+
+
+def reference_patch(model: nn.Module, params, x0: Float[Array, "*batch r r"]) -> ReferencePatch:
+    """``x0`` with its FeatEnc features under ``params`` (the full variables of ``model``), for
+    every call of the refiner on the same tracks (a stage-2 clip, a track's life in the tracker).
+
+    Differentiable in ``params``.  For a two-patch refiner, or a model that is not a
+    :class:`TriPatchRefiner`, the features are ``None`` and the refiner works as with the bare
+    patch."""
+    cfg = getattr(model, "config", None)
+    if not isinstance(model, TriPatchRefiner) or cfg.patches != "triplet":
+        return ReferencePatch(x0, None)
+    r = cfg.patch_size
+    if x0.shape[-2:] != (r, r):
+        raise ValueError(f"reference_patch: x0 must be (*batch, {r}, {r}), got {x0.shape}")
+    flat = normalise_patch(x0.reshape((-1, r, r)), cfg.norm_eps)[..., None]
+    stack = _ConvStack(cfg.feat_channels, conv_grad=cfg.conv_grad)
+    feats = stack.apply({"params": params["params"]["FeatEnc"]}, flat)
+    return ReferencePatch(x0, feats.reshape(x0.shape[:-2] + feats.shape[1:]))
+
+
 def patch_contrast(x: Float[Array, "*batch r r"], eps: float) -> Float[Array, "*batch"]:
     """``sqrt(var(x) + eps^2)``: the patch's standard deviation, floored smoothly at ``eps`` so the
     value and its gradient stay finite on a flat patch (plain ``std`` has an infinite slope at 0)."""
@@ -271,7 +300,9 @@ class TriPatchRefiner(nn.Module):
     ``apply(params, x0, x_prev, x_cur, f_coarse, f_prev)`` with patches ``(*batch, r, r)`` float32
     in [0, 1] (as cut by :func:`kltnet_jax.ops.extract_patches`) and flows ``(*batch, 2)`` in
     full-resolution pixels: ``f_coarse`` is CoarseFlowNet's sparse flow at p_{j-1}, ``f_prev`` is
-    ``p_{j-1} - p_{j-2}``.  ``*batch`` is ``()`` for one track or ``(B,)`` for B tracks.
+    ``p_{j-1} - p_{j-2}``.  ``*batch`` is ``()`` for one track or ``(B,)`` for B tracks.  ``x0``
+    may be a :class:`ReferencePatch` (X0 with its features from :func:`reference_patch`), which
+    saves a third of FeatEnc when the same tracks are refined again.
     """
 
     config: RefinerConfig = RefinerConfig()
@@ -279,7 +310,7 @@ class TriPatchRefiner(nn.Module):
     @nn.compact
     def __call__(
         self,
-        x0: Float[Array, "*batch r r"],
+        x0: Float[Array, "*batch r r"] | ReferencePatch,
         x_prev: Float[Array, "*batch r r"],
         x_cur: Float[Array, "*batch r r"],
         f_coarse: Float[Array, "*batch 2"],
@@ -287,6 +318,9 @@ class TriPatchRefiner(nn.Module):
     ) -> RefinerOutput:
         cfg = self.config
         r = cfg.patch_size
+        f0_given = None
+        if isinstance(x0, ReferencePatch):
+            x0, f0_given = x0
         batch = x_cur.shape[:-2]
         if x_cur.shape[-2:] != (r, r) or x0.shape != x_cur.shape or x_prev.shape != x_cur.shape:
             raise ValueError(
@@ -304,11 +338,20 @@ class TriPatchRefiner(nn.Module):
         B = x_cur.shape[0]
 
         # FeatEnc is shared: one pass over the stacked patches (one conv call, better batching).
-        stack = (x0, x_prev, x_cur) if cfg.patches == "triplet" else (x_prev, x_cur)
+        # X0's features may come precomputed (ReferencePatch): X0 is fixed for the track.
+        given = f0_given is not None and cfg.patches == "triplet"
+        stack = (x0, x_prev, x_cur) if cfg.patches == "triplet" and not given else (x_prev, x_cur)
         xs = normalise_patch(jnp.concatenate(stack, axis=0), cfg.norm_eps)[..., None]
         feats = _ConvStack(cfg.feat_channels, conv_grad=cfg.conv_grad, name="FeatEnc")(xs)
         feats = jnp.split(feats, len(stack), axis=0)
-        if cfg.patches == "triplet":
+        if given:
+            f0 = f0_given.reshape((B,) + f0_given.shape[-3:])
+            if f0.shape[1:] != feats[0].shape[1:]:
+                raise ValueError(f"TriPatchRefiner: reference features must be (*batch, "
+                                 f"{', '.join(map(str, feats[0].shape[1:]))}), got {f0_given.shape}")
+            fp, fc = feats
+            pairs = ((f0, fp), (f0, fc))
+        elif cfg.patches == "triplet":
             f0, fp, fc = feats
             pairs = ((f0, fp), (f0, fc))
         else:

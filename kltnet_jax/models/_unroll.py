@@ -15,7 +15,7 @@ share it.
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -82,6 +82,7 @@ def refine_sequences(
     *,
     patch_size: int = 31,
     flow_scale: int = 4,
+    reference: Callable[[Float[Array, "B P r r"]], Any] | None = None,
 ) -> Unrolled:
     """:func:`refine_sequence` for ``B`` sequences of one length at once; every field of the
     result is ``(B, N-1, P, ...)``.
@@ -90,6 +91,10 @@ def refine_sequences(
     sequences (vmapped) and calls ``refine`` once on all ``B * P`` tracks, instead of a vmap over
     sequences of per-sequence scans (whose batching rule transposes the frame tensors inside
     the loop and calls the refiner on ``P`` tracks at a time).
+
+    ``reference`` maps the X0 patches to what ``refine`` receives as ``x0`` at every step, once
+    before the scan: e.g. ``lambda x0: reference_patch(model, params, x0)``, so X0's features are
+    computed once per track instead of once per frame (the same result).
     """
     if frames.ndim != 4:
         raise ValueError(f"refine_sequences: frames must be (B, N, H, W) grayscale, got {frames.shape}")
@@ -100,6 +105,8 @@ def refine_sequences(
             f"got {flows_quarter.shape} and {points0.shape}"
         )
     x0, _ = jax.vmap(lambda img, p: extract_patches(img, p, patch_size))(frames[:, 0], points0)
+    if reference is not None:
+        x0 = reference(x0)
 
     # The scan runs over frame indices and slices each step's images out of the batch: scanning
     # over time-major copies of the frames made XLA:CPU transpose and copy every frame of the
@@ -118,7 +125,7 @@ def refine_sequences(
 
 def refine_step(
     refine: RefineFn,
-    x0: Float[Array, "B P r r"],
+    x0: Float[Array, "B P r r"] | Any,
     p_prev: Float[Array, "B P 2"],
     p_prevprev: Float[Array, "B P 2"],
     img_prev: Float[Array, "B H W"],
@@ -134,7 +141,9 @@ def refine_step(
     The only implementation of the step: the ``lax.scan`` of :func:`refine_sequences` (stage-2
     training, offline evaluation) and the tracker's per-frame step (online and offline) both call
     it, so they cannot drift apart.  ``p_prev`` is detached; ``refine`` is called once on all
-    ``B * P`` tracks.
+    ``B * P`` tracks.  ``x0`` is the X0 patches or any pytree of ``(B, P, ...)`` arrays standing
+    for them (a :class:`~kltnet_jax.models.ReferencePatch`); ``refine`` gets it flattened to
+    ``(B * P, ...)``.
     """
     B, P = p_prev.shape[:2]
     cut = jax.vmap(lambda img, p: extract_patches(img, p, patch_size))
@@ -145,7 +154,7 @@ def refine_step(
     p_coarse = p_prev + f_coarse
     x_prev, ok_prev = cut(img_prev, p_prev)
     x_cur, ok_cur = cut(img_cur, p_coarse)
-    out = refine(flat(x0), flat(x_prev), flat(x_cur), flat(f_coarse), flat(p_prev - p_prevprev))
+    out = refine(jax.tree.map(flat, x0), flat(x_prev), flat(x_cur), flat(f_coarse), flat(p_prev - p_prevprev))
     out = jax.tree.map(lambda a: a.reshape((B, P) + a.shape[1:]), out)
     p = p_coarse + out.offset
     H, W = img_cur.shape[-2:]

@@ -23,6 +23,7 @@ sampled does).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from pathlib import Path
 from typing import Literal
@@ -33,7 +34,9 @@ import numpy as np
 
 from kltnet_jax import geometry, losses
 from kltnet_jax.io import cached_array
-from kltnet_jax.models import RefinerConfig, TriPatchRefiner, Unrolled, init_refiner, refine_sequence, refine_sequences
+from kltnet_jax.models import (
+    RefinerConfig, TriPatchRefiner, Unrolled, init_refiner, reference_patch, refine_sequence, refine_sequences,
+)
 from kltnet_jax.ops import to_gray
 from kltnet_jax.train._config import LoopConfig, OptimConfig
 from kltnet_jax.train._loop import fit
@@ -194,8 +197,10 @@ def make_loss_fn(model: TriPatchRefiner, cfg: RefinerTrainConfig):
     def loss_fn(params, batch, key):
         del key
         apply = mixed_apply(model.apply, cfg.compute_dtype)
+        # X0's features once per track, not once per frame (same maths, a third of FeatEnc saved).
+        reference = mixed_apply(functools.partial(reference_patch, model), cfg.compute_dtype)
         u = refine_sequences(lambda *a: apply(params, *a), batch["frames"], batch["flows"], batch["gt"][:, 0],
-                             patch_size=cfg.refiner.patch_size)
+                             patch_size=cfg.refiner.patch_size, reference=lambda x0: reference(params, x0))
         loss, aux = jax.vmap(lambda uu, b: unrolled_loss(uu, b, cfg))(u, batch)
         return loss.mean(), jax.tree.map(jnp.mean, aux)
 

@@ -418,3 +418,48 @@ def test_hessian_weights_have_finite_gradients_where_h_is_isotropic():
 
     for g in jax.grad(total, argnums=(0, 1))(H, cost):
         assert np.all(np.isfinite(np.asarray(g))), g
+
+
+@pytest.mark.parametrize("lk", [0, 3])
+def test_reference_patch_gives_the_same_outputs_and_gradients(rng, lk):
+    """X0's features computed once (``reference_patch``) and passed in give what the refiner
+    computes from the bare patch: values and parameter gradients, to float32 rounding."""
+    from kltnet_jax.models import ReferencePatch, reference_patch
+
+    model, params, _ = _model("triplet", "anisotropic")
+    model = model.clone(config=dataclasses.replace(model.config, lk_iterations=lk))
+    args = _inputs(rng, batch=(2, 3))
+
+    def loss(p, reference):
+        x0 = reference_patch(model, p, args[0]) if reference else args[0]
+        out = model.apply(p, x0, *args[1:])
+        return jnp.sum(out.offset**2) + jnp.sum(out.W), out
+
+    (la, oa), ga = jax.jit(jax.value_and_grad(lambda p: loss(p, False), has_aux=True))(params)
+    (lb, ob), gb = jax.jit(jax.value_and_grad(lambda p: loss(p, True), has_aux=True))(params)
+    ref = reference_patch(model, params, args[0])
+    assert isinstance(ref, ReferencePatch) and ref.feats.shape[:2] == (2, 3)
+    for a, b in zip(oa, ob):
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(lb, la, rtol=1e-6)
+    assert float(jnp.abs(ga["params"]["FeatEnc"]["conv1"]["kernel"]).max()) > 0
+    for a, b in zip(jax.tree.leaves(ga), jax.tree.leaves(gb)):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6 * float(jnp.abs(a).max()) + 1e-9)
+
+
+def test_reference_features_are_used_and_checked(rng):
+    """The features passed in are what the refiner correlates against (other features change the
+    output), a wrong feature shape is refused, and a two-patch refiner gets no features."""
+    from kltnet_jax.models import ReferencePatch, reference_patch
+
+    model, params, apply = _model("triplet", "anisotropic")
+    args = _inputs(rng)
+    ref = reference_patch(model, params, args[0])
+    other = ReferencePatch(ref.patch, ref.feats[::-1])
+    assert not np.allclose(apply(params, other, *args[1:]).offset, apply(params, ref, *args[1:]).offset)
+    with pytest.raises(ValueError, match="reference features"):
+        apply(params, ReferencePatch(ref.patch, ref.feats[..., :3]), *args[1:])
+    two, two_params, _ = _model("two", "anisotropic")
+    assert reference_patch(two, two_params, args[0]).feats is None
+    with pytest.raises(ValueError, match="x0 must be"):
+        reference_patch(model, params, args[0][:, :5])

@@ -69,3 +69,25 @@ def test_bad_shapes(rng, refiner):
     frames, flows, p0 = _inputs(rng)
     with pytest.raises(ValueError, match="N-1"):
         refine_sequence(lambda *a: model.apply(params, *a), frames, flows[:-1], p0)
+
+
+def test_reference_hook_gives_the_same_recurrence_and_gradients(rng, refiner):
+    """``refine_sequences(reference=...)`` (X0's features once per track) gives the same positions,
+    weights and parameter gradients as the refiner recomputing them at every frame."""
+    from kltnet_jax.models import reference_patch, refine_sequences
+
+    model, params = refiner
+    frames, flows, p0 = _inputs(rng)
+
+    def run(p, hoist):
+        u = refine_sequences(lambda *a: model.apply(p, *a), frames[None], flows[None], p0[None],
+                             reference=(lambda x0: reference_patch(model, p, x0)) if hoist else None)
+        return jnp.sum(u.positions) + jnp.sum(u.W), u
+
+    (la, ua), ga = jax.jit(jax.value_and_grad(lambda p: run(p, False), has_aux=True))(params)
+    (lb, ub), gb = jax.jit(jax.value_and_grad(lambda p: run(p, True), has_aux=True))(params)
+    np.testing.assert_allclose(ub.positions, ua.positions, atol=1e-4)
+    np.testing.assert_allclose(ub.W, ua.W, rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(ub.patch_valid, ua.patch_valid)
+    for a, b in zip(jax.tree.leaves(ga), jax.tree.leaves(gb)):
+        np.testing.assert_allclose(b, a, rtol=1e-3, atol=1e-5 * float(jnp.abs(a).max()) + 1e-9)

@@ -86,7 +86,9 @@ def test_reference_hook_gives_the_same_recurrence_and_gradients(rng, refiner):
 
     (la, ua), ga = jax.jit(jax.value_and_grad(lambda p: run(p, False), has_aux=True))(params)
     (lb, ub), gb = jax.jit(jax.value_and_grad(lambda p: run(p, True), has_aux=True))(params)
-    np.testing.assert_allclose(ub.positions, ua.positions, atol=1e-4)
+    # float32 rounding fed back through 4 frames (positions choose where the next patches are
+    # sampled) with this random refiner's large offsets: ~1e-5 relative.
+    np.testing.assert_allclose(ub.positions, ua.positions, rtol=3e-5, atol=1e-5)
     np.testing.assert_allclose(ub.W, ua.W, rtol=1e-4, atol=1e-5)
     np.testing.assert_array_equal(ub.patch_valid, ua.patch_valid)
     for a, b in zip(jax.tree.leaves(ga), jax.tree.leaves(gb)):

@@ -29,7 +29,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from kltnet_jax.geometry import isotropic_weight_matrix, weight_matrix, weight_scale
-from kltnet_jax.ops import LKResult, conv2d_valid, lk_align_batch
+from kltnet_jax.ops import LKResult, conv2d_valid, conv2d_valid_1ch, lk_align_batch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,7 +136,9 @@ class RefinerConfig:
     differentiated: ``canonical`` (``kltnet_jax.ops.conv2d_valid``: gradients written as plain
     NHWC/HWIO convolutions, which XLA:CPU keeps on its fast kernel inside ``lax.scan``) or ``xla``
     (``lax.conv_general_dilated`` with JAX's own transpose rules, what ``flax.linen.Conv`` does).
-    Same parameters, same values."""
+    ``canonical`` also recomputes the conv stacks and the correlation in the backward pass instead
+    of storing them (``_recomputed``), so ``xla`` is the original program throughout, kept for
+    comparison (``kltnet bench training``).  Same parameters, same values."""
 
 
 class RefinerOutput(NamedTuple):
@@ -229,37 +231,38 @@ def cost_volume(
     return vol.reshape(B, n, n, index.shape[-1])
 
 
-def _recomputed(target):
+def _recomputed(target, cfg: RefinerConfig):
     """``target`` (a Module class, or a function of a module) recomputed in the backward pass
     instead of stored: the conv stacks' and the correlation's intermediates are cheap to
     recompute and large to keep.  Inside stage 2's ``lax.scan`` every stored intermediate is a
     stacked residual (N-1 frames x tracks) that XLA:CPU zero-fills and writes once per step; this
     halves the step's temporaries (173 -> 81 MB) and takes ~10% off it.  Forward values and
     parameters are unchanged.  ``prevent_cse=False``: the scan already keeps XLA from merging the
-    recomputation into the forward pass (JAX's advice for checkpoints inside scans)."""
-    return nn.remat(target, prevent_cse=False)
+    recomputation into the forward pass (JAX's advice for checkpoints inside scans).  Only with
+    ``conv_grad="canonical"``: ``"xla"`` stays the original program."""
+    return nn.remat(target, prevent_cse=False) if cfg.conv_grad == "canonical" else target
 
 
 class _StemConv(nn.Module):
-    """3x3 stride-2 VALID convolution of a one-channel image, as nine shifted multiply-adds.
+    """3x3 stride-2 VALID convolution of a one-channel image, as nine shifted multiply-adds
+    (:func:`kltnet_jax.ops.conv2d_valid_1ch`).
 
     Same parameters and result as ``nn.Conv(features, (3, 3), strides=2, padding="VALID")``; XLA's
     CPU convolution is several times slower than this when there is a single input channel.
+    ``grad="canonical"`` takes the kernel gradient as one matmul, ``"xla"`` as JAX's derivative of
+    the multiply-adds (the original program).
     """
 
     features: int
+    grad: str = "canonical"
 
     @nn.compact
     def __call__(self, x: Float[Array, "N h w 1"]) -> Float[Array, "N h2 w2 C"]:
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, 1, self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
-        ho, wo = (x.shape[1] - 3) // 2 + 1, (x.shape[2] - 3) // 2 + 1
-        out = jnp.broadcast_to(bias, x.shape[:1] + (ho, wo, self.features))
-        for i in range(3):
-            for j in range(3):
-                tap = x[:, i : i + 2 * ho - 1 : 2, j : j + 2 * wo - 1 : 2, :]
-                out = out + tap * kernel[i, j, 0][None, None, None, :]
-        return out
+        if self.grad not in ("canonical", "xla"):
+            raise ValueError(f"conv_grad must be 'canonical' or 'xla', got {self.grad!r}")
+        return conv2d_valid_1ch(x, kernel, bias, 2, "matmul" if self.grad == "canonical" else "autodiff")
 
 
 class _StridedConv(nn.Module):
@@ -297,7 +300,7 @@ class _ConvStack(nn.Module):
     def __call__(self, x):
         for i, c in enumerate(self.channels):
             if i == 0:
-                x = _StemConv(c, name="conv0")(x)
+                x = _StemConv(c, self.conv_grad, name="conv0")(x)
             else:
                 x = _StridedConv(c, 2, self.conv_grad, name=f"conv{i}")(x)
             if i + 1 < len(self.channels) or self.final_relu:
@@ -353,7 +356,7 @@ class TriPatchRefiner(nn.Module):
         given = f0_given is not None and cfg.patches == "triplet"
         stack = (x0, x_prev, x_cur) if cfg.patches == "triplet" and not given else (x_prev, x_cur)
         xs = normalise_patch(jnp.concatenate(stack, axis=0), cfg.norm_eps)[..., None]
-        feats = _recomputed(_ConvStack)(cfg.feat_channels, conv_grad=cfg.conv_grad, name="FeatEnc")(xs)
+        feats = _recomputed(_ConvStack, cfg)(cfg.feat_channels, conv_grad=cfg.conv_grad, name="FeatEnc")(xs)
         feats = jnp.split(feats, len(stack), axis=0)
         if given:
             f0 = f0_given.reshape((B,) + f0_given.shape[-3:])
@@ -375,14 +378,14 @@ class TriPatchRefiner(nn.Module):
         # CorrEnc: a 1x1 conv (Dense on the last axis) mixes the displacements of each reference
         # cell, then a stride-2 conv pools the 7x7 reference grid (where in the patch the evidence
         # comes from still matters: the flatten keeps the 3x3 layout).
-        h = _recomputed(corr_mix)(self, pairs)
+        h = _recomputed(corr_mix, cfg)(self, pairs)
         h = nn.relu(_StridedConv(cfg.corr_channels, 2, cfg.conv_grad, name="CorrEnc_pool")(h))
         z_corr = nn.relu(nn.Dense(cfg.z_corr, name="CorrEnc_out")(h.reshape(B, -1)))
 
         # CxtEnc sees X_j normalised, plus its log contrast: texture strength is what tells the
         # confidence head whether the patch can be localised at all.
         xc = normalise_patch(x_cur, cfg.norm_eps)[..., None]
-        c = _recomputed(_ConvStack)(cfg.cxt_channels, final_relu=True, conv_grad=cfg.conv_grad, name="CxtEnc")(xc)
+        c = _recomputed(_ConvStack, cfg)(cfg.cxt_channels, final_relu=True, conv_grad=cfg.conv_grad, name="CxtEnc")(xc)
         log_std = jnp.log(patch_contrast(x_cur, cfg.norm_eps))[:, None]
         z_cxt = nn.relu(
             nn.Dense(cfg.z_cxt, name="CxtEnc_out")(jnp.concatenate([c.reshape(B, -1), log_std], -1))

@@ -15,3 +15,4 @@ from ._lk import lk_align as lk_align
 from ._lk import lk_align_batch as lk_align_batch
 from ._lk import shifted_window as shifted_window
 from ._conv import conv2d_valid as conv2d_valid
+from ._conv import conv2d_valid_1ch as conv2d_valid_1ch

@@ -98,3 +98,77 @@ def _bwd(stride, res, g):
 
 
 conv2d_valid.defvjp(_fwd, _bwd)
+
+
+# ---------------------------------------------------------------------------------------------
+# Strided VALID convolution of a one-channel image as k*k shifted multiply-adds.
+#
+# XLA:CPU's convolution is several times slower than the shifted multiply-adds when there is a
+# single input channel (the refiner's stem), but autodiff of the multiply-adds gives the kernel
+# gradient as k*k separate multiply-and-reduce loops over the whole batch, which were a fifth of a
+# stage-2 training step.  Here the kernel gradient is one matmul of the stacked taps with the
+# output gradient; the forward is the same expression as before, so values are unchanged.
+
+
+def _taps(x, kh, kw, stride, ho, wo):
+    return [x[:, i : i + stride * (ho - 1) + 1 : stride, j : j + stride * (wo - 1) + 1 : stride, :]
+            for i in range(kh) for j in range(kw)]
+
+
+def _out_size(x, w, stride):
+    return (x.shape[1] - w.shape[0]) // stride + 1, (x.shape[2] - w.shape[1]) // stride + 1
+
+
+def _shifted_sum(x, w, b, stride):
+    kh, kw = w.shape[0], w.shape[1]
+    ho, wo = _out_size(x, w, stride)
+    out = jnp.broadcast_to(b, x.shape[:1] + (ho, wo, w.shape[3]))
+    for t, tap in enumerate(_taps(x, kh, kw, stride, ho, wo)):
+        out = out + tap * w[t // kw, t % kw, 0][None, None, None, :]
+    return out
+
+
+def conv2d_valid_1ch(
+    x: Float[Array, "N H W 1"], w: Float[Array, "kh kw 1 Co"], b: Float[Array, " Co"], stride: int,
+    grad: str = "matmul",
+) -> Float[Array, "N h w Co"]:
+    """``lax.conv_general_dilated(x, w, stride, "VALID") + b`` for a one-channel ``x`` (NHWC/HWIO),
+    computed as ``kh * kw`` shifted multiply-adds.  ``grad="matmul"``: the kernel gradient is one
+    matmul of the stacked taps with the output gradient (see above); ``"autodiff"``: JAX's
+    derivative of the multiply-adds (the original program)."""
+    if x.shape[-1] != 1 or w.shape[2] != 1:
+        raise ValueError(f"conv2d_valid_1ch: one input channel only, got x {x.shape}, w {w.shape}")
+    if grad == "autodiff":
+        return _shifted_sum(x, w, b, stride)
+    if grad != "matmul":
+        raise ValueError(f"conv2d_valid_1ch: grad must be 'matmul' or 'autodiff', got {grad!r}")
+    return _conv1ch(x, w, b, stride)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _conv1ch(x, w, b, stride):
+    return _shifted_sum(x, w, b, stride)
+
+
+def _conv1ch_fwd(x, w, b, stride):
+    return _shifted_sum(x, w, b, stride), (x, w)
+
+
+def _conv1ch_bwd(stride, res, g):
+    x, w = res
+    kh, kw, _, co = w.shape
+    ho, wo = _out_size(x, w, stride)
+    taps = jnp.concatenate(_taps(x, kh, kw, stride, ho, wo), axis=-1)  # (N, ho, wo, kh*kw)
+    dw = jnp.einsum("nyxt,nyxc->tc", taps, g).reshape(kh, kw, 1, co)
+    db = jnp.sum(g, axis=(0, 1, 2))
+    # Input gradient (dropped by XLA when the input needs none, as for image patches): each tap's
+    # share of g scattered back to its strided positions.
+    gk = jnp.einsum("nyxc,tc->nyxt", g, w.reshape(kh * kw, co))
+    dx = jnp.zeros_like(x)
+    for t in range(kh * kw):
+        i, j = t // kw, t % kw
+        dx = dx.at[:, i : i + stride * (ho - 1) + 1 : stride, j : j + stride * (wo - 1) + 1 : stride, 0].add(gk[..., t])
+    return dx, dw, db
+
+
+_conv1ch.defvjp(_conv1ch_fwd, _conv1ch_bwd)

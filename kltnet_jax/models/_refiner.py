@@ -384,7 +384,7 @@ class TriPatchRefiner(nn.Module):
 
         # CxtEnc sees X_j normalised, plus its log contrast: texture strength is what tells the
         # confidence head whether the patch can be localised at all.
-        xc = normalise_patch(x_cur, cfg.norm_eps)[..., None]
+        xc = xs[-B:]  # normalise(X_j), already FeatEnc's last block
         c = _recomputed(_ConvStack, cfg)(cfg.cxt_channels, final_relu=True, conv_grad=cfg.conv_grad, name="CxtEnc")(xc)
         log_std = jnp.log(patch_contrast(x_cur, cfg.norm_eps))[:, None]
         z_cxt = nn.relu(

@@ -264,28 +264,33 @@ def test_unknown_lk_template_is_refused():
         bad.apply(params, x, x, x, f, f)
 
 
-def test_canonical_conv_gradients_equal_xla_transpose_rules(rng):
-    """conv_grad="canonical" (ops.conv2d_valid) vs "xla" (lax.conv_general_dilated's own
-    gradients), same parameters: equal values and parameter gradients, also through the
-    refine_sequence scan where XLA:CPU treats the two differently."""
+def test_canonical_conv_gradients_equal_xla_transpose_rules(rng, x64):
+    """conv_grad="canonical" (ops.conv2d_valid, the stem's matmul kernel gradient, recomputation
+    in the backward pass) vs "xla" (JAX's own derivatives of the original program), same
+    parameters: equal values and parameter gradients through the refine_sequence scan, where
+    XLA:CPU treats the two differently.  In float64: in float32 this recurrence amplifies
+    rounding (a position's floor can flip between two programs), so both float32 gradients
+    differ from the float64 ones by a few percent and from each other by as much."""
     from kltnet_jax.models import refine_sequence
 
     model, params, _ = _model("triplet", "anisotropic")
     xla = type(model)(RefinerConfig(conv_grad="xla"))
-    frames = jnp.asarray(rng.random((4, 64, 64)).astype(np.float32))
-    flows = jnp.asarray(rng.normal(0, 0.3, (3, 16, 16, 2)).astype(np.float32))
-    p0 = jnp.asarray(rng.uniform(20, 44, (6, 2)).astype(np.float32))
+    params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), params)
+    frames = jnp.asarray(rng.random((4, 64, 64)))
+    flows = jnp.asarray(rng.normal(0, 0.3, (3, 16, 16, 2)))
+    p0 = jnp.asarray(rng.uniform(20, 44, (6, 2)))
 
     def loss(m, p):
         u = refine_sequence(lambda *a: m.apply(p, *a), frames, flows, p0)
         return jnp.sum(u.positions ** 2) + jnp.sum(u.raw ** 2)
 
     (la, ga), (lb, gb) = (jax.jit(jax.value_and_grad(lambda p, m=m: loss(m, p)))(params) for m in (model, xla))
-    np.testing.assert_allclose(float(la), float(lb), rtol=1e-6)
+    assert ga["params"]["FeatEnc"]["conv0"]["kernel"].dtype == jnp.float64
+    np.testing.assert_allclose(float(la), float(lb), rtol=1e-12)
     for a, b in zip(jax.tree.leaves(ga), jax.tree.leaves(gb)):
-        # float32 sums in another order: agreement relative to the leaf's largest entry.
+        # Sums in another order: agreement relative to the leaf's largest entry.
         a, b = np.asarray(a), np.asarray(b)
-        assert np.abs(a - b).max() <= 1e-4 * np.abs(b).max() + 1e-7
+        assert np.abs(a - b).max() <= 1e-10 * np.abs(b).max() + 1e-12
 
 
 @pytest.mark.parametrize("shape", [(3, 15, 15, 16, 16), (2, 7, 7, 32, 32), (2, 8, 9, 3, 5)])

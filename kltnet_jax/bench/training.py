@@ -22,6 +22,7 @@ import functools
 import shutil
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import jax
@@ -61,28 +62,44 @@ def _allocator_peak() -> int | None:
     return None if not stats else stats.get("peak_bytes_in_use")
 
 
-def _time_step(loss_fn, params, optim, batch_np, repeats: int) -> tuple[float, int | None]:
-    """Median seconds of one jitted training step on a batch already on the devices."""
+def _prepare_step(loss_fn, params, optim, batch_np) -> tuple[Callable[[], float], int | None]:
+    """One jitted training step (fit's own cached step) compiled and warmed up on a batch already on
+    the devices: ``(run, peak)``, where ``run()`` takes one step and returns its seconds."""
     from kltnet_jax.train import TrainState, compiled_train_step, data_mesh, make_optimizer, replicate, shard_batch
 
     mesh = data_mesh()
-    step, _ = compiled_train_step(loss_fn, optim, True, mesh)  # fit's own cached step
+    step, _ = compiled_train_step(loss_fn, optim, True, mesh)
     params = jax.tree.map(jnp.array, params)  # a copy: the step donates its state
-    state = replicate(
+    box = [replicate(
         TrainState(jnp.asarray(0, jnp.int32), params, make_optimizer(optim).init(params), jax.random.key(0)), mesh
-    )
+    )]
     batch = shard_batch(batch_np, mesh)
-    peak = _peak_bytes(step.lower(state, batch).compile())
-    state, m = step(state, batch)  # compile + warm-up
-    jax.block_until_ready(m)
-    times = []
-    for _ in range(repeats):
+    peak = _peak_bytes(step.lower(box[0], batch).compile())
+
+    def run() -> float:
         t0 = time.perf_counter()
-        state, m = step(state, batch)
+        box[0], m = step(box[0], batch)
         jax.block_until_ready(m)
-        times.append(time.perf_counter() - t0)
-    times.sort()
-    return times[len(times) // 2], peak
+        return time.perf_counter() - t0
+
+    run()  # compile + warm-up
+    return run, peak
+
+
+def _time_interleaved(runs: dict[str, Callable[[], float]], repeats: int) -> dict[str, float]:
+    """Median seconds per step of each program, timed in rounds (one step of each per round), so a
+    slow spell of the shared machine falls on all of them alike and their ratios stay fair."""
+    times: dict[str, list[float]] = {k: [] for k in runs}
+    for _ in range(repeats):
+        for k, run in runs.items():
+            times[k].append(run())
+    return {k: sorted(v)[len(v) // 2] for k, v in times.items()}
+
+
+def _time_step(loss_fn, params, optim, batch_np, repeats: int) -> tuple[float, int | None]:
+    """Median seconds of one jitted training step on a batch already on the devices."""
+    run, peak = _prepare_step(loss_fn, params, optim, batch_np)
+    return _time_interleaved({"step": run}, repeats)["step"], peak
 
 
 def _mb(b: int | None) -> float:
@@ -147,33 +164,41 @@ def run(quick: bool = False) -> list[Row]:
         ms = {}
         steps = 3 if quick else 8
         optim = OptimConfig(total_steps=steps, warmup_steps=0)
-        losses = {}
+        losses, runs, peaks, notes = {}, {}, {}, {}
         for dtype in dtypes:
             cfg = dataclasses.replace(rcfg, compute_dtype=dtype)
             model, params = init_refiner(jax.random.key(0), cfg.model_config)
             losses[dtype] = refiner_loss(model, cfg)
-            t, peak = _time_step(losses[dtype], params, optim, batch, repeats)
-            name = f"stage2_step_ms_{dtype}"
-            ms[dtype] = name
-            rows.append(Row(SECTION, name, 1e3 * t, "ms", ratio_to=None if dtype == "float32" else ms["float32"],
-                            notes=f"{what}, {dev}"))
-            rows.append(Row(SECTION, f"stage2_tracks_per_s_{dtype}", n_tracks / t, "tracks/s",
-                            notes=f"{n_tracks * (rcfg.seq_len - 1) / t:.0f} observations/s"))
-            rows.append(Row(SECTION, f"stage2_step_memory_MB_{dtype}", _mb(peak), "MB",
-                            notes="XLA buffer assignment of the compiled step, per device"))
-
-        # The same float32 step on the earlier code paths, same run: the strided convolutions
-        # differentiated by JAX's own transpose rules (RefinerConfig.conv_grad="xla"), and that
-        # plus the vmap of per-sequence scans (unroll="per_sequence"): the program before either
-        # rewrite.
-        # Quick runs (tests, smoke) skip them: two more compilations of the slowest programs.
+            runs[dtype], peaks[dtype] = _prepare_step(losses[dtype], params, optim, batch)
+            notes[dtype] = f"{what}, {dev}"
+        # The same float32 step on the earlier code paths: the strided convolutions differentiated
+        # by JAX's own transpose rules (RefinerConfig.conv_grad="xla", which also stores what the
+        # current program recomputes), and that plus the vmap of per-sequence scans
+        # (unroll="per_sequence"): the program before any rewrite.  Quick runs (tests, smoke) skip
+        # them: two more compilations of the slowest programs.
         earlier = () if quick else (("xla_conv_grad", "xla", "batched"), ("original", "xla", "per_sequence"))
         for tag, conv_grad, unroll in earlier:
             cfg = dataclasses.replace(rcfg, unroll=unroll, refiner=dataclasses.replace(rcfg.refiner, conv_grad=conv_grad))
             model, params = init_refiner(jax.random.key(0), cfg.model_config)
-            t, _ = _time_step(refiner_loss(model, cfg), params, optim, batch, repeats)
+            runs[tag], _ = _prepare_step(refiner_loss(model, cfg), params, optim, batch)
+            notes[tag] = f"{what}, conv_grad={conv_grad}, unroll={unroll}"
+        # Every program compiled first, then timed in rounds: the machine's drift (+-25% within
+        # minutes on the shared VM) would otherwise land on one program and not the other.
+        sec = _time_interleaved(runs, repeats if quick else 7)
+        for dtype in dtypes:
+            t = sec[dtype]
+            name = f"stage2_step_ms_{dtype}"
+            ms[dtype] = name
+            rows.append(Row(SECTION, name, 1e3 * t, "ms", ratio_to=None if dtype == "float32" else ms["float32"],
+                            notes=notes[dtype] + ("" if quick else ", timed in rounds with the rows below")))
+            rows.append(Row(SECTION, f"stage2_tracks_per_s_{dtype}", n_tracks / t, "tracks/s",
+                            notes=f"{n_tracks * (rcfg.seq_len - 1) / t:.0f} observations/s"))
+            rows.append(Row(SECTION, f"stage2_step_memory_MB_{dtype}", _mb(peaks[dtype]), "MB",
+                            notes="XLA buffer assignment of the compiled step, per device"))
+        for tag, _, _ in earlier:
+            t = sec[tag]
             rows.append(Row(SECTION, f"stage2_step_ms_float32_{tag}", 1e3 * t, "ms", ratio_to=ms["float32"],
-                            notes=f"{what}, conv_grad={conv_grad}, unroll={unroll}"))
+                            notes=notes[tag]))
             rows.append(Row(SECTION, f"stage2_tracks_per_s_float32_{tag}", n_tracks / t, "tracks/s",
                             notes=f"{n_tracks * (rcfg.seq_len - 1) / t:.0f} observations/s"))
 

@@ -68,7 +68,7 @@ def _prepare_step(loss_fn, params, optim, batch_np) -> tuple[Callable[[], float]
     from kltnet_jax.train import TrainState, compiled_train_step, data_mesh, make_optimizer, replicate, shard_batch
 
     mesh = data_mesh()
-    step, _ = compiled_train_step(loss_fn, optim, True, mesh)
+    step, _ = compiled_train_step(loss_fn, optim, True, mesh)  # fit's own cached step (see the fit rows)
     params = jax.tree.map(jnp.array, params)  # a copy: the step donates its state
     box = [replicate(
         TrainState(jnp.asarray(0, jnp.int32), params, make_optimizer(optim).init(params), jax.random.key(0)), mesh

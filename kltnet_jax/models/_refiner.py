@@ -171,9 +171,9 @@ def reference_patch(model: nn.Module, params, x0: Float[Array, "*batch r r"]) ->
     Differentiable in ``params``.  For a two-patch refiner, or a model that is not a
     :class:`TriPatchRefiner`, the features are ``None`` and the refiner works as with the bare
     patch."""
-    cfg = getattr(model, "config", None)
-    if not isinstance(model, TriPatchRefiner) or cfg.patches != "triplet":
+    if not isinstance(model, TriPatchRefiner) or model.config.patches != "triplet":
         return ReferencePatch(x0, None)
+    cfg = model.config
     r = cfg.patch_size
     if x0.shape[-2:] != (r, r):
         raise ValueError(f"reference_patch: x0 must be (*batch, {r}, {r}), got {x0.shape}")
@@ -364,13 +364,12 @@ class TriPatchRefiner(nn.Module):
                 raise ValueError(f"TriPatchRefiner: reference features must be (*batch, "
                                  f"{', '.join(map(str, feats[0].shape[1:]))}), got {f0_given.shape}")
             fp, fc = feats
-            pairs = ((f0, fp), (f0, fc))
         elif cfg.patches == "triplet":
             f0, fp, fc = feats
-            pairs = ((f0, fp), (f0, fc))
         else:
             fp, fc = feats
-            pairs = ((fp, fc),)
+        pairs = ((f0, fp), (f0, fc)) if cfg.patches == "triplet" else ((fp, fc),)
+
         def corr_mix(mdl, pairs):
             vol = jnp.concatenate([cost_volume(a, b, cfg.corr_radius) for a, b in pairs], axis=-1)
             return nn.relu(nn.Dense(cfg.corr_channels, name="CorrEnc_mix", parent=mdl)(vol))

@@ -161,13 +161,9 @@ def _conv1ch_bwd(stride, res, g):
     taps = jnp.concatenate(_taps(x, kh, kw, stride, ho, wo), axis=-1)  # (N, ho, wo, kh*kw)
     dw = jnp.einsum("nyxt,nyxc->tc", taps, g).reshape(kh, kw, 1, co)
     db = jnp.sum(g, axis=(0, 1, 2))
-    # Input gradient (dropped by XLA when the input needs none, as for image patches): each tap's
-    # share of g scattered back to its strided positions.
-    gk = jnp.einsum("nyxc,tc->nyxt", g, w.reshape(kh * kw, co))
-    dx = jnp.zeros_like(x)
-    for t in range(kh * kw):
-        i, j = t // kw, t % kw
-        dx = dx.at[:, i : i + stride * (ho - 1) + 1 : stride, j : j + stride * (wo - 1) + 1 : stride, 0].add(gk[..., t])
+    # Input gradient: JAX's own (the multiply-adds are linear in x); XLA drops it when the input
+    # needs none, as for image patches.
+    (dx,) = jax.vjp(lambda x: _shifted_sum(x, w, jnp.zeros((co,), w.dtype), stride), x)[1](g)
     return dx, dw, db
 
 

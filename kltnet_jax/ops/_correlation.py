@@ -12,14 +12,56 @@ to ``[-(r+1), size + r]`` a window that leaves the padded range would be all zer
 result equals sampling with zeros outside the feature map (checked against a direct computation in
 ``tests/ops/test_correlation.py``).  Producing the padding in the matmul (zero feature columns)
 would be ~2.5x the matmul work; padding the product is a cheaper copy.
+
+A bfloat16 matmul on a CPU without bfloat16 instructions (no AVX512-BF16 or AMX: XLA:CPU emulates
+it) runs ~1.7x slower than float32 there (1200 x 1200 x 128: 5.2 vs 3.0 ms on an AVX2 EPYC).
+There the inputs are rounded to bfloat16 and multiplied in float32 instead: a product of two
+bfloat16 numbers is exact in float32 and both accumulate in float32, so the result is the same
+up to the order of the float32 sums (``tests/ops/test_correlation.py``).
 """
 
 from __future__ import annotations
+
+import functools
+import os
+import sys
 
 import jax
 import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Float
+
+
+@functools.cache
+def cpu_has_bf16_matmul() -> bool:
+    """Whether this CPU has bfloat16 matmul instructions (x86 AVX512-BF16 or AMX-BF16; Linux's
+    ``/proc/cpuinfo``).  Where it cannot tell (another OS), it answers True: the bfloat16 matmul is
+    then left to XLA, as before this check existed."""
+    if not sys.platform.startswith("linux") or not os.path.exists("/proc/cpuinfo"):
+        return True
+    with open("/proc/cpuinfo") as f:
+        for line in f:
+            if line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+                return bool(flags & {"avx512_bf16", "amx_bf16"})
+    return True
+
+
+BF16_MATMUL_ENV = "KLTNET_JAX_BF16_MATMUL"
+
+
+def _bf16_inputs_f32_matmul() -> bool:
+    """Whether a bfloat16-input matmul runs as a float32 matmul of bfloat16-rounded inputs (module
+    docstring).  ``KLTNET_JAX_BF16_MATMUL``: ``auto`` (default: on the CPU backend of a CPU without
+    bfloat16 instructions), ``xla`` (always XLA's bfloat16 matmul, as before the choice existed),
+    ``rounded`` (always the float32 one).  The two agree to float32 summation order (~1e-6
+    relative), which moves tracks by up to ~1e-2 px (docs/BENCHMARKS.md).  Read at trace time."""
+    mode = os.environ.get(BF16_MATMUL_ENV, "auto").strip().lower() or "auto"
+    if mode not in ("auto", "xla", "rounded"):
+        raise ValueError(f"{BF16_MATMUL_ENV} must be 'auto', 'xla' or 'rounded', got {mode!r}")
+    if mode != "auto":
+        return mode == "rounded"
+    return jax.default_backend() == "cpu" and not cpu_has_bf16_matmul()
 
 
 def corr_padding(radius: int) -> int:
@@ -58,13 +100,16 @@ def correlation_pyramid(
 
     ``compute_dtype`` (default: ``f1.dtype``) is the matmul input type; products are accumulated and
     returned in ``f1.dtype``.  ``"bfloat16"`` is ~2x faster on CPUs with AMX/AVX512-BF16 (the matmul
-    is the cost: 1200 x 1500 x 128 at 640x480) for ~1e-3 relative error.
+    is the cost: 1200 x 1500 x 128 at 640x480) for ~1e-3 relative error; on other CPUs it is
+    computed as a float32 matmul of bfloat16-rounded inputs (module docstring).
     """
     H, W, C = f1.shape
     p = corr_padding(radius)
     out_dtype = f1.dtype
     dt = out_dtype if compute_dtype is None else jnp.dtype(compute_dtype)
-    a = (f1.reshape(H * W, C) / jnp.sqrt(jnp.float32(C)).astype(out_dtype)).astype(dt)
+    rounded = dt == jnp.bfloat16 and out_dtype == jnp.float32 and _bf16_inputs_f32_matmul()
+    cast = (lambda x: x.astype(dt).astype(out_dtype)) if rounded else (lambda x: x.astype(dt))
+    a = cast(f1.reshape(H * W, C) / jnp.sqrt(jnp.float32(C)).astype(out_dtype))
     out = []
     g = f2
     for level in range(levels):
@@ -72,7 +117,7 @@ def correlation_pyramid(
             g = avg_pool2(g)
         h, w = g.shape[0], g.shape[1]
         vol = lax.dot_general(
-            a, g.reshape(h * w, C).astype(dt), (((1,), (1,)), ((), ())), preferred_element_type=out_dtype
+            a, cast(g.reshape(h * w, C)), (((1,), (1,)), ((), ())), preferred_element_type=out_dtype
         )
         # Padding the product (a copy) is cheaper than multiplying by zero-padded features.
         out.append(jnp.pad(vol.reshape(H * W, h, w), ((0, 0), (p, p), (p, p))))

@@ -130,6 +130,66 @@ def test_lookup_matches_numpy(x64, rng, shape, radius, levels):
     assert np.mean(want == 0) > 0.05 and np.mean(want != 0) > 0.05
 
 
+def _bf16_round(x: np.ndarray) -> np.ndarray:
+    """Round float32 values to the nearest bfloat16 (ties to even) by bit manipulation: keep the
+    top 16 bits of the float32 pattern after adding half an ulp of bfloat16 (plus the tie bit)."""
+    bits = np.asarray(x, np.float32).view(np.uint32).astype(np.uint64)
+    bits = (bits + 0x7FFF + ((bits >> 16) & 1)) & 0xFFFF0000
+    return bits.astype(np.uint32).view(np.float32).astype(np.float64)
+
+
+@pytest.mark.parametrize("rounded", [False, True], ids=["xla-bf16", "f32-of-rounded"])
+def test_bf16_pyramid_is_bf16_inputs_f32_sums(rng, monkeypatch, rounded):
+    """``compute_dtype="bfloat16"`` means: inputs rounded to bfloat16, products summed in float32.
+    Both ways of computing it (XLA's bfloat16 matmul; a float32 matmul of rounded inputs, chosen on
+    CPUs without bfloat16 instructions) equal a float64 matmul of the rounded inputs to float32
+    accumulation error, and are visibly not the float32 volume (the rounding happened)."""
+    import kltnet_jax.ops._correlation as corr_mod
+
+    monkeypatch.setattr(corr_mod, "_bf16_inputs_f32_matmul", lambda: rounded)
+    # C = 64 makes the 1/sqrt(C) scaling exact, and f2 on a 2^-10 grid makes the pooled sums
+    # exact, so the oracle rounds the very float32 values the library rounds (a one-ulp difference
+    # there can flip a bfloat16 rounding, an error of ~1e-3 that is not the matmul's).
+    H, W, C, levels, r = 12, 10, 64, 2, 3
+    f1 = rng.normal(size=(H, W, C)).astype(np.float32)
+    f2 = (np.round(rng.normal(size=(H, W, C)) * 1024) / 1024).astype(np.float32)
+    got = jax.jit(lambda a, b: correlation_pyramid(a, b, levels=levels, radius=r, compute_dtype="bfloat16"))(
+        jnp.asarray(f1), jnp.asarray(f2)
+    )
+    full = correlation_pyramid(jnp.asarray(f1), jnp.asarray(f2), levels=levels, radius=r)
+    p = 2 * r + 2
+    a = _bf16_round(f1 / np.float32(np.sqrt(C)))
+    g = f2
+    for level, (vol, vol32) in enumerate(zip(got, full)):
+        if level:
+            g = np.asarray(avg_pool2(jnp.asarray(g)))  # float32 pooling, as the library does
+        h, w = g.shape[:2]
+        assert vol.dtype == jnp.float32
+        want = np.einsum("ijc,yxc->ijyx", a, _bf16_round(g)).reshape(H * W, h, w)
+        inner = np.asarray(vol)[:, p : p + h, p : p + w]
+        scale = np.abs(want).max()
+        assert np.abs(inner - want).max() < 1e-5 * scale
+        assert np.abs(np.asarray(vol32)[:, p : p + h, p : p + w] - inner).max() > 1e-3 * scale
+
+
+def test_bf16_matmul_choice_follows_the_cpu(monkeypatch):
+    """By default the float32-of-rounded path is taken exactly on the CPU backend of a CPU without
+    bfloat16 instructions; the environment variable forces either path, and rejects other values."""
+    import kltnet_jax.ops._correlation as corr_mod
+
+    for has, backend, want in ((False, "cpu", True), (True, "cpu", False), (False, "gpu", False)):
+        monkeypatch.setattr(corr_mod, "cpu_has_bf16_matmul", lambda has=has: has)
+        monkeypatch.setattr(corr_mod.jax, "default_backend", lambda backend=backend: backend)
+        assert corr_mod._bf16_inputs_f32_matmul() is want
+        for mode, forced in (("xla", False), ("rounded", True), ("auto", want)):
+            monkeypatch.setenv(corr_mod.BF16_MATMUL_ENV, mode)
+            assert corr_mod._bf16_inputs_f32_matmul() is forced
+        monkeypatch.delenv(corr_mod.BF16_MATMUL_ENV)
+    monkeypatch.setenv(corr_mod.BF16_MATMUL_ENV, "fast")
+    with pytest.raises(ValueError, match="KLTNET_JAX_BF16_MATMUL"):
+        corr_mod._bf16_inputs_f32_matmul()
+
+
 def test_zero_flow_centre_is_dot_product(rng):
     """At integer coords = the pixel grid, the window centre is <f1[p], f2[p]>/sqrt(C) exactly."""
     H, W, C, r = 5, 6, 32, 4

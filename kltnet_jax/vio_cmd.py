@@ -16,10 +16,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import queue
-import threading
 import time
 from pathlib import Path
-from typing import Iterable, Iterator, Literal, NamedTuple
+from typing import Iterable, Iterator, Literal
 
 import numpy as np
 
@@ -59,14 +58,14 @@ class VioArgs:
     vio: VioConfig = VioConfig()
     """Back-end settings."""
     pipeline: bool = False
-    """Run the front end in a thread while the back end takes each frame as it comes
-    (``vio.VioStream``), as a live system would: the real-time factor is then the sequence's
-    duration over the wall time of both together.  Off (default): the front end over every
-    frame, then the back end, and the factor is the duration over the two ends' times added.
-    The estimate is the same either way (same frames, same order).  On this project's 2-core
-    machine the two ends compete for the cores (XLA already uses both), so the pipeline gains
-    little or loses: 105-126 ms/frame of wall time vs 111-113 ms one after the other (KLTNet,
-    150 tracks, `kltnet bench vio`); it pays where the back end has a core of its own."""
+    """Run the back end in a process of its own that takes each frame as the front end (in this
+    process) makes it (``vio.VioStream``), as a live system would: the real-time factor is then
+    the sequence's duration over the wall time of both together.  Off (default): the front end
+    over every frame, then the back end, and the factor is the duration over the two ends' times
+    added.  The estimate is the same either way (same frames, same order).  A process, not a
+    thread: GTSAM's Python binding holds the GIL while it optimises, which stalls a front end in
+    another thread of the same process (measured: a Python loop in a second thread ran at 6% of
+    its speed during an LM solve)."""
 
 
 def _frontend(args: VioArgs):
@@ -149,19 +148,13 @@ def _run(args: VioArgs, seq, frames: list[int], gt_row: int, t0_ns: int, fronten
     front_s: list[float] = []
     track = _track_frames(args, seq, frames, t0_ns, frontend, rec)
     if args.pipeline:
-        source = _in_thread(track, observations, front_s)
+        result, back_s, wall_s = _pipelined(_backend_inputs(args, seq, frames, gt_row, t0_ns, imus[0][1]), len(frames),
+                                            track, observations, front_s)
     else:
         for o, dt in track:
             observations.append(o)
             front_s.append(dt)
-        source = observations
-    t = time.perf_counter()
-    try:
-        result, back_s = _backend(args, seq, frames, gt_row, t0_ns, imus[0][1], source)
-    finally:
-        if args.pipeline:
-            source.close()  # stops and joins the worker at once if the back end failed
-    wall_s = time.perf_counter() - t
+        result, back_s = _backend(args, seq, frames, gt_row, t0_ns, imus[0][1], observations)
     # Warm time: the first init and the first step (where the step is traced, compiled or loaded
     # from the cache: ~1.4 s here) are not what the front end costs per frame.
     warm = front_s[2:] if len(front_s) > 2 else front_s
@@ -186,46 +179,97 @@ def _run(args: VioArgs, seq, frames: list[int], gt_row: int, t0_ns: int, fronten
     return summary
 
 
-class _Failed(NamedTuple):
-    error: BaseException
+def _backend_worker(inputs: tuple, frames_in, messages, cache_dir: str | None) -> None:
+    """The back end in its own process (``VioArgs.pipeline``): builds the stream from ``inputs``,
+    says ``("ready",)``, pushes every observation from ``frames_in`` until ``None``, then sends
+    ``("done", result, back_s)``; any exception goes back as ``("error", exception, traceback)``."""
+    import traceback
 
-
-def _in_thread(track: Iterator, observations: list, front_s: list[float]) -> Iterator:
-    """Run the generator ``track`` of ``(observations, seconds)`` in a worker thread and yield
-    its observations as they arrive, collecting both into the lists; an exception in the worker
-    is raised here.  JAX, XLA and OpenCV release the GIL while they compute, so the back end
-    (GTSAM, in this thread) runs meanwhile."""
-    q: queue.Queue = queue.Queue()
-    done = object()
-    stop = threading.Event()
-
-    def work():
-        try:
-            for item in track:
-                if stop.is_set():
-                    break
-                q.put(item)
-        except BaseException as e:  # noqa: BLE001 -- handed to the consumer, which raises it
-            q.put(_Failed(e))
-        finally:
-            q.put(done)
-
-    worker = threading.Thread(target=work, name="kltnet-vio-frontend", daemon=True)
-    worker.start()
     try:
-        while True:
-            item = q.get()
-            if item is done:
-                return
-            if isinstance(item, _Failed):
-                raise item.error
-            o, dt = item
+        if cache_dir:
+            from kltnet_jax._compile_cache import enable_compilation_cache
+
+            enable_compilation_cache(cache_dir)
+        from kltnet_jax import vio
+
+        stream = vio.VioStream(*inputs)
+        stream.warm_up()
+        messages.put(("ready",))
+        back_s = 0.0
+        while (o := frames_in.get()) is not None:
+            t = time.perf_counter()
+            stream.push(o)
+            back_s += time.perf_counter() - t
+        messages.put(("done", stream.result(), back_s, stream.frames))
+    except BaseException as e:  # noqa: BLE001 -- handed to the parent, which raises it
+        import pickle
+
+        try:
+            pickle.dumps(e)
+        except Exception:  # noqa: BLE001
+            e = RuntimeError(f"{type(e).__name__}: {e}")
+        messages.put(("error", e, traceback.format_exc()))
+
+
+def _message(messages, process, block: bool):
+    """The back-end process's next message (None if ``block`` is False and there is none); its
+    error is raised here, and so is its death without a word."""
+    while True:
+        try:
+            msg = messages.get(timeout=0.5) if block else messages.get_nowait()
+        except queue.Empty:
+            if not process.is_alive():
+                try:  # it may have written its last message just before exiting
+                    msg = messages.get(timeout=1.0)
+                except queue.Empty:
+                    raise RuntimeError(f"the VIO back-end process exited (code {process.exitcode}) "
+                                       "without a result") from None
+            elif not block:
+                return None
+            else:
+                continue
+        if msg[0] == "error":
+            raise msg[1] from RuntimeError(f"in the VIO back-end process:\n{msg[2]}")
+        return msg
+
+
+def _pipelined(inputs: tuple, n_frames: int, track: Iterator, observations: list, front_s: list[float]):
+    """``VioArgs.pipeline``: the back end in a spawned process (a forked JAX process is not
+    safe), fed each frame as ``track`` yields it; returns ``(result, back-end seconds, wall
+    seconds)``, the wall time from the first frame on (the back end's start-up, before, is not
+    the pipeline's rate).  Errors of either end stop both and are raised here."""
+    import multiprocessing
+
+    import jax
+
+    ctx = multiprocessing.get_context("spawn")
+    frames_in, messages = ctx.Queue(), ctx.Queue()
+    process = ctx.Process(target=_backend_worker, name="kltnet-vio-backend", daemon=True,
+                          args=(inputs, frames_in, messages, jax.config.jax_compilation_cache_dir))
+    process.start()
+    finished = False
+    try:
+        _message(messages, process, block=True)  # ready
+        t = time.perf_counter()
+        for o, dt in track:
             observations.append(o)
             front_s.append(dt)
-            yield o
+            frames_in.put(o)
+            _message(messages, process, block=False)  # raises a back-end error as soon as it is sent
+        frames_in.put(None)
+        _, result, back_s, pushed = _message(messages, process, block=True)
+        wall_s = time.perf_counter() - t
+        finished = True
     finally:
-        stop.set()
-        worker.join()
+        if not finished:  # an error on either side: the other side's work is moot
+            process.terminate()
+        process.join(timeout=10.0)
+        if process.is_alive():
+            process.kill()
+            process.join()
+    if pushed != n_frames:
+        raise RuntimeError(f"the front end delivered {pushed} of {n_frames} frames")
+    return result, back_s, wall_s
 
 
 def _log_trajectories(rec, seq, trajectories: dict) -> None:
@@ -270,14 +314,8 @@ def _backend(args: VioArgs, seq, frames: list[int], gt_row: int, t0_ns: int, imu
     the front end left out)."""
     from kltnet_jax import vio
 
-    imu_t_ns, gyro, accel, bg0, ba0 = imu
-    end_ns = int(seq.cam_t_ns[frames[-1]])
-    imu_keep = (imu_t_ns >= t0_ns - 50_000_000) & (imu_t_ns <= end_ns + 50_000_000)
-    imu_data = vio.ImuData(_seconds(imu_t_ns[imu_keep], t0_ns), gyro[imu_keep], accel[imu_keep])
-    c = seq.calib
-    noise = vio.ImuNoise(c.gyro_noise_density, c.accel_noise_density, c.gyro_random_walk, c.accel_random_walk)
-    init = vio.VioState(0.0, seq.gt_T_world_imu[gt_row], seq.gt_v_world[gt_row], bg0, ba0)
-    stream = vio.VioStream(imu_data, vio.Calibration(c.K, seq.T_imu_cam), noise, init, args.vio)
+    stream = vio.VioStream(*_backend_inputs(args, seq, frames, gt_row, t0_ns, imu))
+    stream.warm_up()  # not per-frame work (the front end's first, compiling frames are left out too)
     back_s = 0.0
     for o in source:
         t = time.perf_counter()
@@ -286,6 +324,20 @@ def _backend(args: VioArgs, seq, frames: list[int], gt_row: int, t0_ns: int, imu
     if stream.frames != len(frames):
         raise RuntimeError(f"the front end delivered {stream.frames} of {len(frames)} frames")
     return stream.result(), back_s
+
+
+def _backend_inputs(args: VioArgs, seq, frames: list[int], gt_row: int, t0_ns: int, imu: tuple) -> tuple:
+    """``vio.VioStream``'s arguments for ``imu = (t_ns, gyro, accel, bias_gyro0, bias_accel0)``."""
+    from kltnet_jax import vio
+
+    imu_t_ns, gyro, accel, bg0, ba0 = imu
+    end_ns = int(seq.cam_t_ns[frames[-1]])
+    imu_keep = (imu_t_ns >= t0_ns - 50_000_000) & (imu_t_ns <= end_ns + 50_000_000)
+    imu_data = vio.ImuData(_seconds(imu_t_ns[imu_keep], t0_ns), gyro[imu_keep], accel[imu_keep])
+    c = seq.calib
+    noise = vio.ImuNoise(c.gyro_noise_density, c.accel_noise_density, c.gyro_random_walk, c.accel_random_walk)
+    init = vio.VioState(0.0, seq.gt_T_world_imu[gt_row], seq.gt_v_world[gt_row], bg0, ba0)
+    return imu_data, vio.Calibration(c.K, seq.T_imu_cam), noise, init, args.vio
 
 
 def _seconds(t_ns, t0_ns: int):

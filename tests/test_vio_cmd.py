@@ -61,7 +61,7 @@ def test_command_writes_every_output(sequence, tmp_path, tracker):
 
 
 def test_pipelined_run_equals_one_end_after_the_other(sequence, tmp_path):
-    """``pipeline``: the back end takes each frame while the front end, in a thread, makes the
+    """``pipeline``: the back end, in a process of its own, takes each frame while the front end makes the
     next; the estimate is the same as running the front end first (the default: same frames,
     same order), and the metrics say how the ends ran."""
     a = run_vio_command(VioArgs(sequence=sequence, out=tmp_path / "pipe", pipeline=True),
@@ -162,3 +162,26 @@ def test_bench_vio_quick_compares_kltnet_with_klt(tmp_path, capsys):
     assert r["ratio_to"] == "klt_realtime_factor"
     assert r["ratio"] == pytest.approx(r["value"] / rows["klt_realtime_factor"]["value"])
     assert "kltnet_realtime_factor" in capsys.readouterr().out
+
+
+def test_a_back_end_error_in_the_pipeline_process_reaches_the_caller(sequence, tmp_path):
+    """``pipeline`` runs the back end in another process: an error raised there (here: the first
+    frame is not at the initial state's time) comes back as itself, with the worker's traceback
+    chained, and stops the front end early."""
+    import dataclasses
+
+    from kltnet_jax import vio_cmd
+
+    seq = read_euroc(sequence)
+    args = VioArgs(sequence=sequence, out=tmp_path / "x", pipeline=True)
+    imu = (seq.imu_t_ns, seq.gyro, seq.accel, seq.gt_bias_gyro[0], seq.gt_bias_accel[0])
+    frames = list(range(len(seq.cam_t_ns)))
+    inputs = vio_cmd._backend_inputs(args, seq, frames, 0, int(seq.cam_t_ns[0]), imu)
+    inputs = inputs[:3] + (dataclasses.replace(inputs[3], t_s=0.5),) + inputs[4:]
+    fe = _oracle(sequence)
+    track = vio_cmd._track_frames(args, seq, frames, int(seq.cam_t_ns[0]), fe)
+    observations, front_s = [], []
+    with pytest.raises(ValueError, match="init_state.t_s") as info:
+        vio_cmd._pipelined(inputs, len(frames), track, observations, front_s)
+    assert "VIO back-end process" in str(info.value.__cause__)
+    assert len(observations) < len(frames), "the front end stops once the back end has failed"

@@ -5,9 +5,10 @@ One freshly generated ``vio``-preset sequence (EuRoC layout, 20 Hz camera; 640x4
 (``vio_cmd.run_vio_command``: front end, GTSAM fixed-lag back end, evo) twice per front end, 150
 track slots (40 in quick): once one end after the other (``pipeline=False``), for each end's
 milliseconds per frame alone and ``realtime_factor_serial`` (the sequence's duration over the two
-added), and once with ``VioArgs.pipeline``, the front end in a thread while the back end takes
+added), and once with ``VioArgs.pipeline``, the back end in a process of its own taking
 each frame as it comes: ``realtime_factor`` is the duration over the wall time of both together.  Per-frame times are warm: the first two frames, where the step is
-compiled or loaded, are left out, as in the command's own metrics.  KLTNet's rows carry their
+compiled or loaded, are left out, and the back end's triangulation is compiled before the first
+frame (``VioStream.warm_up``), as in the command's own metrics.  KLTNet's rows carry their
 ratio to KLT's.  The back end's notes say how many observations it rejected and how many updates
 it had to re-solve with QR after a Cholesky failure (one costs about 25 normal updates here;
 ``VioConfig.lambda_initial``): both depend on the tracks, so the back-end time is partly the
@@ -59,7 +60,7 @@ def run(quick: bool = False) -> list[Row]:
                           "(not a benchmark: one sequence, one IMU draw)"),
                 Row(SECTION, f"{tracker}_realtime_factor", p["realtime_factor"], "x real time",
                     ratio_to=ratio("realtime_factor"),
-                    notes=f"front end in a thread, back end on each frame as it comes: {p['wall_ms_per_frame']:.1f} ms/frame "
+                    notes=f"back end in its own process, on each frame as it comes: {p['wall_ms_per_frame']:.1f} ms/frame "
                           f"wall (vs {m['frontend_ms_per_frame'] + m['backend_ms_per_frame']:.1f} one after the other)"),
                 Row(SECTION, f"{tracker}_backend_ms_per_frame_pipelined", p["backend_ms_per_frame"], "ms",
                     ratio_to=f"{tracker}_backend_ms_per_frame",

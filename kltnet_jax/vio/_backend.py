@@ -50,7 +50,7 @@ from gtsam.symbol_shorthand import B, L, V, X
 from ._config import VioConfig
 from ._imu import check_imu_covers, integrate, preintegration_params
 from ._keyframes import is_keyframe
-from ._landmarks import ray_angles_deg, reprojection_errors_px, triangulate_tracks
+from ._landmarks import ray_angles_deg, reprojection_errors_px, triangulate_tracks, warm_up_triangulation
 from ._result import VioFailure, VioResult
 from ._types import Calibration, FrameObservations, ImuData, ImuNoise, VioState, check_increasing
 
@@ -443,6 +443,14 @@ class VioStream:
         self._active: list[int] = []
         self._last_obs: dict[int, FrameObservations] = {}
         self._pim = None
+
+    def warm_up(self) -> None:
+        """Trace and compile the landmark triangulation (JAX) for every batch shape a sequence
+        can use, so that the first keyframes do not pay ~2 s for it; what a live system does before
+        its camera starts.  Optional: without it the first keyframe that triangulates does it."""
+        c = self._config
+        warm_up_triangulation(c.window_keyframes, self._calib.K, iterations=c.triangulation_iterations,
+                              damping=c.triangulation_damping)
 
     @property
     def frames(self) -> int:

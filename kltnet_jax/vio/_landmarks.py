@@ -4,7 +4,9 @@ parallax, cheirality and reprojection checks in float64 NumPy.
 ``kltnet_jax.geometry.triangulate_result`` (DLT + damped Gauss-Newton, weighted by per-view 2x2
 ``W`` in normalised coordinates) is called once per keyframe on every track that became ready,
 padded to a few fixed shapes so that a sequence compiles it at most ``len(_BATCH_BUCKETS)`` times
-(one call costs ~1 ms; a compile ~1 s).  It runs in JAX's default precision (float32 unless the
+(one call costs ~1 ms; a compile ~1 s, and tracing the solver another ~1 s per process even when
+the compilation cache holds the program: :func:`warm_up_triangulation` does both before the first
+frame).  It runs in JAX's default precision (float32 unless the
 process enabled x64): the point only initialises the landmark, which GTSAM then refines in float64.
 """
 
@@ -132,3 +134,14 @@ def triangulate_tracks(
     ok = valid & depth_ok & np.all(np.isfinite(points), axis=1)
     err = np.where(mask & ok[:, None], err, np.inf)
     return TriangulationBatch(points=points, ok=ok, reprojection_px=err)
+
+
+def warm_up_triangulation(n_views: int, K: np.ndarray, *, iterations: int, damping: float) -> None:
+    """Trace and compile :func:`triangulate_tracks`' solver for every batch bucket with ``n_views``
+    views (all-masked inputs, the padding rows' shape and dtypes), so that no keyframe pays for it."""
+    for size in _BATCH_BUCKETS:
+        triangulate_tracks(
+            np.zeros((size, n_views, 2)), np.broadcast_to(np.eye(2), (size, n_views, 2, 2)),
+            np.broadcast_to(np.eye(4), (size, n_views, 4, 4)), np.zeros((size, n_views), bool), K,
+            iterations=iterations, damping=damping, min_depth=0.1, max_depth=1.0,
+        )

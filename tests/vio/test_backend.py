@@ -356,3 +356,25 @@ def test_stream_rejects_a_bad_frame_and_keeps_going(scene):
         VioStream(scene.imu, scene.calib, scene.noise, VioState(0.5, scene.init.T_world_imu, scene.init.v_world)).push(obs[0])
     with pytest.raises(ValueError, match="no frame pushed"):
         VioStream(scene.imu, scene.calib, scene.noise, scene.init).result()
+
+
+def test_warm_up_compiles_what_a_sequence_triangulates(scene, perfect_run):
+    """After ``VioStream.warm_up`` a whole sequence compiles no program (every triangulation batch
+    shape is ready), and the estimate is the one without the warm-up."""
+    import jax
+
+    from kltnet_jax._compile_cache import compile_counts
+    from kltnet_jax.vio import VioStream
+
+    jax.clear_caches()  # programs compiled by earlier tests would hide a missing warm-up
+    compile_counts()
+    stream = VioStream(scene.imu, scene.calib, scene.noise, scene.init)
+    stream.warm_up()
+    before = compile_counts()["programs"]
+    assert before > 0, "the counter must see the warm-up's compilations, or the check below proves nothing"
+    for o in scene.observations():
+        stream.push(o)
+    assert compile_counts()["programs"] == before
+    res = stream.result()
+    assert res.num_landmarks == perfect_run.num_landmarks
+    np.testing.assert_array_equal(res.T_world_imu, perfect_run.T_world_imu)

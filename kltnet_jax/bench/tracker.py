@@ -1,7 +1,7 @@
 """`kltnet bench tracker`: the tracker the way users compare trackers.
 
-- Warm ms/frame and frames/s of the online tracker (coarse flow + patch refinement + bookkeeping +
-  GFTT redetection every frame) at 640x480 for 25/50/100/150 tracks (the paper's track-count
+- Warm ms/frame and frames/s (the median of interleaved rounds, :data:`ROUNDS`) of the online
+  tracker (coarse flow + patch refinement + bookkeeping + GFTT redetection every frame) at 640x480 for 25/50/100/150 tracks (the paper's track-count
   figure), beside OpenCV KLT (VINS-Mono settings, with the same redetection) on the same frames in
   the same run; the online tracker without redetection and the offline ``track`` at 150.
 - First-call latency in a fresh process (``Tracker.pretrained()`` + ``init`` + one ``step``):
@@ -122,29 +122,53 @@ def _first_call(frames: np.ndarray, capacity: int, cache_dir: str) -> dict:
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
+ROUNDS = 3
+"""Timing rounds: every variant is timed once per round, the order reversed every other round,
+and the rows report the median.  This project's VM changes speed by up to 2x within minutes
+(docs/BENCHMARKS.md, sixteenth session), so variants timed one after the other at different
+moments are not comparable; interleaved rounds put the drift on all of them."""
+
+
 def run(quick: bool = False) -> list[Row]:
     H, W, T = (240, 320, 6) if quick else (480, 640, 40)
     counts = TRACK_COUNTS[:2] if quick else TRACK_COUNTS
+    rounds = 1 if quick else ROUNDS
     frames = _frames(H, W, T)
     size = f"{W}x{H}"
-    rows = []
     which = ""
+    variants = []  # (name, timing function), all compiled before the first round
     for n in counts:
-        klt = _time_klt(frames, n)
-        rows.append(Row(SECTION, f"opencv_klt_ms_per_frame_{n}", klt, "ms",
-                        notes=f"{size}, up to {n} GFTT features, 21x21, 3 levels, redetection"))
+        variants.append((f"klt_{n}", lambda n=n: _time_klt(frames, n)))
         tracker, which = _tracker(n, True)
-        ms = _time_online(tracker, frames)
-        rows.append(Row(SECTION, f"kltnet_ms_per_frame_{n}", ms, "ms", ratio_to=f"opencv_klt_ms_per_frame_{n}",
-                        notes=f"{size}, online, capacity {n}, redetection, {which}"))
-        rows.append(Row(SECTION, f"kltnet_frames_per_s_{n}", 1e3 / ms, "frames/s", notes="online, with redetection"))
-        rows.append(Row(SECTION, f"opencv_klt_frames_per_s_{n}", 1e3 / klt, "frames/s", notes="with redetection"))
+        _time_online(tracker, frames[:3])
+        variants.append((f"kltnet_{n}", lambda tracker=tracker: _time_online(tracker, frames)))
     n = counts[-1]
     tracker, which = _tracker(n, False)
-    rows.append(Row(SECTION, f"kltnet_ms_per_frame_{n}_no_redetect", _time_online(tracker, frames), "ms",
-                    ratio_to=f"kltnet_ms_per_frame_{n}", notes=f"{size}, online, the device step alone"))
-    rows.append(Row(SECTION, f"kltnet_offline_ms_per_frame_{n}", _time_offline(tracker, frames, n), "ms",
-                    ratio_to=f"kltnet_ms_per_frame_{n}", notes=f"{size}, Tracker.track, {T} frames"))
+    _time_online(tracker, frames[:3])
+    _time_offline(tracker, frames[:3], n)
+    variants.append(("no_redetect", lambda: _time_online(tracker, frames)))
+    variants.append(("offline", lambda: _time_offline(tracker, frames, n)))
+    times: dict[str, list[float]] = {name: [] for name, _ in variants}
+    for r in range(rounds):
+        for name, fn in variants if r % 2 == 0 else variants[::-1]:
+            times[name].append(fn())
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    spread = {k: (f"median of {rounds} interleaved rounds ({min(v):.1f}-{max(v):.1f} ms)" if rounds > 1 else "1 round")
+              for k, v in times.items()}
+
+    rows = []
+    for n in counts:
+        klt, ms = med[f"klt_{n}"], med[f"kltnet_{n}"]
+        rows.append(Row(SECTION, f"opencv_klt_ms_per_frame_{n}", klt, "ms",
+                        notes=f"{size}, up to {n} GFTT features, 21x21, 3 levels, redetection; {spread[f'klt_{n}']}"))
+        rows.append(Row(SECTION, f"kltnet_ms_per_frame_{n}", ms, "ms", ratio_to=f"opencv_klt_ms_per_frame_{n}",
+                        notes=f"{size}, online, capacity {n}, redetection, {which}; {spread[f'kltnet_{n}']}"))
+        rows.append(Row(SECTION, f"kltnet_frames_per_s_{n}", 1e3 / ms, "frames/s", notes="online, with redetection"))
+        rows.append(Row(SECTION, f"opencv_klt_frames_per_s_{n}", 1e3 / klt, "frames/s", notes="with redetection"))
+    rows.append(Row(SECTION, f"kltnet_ms_per_frame_{n}_no_redetect", med["no_redetect"], "ms",
+                    ratio_to=f"kltnet_ms_per_frame_{n}", notes=f"{size}, online, the device step alone; {spread['no_redetect']}"))
+    rows.append(Row(SECTION, f"kltnet_offline_ms_per_frame_{n}", med["offline"], "ms",
+                    ratio_to=f"kltnet_ms_per_frame_{n}", notes=f"{size}, Tracker.track, {T} frames; {spread['offline']}"))
 
     # First call in a fresh process: an empty compilation cache, then the one it filled.
     with tempfile.TemporaryDirectory() as cache:

@@ -5,7 +5,7 @@
 
 __version__ = "0.1.0"
 
-__all__ = ["Tracker", "TrackerConfig", "TrackResult", "enable_compilation_cache"]
+__all__ = ["Tracker", "TrackerConfig", "TrackResult", "enable_compilation_cache", "tune_malloc"]
 
 
 def __getattr__(name):
@@ -17,6 +17,10 @@ def __getattr__(name):
         from kltnet_jax._compile_cache import enable_compilation_cache
 
         return enable_compilation_cache
+    if name == "tune_malloc":
+        from kltnet_jax._malloc import tune_malloc
+
+        return tune_malloc
     if name == "TrackResult":
         from kltnet_jax._track_result import TrackResult
 

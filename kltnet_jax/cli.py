@@ -161,6 +161,9 @@ def main(argv: list[str] | None = None) -> None:
 
     enable_compilation_cache()
     compile_counts()
+    from kltnet_jax._malloc import tune_malloc
+
+    tune_malloc()  # before the first large allocation (kltnet_jax._malloc)
     try:
         getattr(importlib.import_module(module), func)(argv[1:])
     except _anticipated() as e:

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from kltnet_jax._malloc import tune_malloc
 from kltnet_jax._track_result import TrackResult
 from kltnet_jax.models import CoarseOnlyRefiner, TriPatchRefiner, Unrolled, refine_step
 from kltnet_jax.ops import extract_patches, to_gray
@@ -129,6 +130,9 @@ class Tracker:
         median_scale: float = 1.0,
         config: TrackerConfig = TrackerConfig(),
     ):
+        # Per-frame temporaries from glibc's heap, not fresh pages (kltnet_jax._malloc): ~2x per
+        # frame online on the dev VM.
+        tune_malloc()
         self.flow = flow
         self.refiner = refiner
         # On the device once: host (NumPy) parameters would be copied again at every frame.

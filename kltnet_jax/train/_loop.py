@@ -32,6 +32,7 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
+from kltnet_jax._malloc import tune_malloc
 from kltnet_jax.io import NO_DEFAULT, config_differences, field_defaults, jsonable
 
 from ._checkpoint import RunCheckpoints
@@ -288,6 +289,7 @@ def fit(
       ConfigMismatchError: ``workdir`` belongs to another experiment.
       KeyboardInterrupt: re-raised after saving a checkpoint of the last completed step.
     """
+    tune_malloc()  # each step's temporaries from the heap, not fresh pages (kltnet_jax._malloc)
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     record = {"optim": jsonable(optim), "loop": jsonable(loop), "experiment": jsonable(config)}

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._report import QUICK_TIMING, Row
 
@@ -86,14 +87,19 @@ def _prepare_step(loss_fn, params, optim, batch_np) -> tuple[Callable[[], float]
     return run, peak
 
 
-def _time_interleaved(runs: dict[str, Callable[[], float]], repeats: int) -> dict[str, float]:
-    """Median seconds per step of each program, timed in rounds (one step of each per round), so a
+def _rounds(runs: dict[str, Callable[[], float]], repeats: int) -> dict[str, list[float]]:
+    """Seconds of every step of each program, timed in rounds (one step of each per round), so a
     slow spell of the shared machine falls on all of them alike and their ratios stay fair."""
     times: dict[str, list[float]] = {k: [] for k in runs}
     for _ in range(repeats):
         for k, run in runs.items():
             times[k].append(run())
-    return {k: sorted(v)[len(v) // 2] for k, v in times.items()}
+    return times
+
+
+def _time_interleaved(runs: dict[str, Callable[[], float]], repeats: int) -> dict[str, float]:
+    """Median seconds per step of each program over :func:`_rounds`."""
+    return {k: float(np.median(v)) for k, v in _rounds(runs, repeats).items()}
 
 
 def _time_step(loss_fn, params, optim, batch_np, repeats: int) -> tuple[float, int | None]:
@@ -104,6 +110,13 @@ def _time_step(loss_fn, params, optim, batch_np, repeats: int) -> tuple[float, i
 
 def _mb(b: int | None) -> float:
     return float("nan") if b is None else b / 2**20
+
+
+STAGE2_ROUNDS = 15
+"""Rounds of the stage-2 timing (every program once per round).  Seven rounds gave the current
+step's ratio to the original program as 4.55x, 4.61x, 5.40x and 6.37x in four runs on one idle VM
+(2026-12-24), where 21 rounds of the two programs alone gave 5.92-6.06x three times: the shared
+VM's slow spells need more rounds than that to average out."""
 
 
 def run(quick: bool = False) -> list[Row]:
@@ -184,7 +197,8 @@ def run(quick: bool = False) -> list[Row]:
             notes[tag] = f"{what}, conv_grad={conv_grad}, unroll={unroll}"
         # Every program compiled first, then timed in rounds: the machine's drift (+-25% within
         # minutes on the shared VM) would otherwise land on one program and not the other.
-        sec = _time_interleaved(runs, repeats if quick else 7)
+        times = _rounds(runs, repeats if quick else STAGE2_ROUNDS)
+        sec = {k: float(np.median(v)) for k, v in times.items()}
         for dtype in dtypes:
             t = sec[dtype]
             name = f"stage2_step_ms_{dtype}"
@@ -197,8 +211,10 @@ def run(quick: bool = False) -> list[Row]:
                             notes="XLA buffer assignment of the compiled step, per device"))
         for tag, _, _ in earlier:
             t = sec[tag]
+            per_round = np.asarray(times[tag]) / np.asarray(times["float32"])
+            lo, hi = np.percentile(per_round, [10, 90])
             rows.append(Row(SECTION, f"stage2_step_ms_float32_{tag}", 1e3 * t, "ms", ratio_to=ms["float32"],
-                            notes=notes[tag]))
+                            notes=f"{notes[tag]}; ratio per round {lo:.2f}-{hi:.2f} (10th-90th percentile of {len(per_round)})"))
             rows.append(Row(SECTION, f"stage2_tracks_per_s_float32_{tag}", n_tracks / t, "tracks/s",
                             notes=f"{n_tracks * (rcfg.seq_len - 1) / t:.0f} observations/s"))
 

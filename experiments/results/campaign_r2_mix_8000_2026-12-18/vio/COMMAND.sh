@@ -7,19 +7,7 @@ set -euo pipefail
 mkdir -p runs/r2vio
 # `kltnet vio --refiner PATH` reads an export as its sidecar describes it: two copies of r2.msgpack
 # whose sidecars set only the readout fields (they own no parameters).
-python - <<'PY'
-import json, shutil
-src = "runs/campaign_r2_mix_eval/r2"
-meta = json.load(open(src + ".json"))
-gain = meta["lk_hessian_gain"]["gain"]
-for name, over in [("r2_lk", dict(lk_iterations=5, lk_template="joint")),
-                   ("r2_lkH", dict(lk_iterations=5, lk_template="joint", lk_weights="hessian", lk_weight_gain=gain))]:
-    d = json.load(open(src + ".json"))
-    d["model_config"].update(over)
-    d["file"] = name + ".msgpack"
-    json.dump(d, open(f"runs/r2vio/{name}.json", "w"), indent=1)
-    shutil.copy(src + ".msgpack", f"runs/r2vio/{name}.msgpack")
-PY
+python -m experiments.lk_sidecars runs/campaign_r2_mix_eval/r2.msgpack --out runs/r2vio --name r2
 for seq in vio vio_fast vio_lowtex; do
   for row in R2mix-lk:runs/r2vio/r2_lk.msgpack R2mix-lkH:runs/r2vio/r2_lkH.msgpack R6mix-lk:refiner_mix R6mix-lkH:refiner_mix_hessian; do
     n=${row%%:*}; r=${row#*:}

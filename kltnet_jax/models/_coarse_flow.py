@@ -97,8 +97,9 @@ class CoarseFlowConfig:
     corr_dtype: Literal["float32", "bfloat16"] = "bfloat16"
     """Input type of the correlation matmul (accumulated in float32).  bfloat16 halves its cost on
     CPUs with AMX/AVX512-BF16 (the dev machine) for ~1e-3 relative error in the volume; on other
-    CPUs it runs as a float32 matmul of bfloat16-rounded inputs, the same numbers to float32
-    summation order and faster there than XLA's emulated bfloat16 (``ops._correlation``)."""
+    CPUs XLA emulates it (slower than float32), and ``KLTNET_JAX_BF16_MATMUL=auto`` runs it there
+    as a float32 matmul of bfloat16-rounded inputs, the same numbers to float32 summation order
+    (``ops._correlation``)."""
 
     norm: Literal["none", "layer", "group"] = "layer"
     """Normalisation after every FEN/CEN convolution (before the ReLU): "layer" = per-pixel

@@ -15,9 +15,13 @@ would be ~2.5x the matmul work; padding the product is a cheaper copy.
 
 A bfloat16 matmul on a CPU without bfloat16 instructions (no AVX512-BF16 or AMX: XLA:CPU emulates
 it) runs ~1.7x slower than float32 there (1200 x 1200 x 128: 5.2 vs 3.0 ms on an AVX2 EPYC).
-There the inputs are rounded to bfloat16 and multiplied in float32 instead: a product of two
-bfloat16 numbers is exact in float32 and both accumulate in float32, so the result is the same
-up to the order of the float32 sums (``tests/ops/test_correlation.py``).
+``KLTNET_JAX_BF16_MATMUL=auto`` (or ``rounded``) rounds the inputs to bfloat16 and multiplies
+them in float32 there instead: a product of two bfloat16 numbers is exact in float32 and both
+accumulate in float32, so the result is the same up to the order of the float32 sums
+(``tests/ops/test_correlation.py``).  That order is chaotic along a few tracks (one of 134 moved
+by up to 8.9e-3 px in 24 frames, docs/BENCHMARKS.md), above the tracker's 1e-3 px bound for
+"tracks unchanged", so the default stays XLA's bfloat16 matmul: the speed (3-16% of the
+tracker's step on an AVX2 CPU) is opt-in.
 """
 
 from __future__ import annotations
@@ -52,11 +56,11 @@ BF16_MATMUL_ENV = "KLTNET_JAX_BF16_MATMUL"
 
 def _bf16_inputs_f32_matmul() -> bool:
     """Whether a bfloat16-input matmul runs as a float32 matmul of bfloat16-rounded inputs (module
-    docstring).  ``KLTNET_JAX_BF16_MATMUL``: ``auto`` (default: on the CPU backend of a CPU without
-    bfloat16 instructions), ``xla`` (always XLA's bfloat16 matmul, as before the choice existed),
+    docstring).  ``KLTNET_JAX_BF16_MATMUL``: ``xla`` (default: XLA's bfloat16 matmul, the reference
+    numbers), ``auto`` (the float32 one on the CPU backend of a CPU without bfloat16 instructions),
     ``rounded`` (always the float32 one).  The two agree to float32 summation order (~1e-6
     relative), which moves tracks by up to ~1e-2 px (docs/BENCHMARKS.md).  Read at trace time."""
-    mode = os.environ.get(BF16_MATMUL_ENV, "auto").strip().lower() or "auto"
+    mode = os.environ.get(BF16_MATMUL_ENV, "xla").strip().lower() or "xla"
     if mode not in ("auto", "xla", "rounded"):
         raise ValueError(f"{BF16_MATMUL_ENV} must be 'auto', 'xla' or 'rounded', got {mode!r}")
     if mode != "auto":

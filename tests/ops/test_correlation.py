@@ -173,14 +173,15 @@ def test_bf16_pyramid_is_bf16_inputs_f32_sums(rng, monkeypatch, rounded):
 
 
 def test_bf16_matmul_choice_follows_the_cpu(monkeypatch):
-    """By default the float32-of-rounded path is taken exactly on the CPU backend of a CPU without
-    bfloat16 instructions; the environment variable forces either path, and rejects other values."""
+    """By default XLA's bfloat16 matmul runs everywhere (the reference numbers); ``auto`` takes the
+    float32-of-rounded path exactly on the CPU backend of a CPU without bfloat16 instructions;
+    ``xla`` / ``rounded`` force either path; other values are rejected."""
     import kltnet_jax.ops._correlation as corr_mod
 
     for has, backend, want in ((False, "cpu", True), (True, "cpu", False), (False, "gpu", False)):
         monkeypatch.setattr(corr_mod, "cpu_has_bf16_matmul", lambda has=has: has)
         monkeypatch.setattr(corr_mod.jax, "default_backend", lambda backend=backend: backend)
-        assert corr_mod._bf16_inputs_f32_matmul() is want
+        assert corr_mod._bf16_inputs_f32_matmul() is False
         for mode, forced in (("xla", False), ("rounded", True), ("auto", want)):
             monkeypatch.setenv(corr_mod.BF16_MATMUL_ENV, mode)
             assert corr_mod._bf16_inputs_f32_matmul() is forced

@@ -8,7 +8,7 @@ glibc raises the threshold by itself after such frees, but never above 32 MiB, a
 process reaches that state depended on its allocation history (a bimodal 27 vs 55 ms per frame
 between processes).  :func:`tune_malloc` fixes the threshold at 512 MiB and keeps up to 1 GiB of
 freed heap memory (``mallopt``), so the blocks are reused from call to call; the cost is that the
-process keeps memory it freed.  It is process-wide: ``Tracker`` and the commands call it;
+process keeps memory it freed.  It is process-wide: ``Tracker``, ``fit`` and the commands call it;
 ``KLTNET_JAX_MALLOC=off`` (also ``0``, ``none``, ``false``, ``no``) leaves ``malloc`` alone.  A
 no-op where the C library is not glibc.
 """
@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import os
 import platform
-import threading
 
 ENV_VAR = "KLTNET_JAX_MALLOC"
 _OFF = frozenset({"off", "0", "none", "false", "no"})
@@ -28,21 +28,11 @@ _M_MMAP_THRESHOLD = -3
 MMAP_THRESHOLD = 512 << 20
 TRIM_THRESHOLD = 1 << 30
 
-_lock = threading.Lock()
-_state: dict[str, bool | None] = {"done": None}
 
-
+@functools.cache
 def tune_malloc() -> bool:
     """Set glibc's ``mmap`` and trim thresholds (module docstring), once per process.  Returns
     whether they are set (False: switched off, not glibc, or ``mallopt`` refused)."""
-    with _lock:
-        if _state["done"] is not None:
-            return bool(_state["done"])
-        _state["done"] = _apply()
-        return bool(_state["done"])
-
-
-def _apply() -> bool:
     if os.environ.get(ENV_VAR, "").strip().lower() in _OFF:
         return False
     if platform.libc_ver()[0] != "glibc":

@@ -130,8 +130,8 @@ class Tracker:
         median_scale: float = 1.0,
         config: TrackerConfig = TrackerConfig(),
     ):
-        # Per-frame temporaries from glibc's heap, not fresh pages (kltnet_jax._malloc): ~2x per
-        # frame online on the dev VM.
+        # Per-frame temporaries from glibc's heap, not fresh pages (kltnet_jax._malloc): online at
+        # 150 tracks 16.5-24.3 -> 11.8-16.6 ms/frame on the dev VM.
         tune_malloc()
         self.flow = flow
         self.refiner = refiner

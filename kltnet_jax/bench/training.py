@@ -97,9 +97,13 @@ def _rounds(runs: dict[str, Callable[[], float]], repeats: int) -> dict[str, lis
     return times
 
 
+def _medians(times: dict[str, list[float]]) -> dict[str, float]:
+    return {k: float(np.median(v)) for k, v in times.items()}
+
+
 def _time_interleaved(runs: dict[str, Callable[[], float]], repeats: int) -> dict[str, float]:
     """Median seconds per step of each program over :func:`_rounds`."""
-    return {k: float(np.median(v)) for k, v in _rounds(runs, repeats).items()}
+    return _medians(_rounds(runs, repeats))
 
 
 def _time_step(loss_fn, params, optim, batch_np, repeats: int) -> tuple[float, int | None]:
@@ -198,7 +202,7 @@ def run(quick: bool = False) -> list[Row]:
         # Every program compiled first, then timed in rounds: the machine's drift (+-25% within
         # minutes on the shared VM) would otherwise land on one program and not the other.
         times = _rounds(runs, repeats if quick else STAGE2_ROUNDS)
-        sec = {k: float(np.median(v)) for k, v in times.items()}
+        sec = _medians(times)
         for dtype in dtypes:
             t = sec[dtype]
             name = f"stage2_step_ms_{dtype}"

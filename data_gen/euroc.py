@@ -115,7 +115,7 @@ class EurocSequence:
     gt_T_world_imu: Float[np.ndarray, "M 4 4"]
     """Ground-truth IMU-to-world poses."""
     gt_v_world: Float[np.ndarray, "M 3"]
-    """Ground-truth velocity (m/s, world); NaN for pose-only ground truth (mocap0)."""
+    """Ground-truth velocity (m/s, world); NaN for pose-only ground truth (8 columns)."""
     gt_bias_gyro: Float[np.ndarray, "M 3"]
     """Ground-truth gyroscope bias (rad/s); NaN for pose-only ground truth."""
     gt_bias_accel: Float[np.ndarray, "M 3"]
@@ -138,6 +138,11 @@ class EurocSequence:
     @property
     def T_imu_cam(self) -> np.ndarray:
         return self.calib.T_imu_cam
+
+    @property
+    def has_full_state(self) -> bool:
+        """Whether the ground truth holds velocity and biases (17 columns), not only poses."""
+        return len(self.gt_t_ns) > 0 and bool(np.all(np.isfinite(self.gt_v_world)))
 
     @property
     def extra_dir(self) -> Path | None:
@@ -349,16 +354,24 @@ def _read_imu(mav0: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, _Yaml]:
     return t, values[:, :3], values[:, 3:], _read_yaml(mav0 / "imu0" / "sensor.yaml")
 
 
-def _read_ground_truth(mav0: Path, T_body_imu: np.ndarray) -> tuple[np.ndarray, ...]:
+def _read_ground_truth(mav0: Path, T_body_imu: np.ndarray, gt_csv: str | Path | None = None) -> tuple[np.ndarray, ...]:
     state = mav0 / "state_groundtruth_estimate0" / "data.csv"
     mocap = mav0 / "mocap0" / "data.csv"
-    if state.is_file():
-        csv, numbers, rows, ncol = state, *_read_csv(state, STATE_COLUMNS)
+    if gt_csv is not None:
+        csv = Path(gt_csv)
+    elif state.is_file():
+        csv = state
     elif mocap.is_file():
-        csv, numbers, rows, ncol = mocap, *_read_csv(mocap, STATE_COLUMNS, min_columns=len(MOCAP_COLUMNS))
+        csv = mocap
     else:
         empty = np.zeros((0, 3))
         return np.zeros(0, np.int64), np.zeros((0, 4, 4)), empty, empty, empty
+    # Pose-only ground truth (8 columns: EuRoC's original V1_01 file, TUM-VI's mocap0, many
+    # converted files) or the full 17-column state; anything in between is malformed.
+    numbers, rows, ncol = _read_csv(csv, STATE_COLUMNS, min_columns=len(MOCAP_COLUMNS))
+    if len(MOCAP_COLUMNS) < ncol < len(STATE_COLUMNS):
+        raise EurocError(f"{csv}:1: header has {ncol} columns, expected {len(MOCAP_COLUMNS)} (pose) or "
+                         f"{len(STATE_COLUMNS)} (pose, velocity, biases)")
     t = _timestamps(csv, numbers, rows)
     values = _floats(csv, numbers, rows, slice(1, min(ncol, len(STATE_COLUMNS))))
     if values.shape[1] < len(STATE_COLUMNS) - 1:
@@ -391,15 +404,19 @@ def _calibration(cam: _Yaml, imu: _Yaml, cam_rate: float, imu_rate: float) -> Eu
     )
 
 
-def read_euroc(path: str | Path) -> EurocSequence:
-    """A EuRoC / TUM-VI sequence (the folder holding ``mav0``, or ``mav0`` itself); strict, see module doc."""
+def read_euroc(path: str | Path, groundtruth: str | Path | None = None) -> EurocSequence:
+    """A EuRoC / TUM-VI sequence (the folder holding ``mav0``, or ``mav0`` itself); strict, see module doc.
+
+    Ground truth comes from ``groundtruth`` (a csv in the state or mocap layout, 8 or 17
+    columns) when given, else ``state_groundtruth_estimate0/data.csv``, else ``mocap0/data.csv``.
+    Pose-only files leave velocity and biases NaN (:attr:`EurocSequence.has_full_state`)."""
     mav0 = _mav0(Path(path))
     cam_t, images, cam_yaml = _read_camera(mav0)
     imu_t, gyro, accel, imu_yaml = _read_imu(mav0)
     cam_rate = _check_rate(cam_yaml, cam_t, mav0 / "cam0" / "data.csv")
     imu_rate = _check_rate(imu_yaml, imu_t, mav0 / "imu0" / "data.csv")
     calib = _calibration(cam_yaml, imu_yaml, cam_rate, imu_rate)
-    gt_t, gt_T, gt_v, gt_bg, gt_ba = _read_ground_truth(mav0, imu_yaml.transform())
+    gt_t, gt_T, gt_v, gt_bg, gt_ba = _read_ground_truth(mav0, imu_yaml.transform(), groundtruth)
     return EurocSequence(mav0, cam_t, images, imu_t, gyro, accel, gt_t, gt_T, gt_v, gt_bg, gt_ba, calib)
 
 

@@ -5,8 +5,9 @@ Conventions: frames are ``uint8`` ``(H, W)`` or ``(H, W, 3)`` RGB; positions are
 with pixel centres at integers.  The confidence weights returned are the refiner's W (for
 residuals in normalised image coordinates, as learned through triangulation) divided by the
 median scale measured on the training set, so ``trace(W) ~ 1`` for a typical observation of the
-anisotropic model.  A track is dropped when its patch leaves the image or its normalised scale
-falls below ``TrackerConfig.min_scale``; the online tracker refills free slots with new GFTT
+anisotropic model.  A track is dropped when it comes within 1 px of the image edge (VINS-Mono's
+``inBorder``; patches that reach past the edge read the replicated border, and the LK readout
+compares real pixels only) or its normalised scale falls below ``TrackerConfig.min_scale``; the online tracker refills free slots with new GFTT
 features away from existing tracks (a min-distance mask, as VINS-Mono does).
 """
 
@@ -25,7 +26,7 @@ import numpy as np
 from kltnet_jax._malloc import tune_malloc
 from kltnet_jax._track_result import TrackResult
 from kltnet_jax.models import CoarseOnlyRefiner, TriPatchRefiner, Unrolled, refine_step
-from kltnet_jax.ops import extract_patches, to_gray
+from kltnet_jax.ops import BORDER_PX, extract_patches, patch_mask, to_gray
 from kltnet_jax.pretrained import SHIPPED, FlowPredictor, load_coarse_flow, load_refiner, pad_to_multiple, pretrained_refiner
 
 
@@ -51,9 +52,9 @@ sequences whose feature counts differ a little)."""
 
 
 def observation_valid(u: Unrolled, median_scale: float, min_scale: float) -> jax.Array:
-    """Whether each observation of a step (or of a whole unrolled sequence) is kept: both patches
-    inside their images, the patch around the refined position inside the image, and the
-    normalised scale ``s / median_scale`` at least ``min_scale``.  A track that fails once is lost
+    """Whether each observation of a step (or of a whole unrolled sequence) is kept: the previous,
+    coarse and refined positions at least 1 px inside their images (VINS-Mono's ``inBorder``:
+    ``kltnet_jax.ops.in_border``), and the normalised scale ``s / median_scale`` at least ``min_scale``.  A track that fails once is lost
     for good (the tracker ANDs this into its ``alive`` mask)."""
     return u.patch_valid & u.refined_inside & (u.scale / median_scale >= min_scale)
 
@@ -98,6 +99,7 @@ class TrackerState(NamedTuple):
     positions: jax.Array  # (C, 2)
     prev_positions: jax.Array  # (C, 2) p_{j-2} for the motion prior
     x0: jax.Array  # (C, r, r) reference patches, fixed at birth
+    origin: jax.Array  # (C, 2) birth positions (where X0 was cut: its real-pixel mask)
     alive: jax.Array  # (C,) bool
     ids: jax.Array  # (C,) int32, -1 for an empty slot
     next_id: int  # host-side bookkeeping: never passed to the compiled step
@@ -106,7 +108,7 @@ class TrackerState(NamedTuple):
     @property
     def device_arrays(self) -> tuple[jax.Array, ...]:
         """The fields the compiled per-frame step reads (all but the host-side counters)."""
-        return tuple(self[:9])
+        return tuple(self[:10])
 
 
 class TrackerOutput(NamedTuple):
@@ -220,24 +222,27 @@ class Tracker:
             gray = to_gray(frame_u8)
             f1, h1, c1 = encode_ctx(fp, gray)
             out = fmodel.apply(fp, state.feat, f1, state.hidden, state.ctx, upsample="last", method=type(fmodel).decode)
+            H, W = gray.shape
             u = refine_step(
                 lambda *a: model.apply(rp, *a), state.x0[None], state.positions[None], state.prev_positions[None],
                 state.gray[None], gray[None], out.flows[-1], patch_size=r, flow_scale=downsample,
+                x0_mask=patch_mask(state.origin, H, W, r)[None],
             )
             u = jax.tree.map(lambda a: a[0], u)
             med, min_scale = scales[0], scales[1]
             alive = state.alive & observation_valid(u, med, min_scale)
             # Slots that died this frame lose their id before anything is born in them.
             ids = jnp.where(alive, state.ids, -1)
-            return (gray, f1, h1, c1, u.positions, state.positions, state.x0, alive, ids), u.W / med
+            return (gray, f1, h1, c1, u.positions, state.positions, state.x0, state.origin, alive, ids), u.W / med
 
         self._step = jax.jit(step)
 
-        def spawn(gray, x0, positions, prev_positions, alive, new_pos, new_mask):
+        def spawn(gray, x0, origin, positions, prev_positions, alive, new_pos, new_mask):
             x0_new, _ = extract_patches(gray, new_pos, r)
             m = new_mask
             return (
                 jnp.where(m[:, None, None], x0_new, x0),
+                jnp.where(m[:, None], new_pos, origin),
                 jnp.where(m[:, None], new_pos, positions),
                 jnp.where(m[:, None], new_pos, prev_positions),
                 alive | m,
@@ -254,7 +259,7 @@ class Tracker:
         return TrackerState(
             gray, feat, hidden, ctx,
             jnp.zeros((C, 2), jnp.float32), jnp.zeros((C, 2), jnp.float32),
-            jnp.zeros((C, r, r), jnp.float32), jnp.zeros((C,), bool),
+            jnp.zeros((C, r, r), jnp.float32), jnp.zeros((C, 2), jnp.float32), jnp.zeros((C,), bool),
             jnp.full((C,), -1, jnp.int32), 0, 0,
         )
 
@@ -285,9 +290,9 @@ class Tracker:
             pos0 = np.full((C, 2), [(W - 1) / 2, (H - 1) / 2], np.float32)  # padding slots: never alive
             pos0[:P] = points0
             mask = np.arange(C) < P
-            x0, pos, prev, alive = self._spawn(state.gray, state.x0, state.positions, state.prev_positions, state.alive,
-                                               *jax.device_put((pos0, mask)))
-            arrays = state._replace(x0=x0, positions=pos, prev_positions=prev, alive=alive).device_arrays
+            x0, origin, pos, prev, alive = self._spawn(state.gray, state.x0, state.origin, state.positions,
+                                                       state.prev_positions, state.alive, *jax.device_put((pos0, mask)))
+            arrays = state._replace(x0=x0, origin=origin, positions=pos, prev_positions=prev, alive=alive).device_arrays
             outs = []
             for frame in frames[1:]:  # dispatched asynchronously: one fetch at the end
                 arrays, Wn = self._step(self._fparams, self.refiner_params, arrays, jax.device_put(frame), self._scales)
@@ -302,7 +307,7 @@ class Tracker:
 
     def _detect(self, gray_u8: np.ndarray, positions: np.ndarray, alive: np.ndarray, n: int) -> np.ndarray:
         return detect_features(gray_u8, positions[alive], n, min_distance=self.config.min_distance,
-                               quality_level=self.config.quality_level, margin=(self.patch_size - 1) // 2 + 1)
+                               quality_level=self.config.quality_level, margin=BORDER_PX)
 
     def _fill(self, state: TrackerState, host: dict[str, np.ndarray], frame_u8: np.ndarray) -> tuple[TrackerState, dict[str, np.ndarray], np.ndarray]:
         """Detect features in the free slots (GFTT on the host) and start them on the device.
@@ -324,8 +329,10 @@ class Tracker:
         if len(slots) == 0:  # nothing to start: the device state stays as it is (saves a call per frame)
             return state, {"alive": alive, "positions": positions, "ids": ids}, new_mask
         new_pos_d, new_mask_d, ids_d = jax.device_put((new_pos, new_mask, ids))
-        x0, pos, prev, alive_j = self._spawn(state.gray, state.x0, state.positions, state.prev_positions, state.alive, new_pos_d, new_mask_d)
-        state = state._replace(x0=x0, positions=pos, prev_positions=prev, alive=alive_j, ids=ids_d, next_id=state.next_id + len(slots))
+        x0, origin, pos, prev, alive_j = self._spawn(state.gray, state.x0, state.origin, state.positions,
+                                                     state.prev_positions, state.alive, new_pos_d, new_mask_d)
+        state = state._replace(x0=x0, origin=origin, positions=pos, prev_positions=prev, alive=alive_j, ids=ids_d,
+                               next_id=state.next_id + len(slots))
         return state, {"alive": alive, "positions": positions, "ids": ids}, new_mask
 
     @staticmethod

@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import queue
+import sys
 import time
 from pathlib import Path
 from typing import Iterable, Iterator, Literal
@@ -32,6 +33,10 @@ class VioArgs:
 
     sequence: Path
     """Folder holding ``mav0/`` (EuRoC ASL layout)."""
+    groundtruth: Path | None = None
+    """Ground-truth csv to start from and score against (8 columns: pose; 17: pose, velocity,
+    biases), e.g. a re-estimated ground truth beside the original.  Default: the sequence's
+    ``state_groundtruth_estimate0`` (or TUM-VI's ``mocap0``)."""
     out: Path = Path("kltnet_vio")
     """Output directory."""
     tracker: Literal["kltnet", "klt"] = "kltnet"
@@ -101,7 +106,7 @@ def run_vio_command(args: VioArgs, frontend=None) -> dict:
 
     if args.max_features < 1 or not np.isfinite(args.sigma_px) or args.sigma_px <= 0:
         raise ValueError(f"--max-features must be >= 1 and --sigma-px > 0, got {args.max_features}, {args.sigma_px}")
-    seq = read_euroc(args.sequence)
+    seq = read_euroc(args.sequence, args.groundtruth)
     if len(seq.gt_t_ns) == 0:
         raise ValueError(f"{args.sequence}: no ground truth (mav0/state_groundtruth_estimate0) to start from and score against")
     period_ns = int(np.median(np.diff(seq.cam_t_ns))) if len(seq.cam_t_ns) > 1 else 1
@@ -131,7 +136,8 @@ def _run(args: VioArgs, seq, frames: list[int], gt_row: int, t0_ns: int, fronten
     trajectories: dict = {}
     imus: list[tuple[int | None, tuple]] = []
     if not args.imu_noise_seeds:
-        imus.append((None, (seq.imu_t_ns, seq.gyro, seq.accel, seq.gt_bias_gyro[gt_row], seq.gt_bias_accel[gt_row])))
+        bg0, ba0 = (seq.gt_bias_gyro[gt_row], seq.gt_bias_accel[gt_row]) if seq.has_full_state else (np.zeros(3),) * 2
+        imus.append((None, (seq.imu_t_ns, seq.gyro, seq.accel, bg0, ba0)))
     else:
         from data_gen import resimulate_imu
 
@@ -336,8 +342,43 @@ def _backend_inputs(args: VioArgs, seq, frames: list[int], gt_row: int, t0_ns: i
     imu_data = vio.ImuData(_seconds(imu_t_ns[imu_keep], t0_ns), gyro[imu_keep], accel[imu_keep])
     c = seq.calib
     noise = vio.ImuNoise(c.gyro_noise_density, c.accel_noise_density, c.gyro_random_walk, c.accel_random_walk)
-    init = vio.VioState(0.0, seq.gt_T_world_imu[gt_row], seq.gt_v_world[gt_row], bg0, ba0)
-    return imu_data, vio.Calibration(c.K, seq.T_imu_cam), noise, init, args.vio
+    config = args.vio
+    v0 = seq.gt_v_world[gt_row]
+    if not seq.has_full_state:
+        v0 = differenced_velocity(seq.gt_t_ns, seq.gt_T_world_imu[:, :3, 3], gt_row)
+        config = dataclasses.replace(config, prior_velocity_sigma_mps=config.prior_unknown_velocity_sigma_mps,
+                                     prior_gyro_bias_sigma=config.prior_unknown_gyro_bias_sigma,
+                                     prior_accel_bias_sigma=config.prior_unknown_accel_bias_sigma)
+    init = vio.VioState(0.0, seq.gt_T_world_imu[gt_row], v0, bg0, ba0)
+    return imu_data, vio.Calibration(c.K, seq.T_imu_cam), noise, init, config
+
+
+VELOCITY_WINDOW_S = 0.1
+"""Half-width of the window of ground-truth positions whose least-squares line gives the first
+velocity of a pose-only ground truth (mocap positions carry ~1 mm of noise: a difference of two
+200 Hz samples would be ~0.3 m/s off)."""
+
+
+def differenced_velocity(t_ns: np.ndarray, positions: np.ndarray, row: int,
+                         half_window_s: float = VELOCITY_WINDOW_S) -> np.ndarray:
+    """World velocity ``(3,)`` at ground-truth sample ``row``: the slope of a least-squares line
+    through the positions ``(M, 3)`` within ``half_window_s`` of it (at least its two neighbours)."""
+    dt = (np.asarray(t_ns, np.int64) - int(t_ns[row])) * 1e-9
+    near = np.abs(dt) <= half_window_s
+    near[max(row - 1, 0): row + 2] = True
+    if near.sum() < 2:
+        raise ValueError("differenced_velocity: need at least two ground-truth poses")
+    x = dt[near] - dt[near].mean()
+    y = positions[near] - positions[near].mean(0)
+    return (x @ y) / (x @ x)
+
+
+def _initialisation(seq) -> str:
+    if seq.has_full_state:
+        return "ground-truth state at the first frame (pose, velocity, biases)"
+    return (f"ground-truth pose at the first frame; velocity from a line through the ground-truth positions within "
+            f"{VELOCITY_WINDOW_S:g} s; biases zero (pose-only ground truth), with the wider priors "
+            "VioConfig.prior_unknown_*")
 
 
 def _seconds(t_ns, t0_ns: int):
@@ -360,9 +401,16 @@ def _score(
     gt_keep = (seq.gt_t_ns >= t0_ns) & (seq.gt_t_ns <= end_ns)
     gt_t, gt_T = _seconds(seq.gt_t_ns[gt_keep], t0_ns), seq.gt_T_world_imu[gt_keep]
     out.mkdir(parents=True, exist_ok=True)
-    vio.write_tum(out / "estimate.tum", result.t_s, result.T_world_imu)
-    vio.write_tum(out / "estimate_frames.tum", result.frame_t_s, result.frame_T_world_imu)
-    vio.write_tum(out / "groundtruth.tum", gt_t, gt_T)
+    # TUM files in the sensor's clock (the EuRoC stamp / 1e9), so evo lines them up with the
+    # dataset's own ground truth and with other systems' outputs; taken from the integer stamps,
+    # not from the back end's seconds since the first frame.
+    cam_s = np.asarray(seq.cam_t_ns[frames], np.int64) * 1e-9
+    vio.write_tum(out / "estimate.tum", cam_s[result.frame_index], result.T_world_imu)
+    vio.write_tum(out / "estimate_frames.tum", cam_s, result.frame_T_world_imu)
+    vio.write_tum(out / "groundtruth.tum", seq.gt_t_ns[gt_keep] * 1e-9, gt_T)
+    for w in result.warnings:
+        if noise_seed is None or noise_seed == args.imu_noise_seeds[0]:
+            print(f"warning: {args.sequence}: {w}", file=sys.stderr)
     duration = float(_seconds(end_ns, t0_ns))
     back_ms = 1e3 * back_s / len(frames)
     # One end after the other; not defined for a pipelined run, whose per-frame times were
@@ -387,11 +435,13 @@ def _score(
         "realtime_factor": pipelined if args.pipeline else serial,
         "realtime_factor_serial": serial,
         "mean_observations_per_frame": float(np.mean([len(o.track_ids) for o in observations])),
+        "warnings": list(result.warnings),
         "landmarks": result.num_landmarks,
+        "low_parallax_landmarks": result.num_low_parallax_landmarks,
         "projection_factors": result.num_projection_factors,
         "outliers": result.num_outliers,
         "failures": [dataclasses.asdict(f) for f in result.failures],
-        "initialisation": "ground-truth state at the first frame",
+        "initialisation": _initialisation(seq),
         "args": jsonable(args),
     }
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
@@ -428,6 +478,7 @@ def _summarise(runs: list[dict], args: VioArgs) -> dict:
         "realtime_factor": first["realtime_factor"], "realtime_factor_serial": first["realtime_factor_serial"],
         "pipelined": first["pipelined"],
         "failures": int(sum(len(r["failures"]) for r in runs)),
+        "warnings": sorted({w for r in runs for w in r["warnings"]}),
         "args": jsonable(args),
     }
 
@@ -438,6 +489,7 @@ def _summary_table(m: dict) -> str:
              "keyframes/rpe_trans_rmse_m": "RPE translation RMSE over 1 s (m)"}
     head = (f"# VIO: {m['tracker']} on {m['sequence']} ({m['frames']} frames, {m['duration_s']:.1f} s), "
             f"IMU noise seeds {m['imu_noise_seeds']}\n\n| metric | mean | std | min | max |\n|---|---:|---:|---:|---:|\n")
+    head += "".join(f"\n**Warning: {w}.**\n" for w in m["warnings"])
     return head + "".join(f"| {names[k]} | {v['mean']:.4f} | {v['std']:.4f} | {v['min']:.4f} | {v['max']:.4f} |\n"
                           for k, v in m["stats"].items())
 
@@ -456,7 +508,10 @@ def _table(m: dict) -> str:
         ("real-time factor, one end after the other",
          "n/a" if m["realtime_factor_serial"] is None else f"{m['realtime_factor_serial']:.2f}x"),
         ("observations per frame", f"{m['mean_observations_per_frame']:.0f}"),
+        ("landmarks (of them below the parallax gate) / projection factors",
+         f"{m['landmarks']} ({m['low_parallax_landmarks']}) / {m['projection_factors']}"),
         ("back-end failures recovered", str(len(m["failures"]))),
     ]
     head = f"# VIO: {m['tracker']} on {m['sequence']} ({m['frames']} frames, {m['duration_s']:.1f} s)\n\n"
+    head += "".join(f"**Warning: {w}.**\n\n" for w in m["warnings"])
     return head + "| metric | value |\n|---|---:|\n" + "".join(f"| {a} | {b} |\n" for a, b in rows)

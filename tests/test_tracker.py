@@ -4,6 +4,7 @@ checked here does not depend on trained weights (ids, lifetimes, compilation, sh
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -122,7 +123,13 @@ def test_redetection_respects_min_distance(long_sequence):
     frames = long_sequence.frames
     state, out = tracker.init(frames[0])
     born = 0
-    for f in frames[1:12]:
+    for k, f in enumerate(frames[1:12]):
+        if k % 3 == 1:
+            # Free every third slot, so each refill has room: with features kept to 1 px of the
+            # border, few tracks of this short sequence are lost on their own.
+            alive = np.asarray(state.alive).copy()
+            alive[::3] = False
+            state = state._replace(alive=jnp.asarray(alive))
         state, out = tracker.step(state, f)
         old = out.valid & ~out.new
         for p in out.positions[out.new]:
@@ -136,12 +143,12 @@ def test_redetection_respects_min_distance(long_sequence):
 
 def test_offline_track_shapes_and_validity(tracker, sequence):
     frames = sequence.frames
-    p0 = np.array([[40.0, 40.0], [80.0, 60.0], [120.0, 80.0], [2.0, 2.0]], np.float32)
+    p0 = np.array([[40.0, 40.0], [80.0, 60.0], [120.0, 80.0], [0.3, 0.3]], np.float32)
     res = tracker.track(frames, p0)
     T = len(frames)
     assert res.tracks.shape == (T, 4, 2) and res.valid.shape == (T, 4) and res.weights.shape == (T, 4, 2, 2)
     np.testing.assert_array_equal(res.tracks[0], p0)
-    # A feature whose 31x31 patch does not fit in the image is lost at once and stays lost.
+    # A feature less than 1 px inside the image (VINS-Mono's inBorder) is lost at once and stays lost.
     assert not res.valid[1:, 3].any()
     assert res.valid[1:, 0].all()
     # Lost tracks never come back.

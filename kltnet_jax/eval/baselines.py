@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from kltnet_jax._track_result import TrackResult
-from kltnet_jax.ops import to_gray
+from kltnet_jax.ops import in_border, to_gray
 
 
 def _gray(frame: np.ndarray) -> np.ndarray:
@@ -44,7 +44,8 @@ def _check(frames: np.ndarray, points0: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 def _inside(p: np.ndarray, H: int, W: int, border: float) -> np.ndarray:
-    return (p[:, 0] >= border) & (p[:, 0] <= W - 1 - border) & (p[:, 1] >= border) & (p[:, 1] <= H - 1 - border)
+    # The tracker's rule (VINS-Mono's inBorder), so every front end keeps the same features.
+    return np.asarray(in_border(np.asarray(p), H, W, border))
 
 
 def klt_track(
@@ -196,7 +197,7 @@ class KltFrontEnd:
         from kltnet_jax.tracker import detect_features
 
         fresh = detect_features(gray, positions, self.capacity - len(positions), min_distance=self.min_distance,
-                                quality_level=self.quality_level)
+                                quality_level=self.quality_level, margin=int(np.ceil(self.border)))
         new_ids = np.arange(next_id, next_id + len(fresh), dtype=np.int32)
         new = np.concatenate([np.zeros(len(positions), bool), np.ones(len(fresh), bool)])
         return (np.concatenate([positions, fresh]).astype(np.float32), np.concatenate([ids, new_ids]),

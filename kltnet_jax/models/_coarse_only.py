@@ -26,6 +26,7 @@ class CoarseOnlyRefiner(nn.Module):
         x_cur: Float[Array, "*batch r r"],
         f_coarse: Float[Array, "*batch 2"],
         f_prev: Float[Array, "*batch 2"],
+        masks=None,
     ) -> RefinerOutput:
         batch = f_coarse.shape[:-1]
         dtype = f_coarse.dtype

@@ -329,6 +329,7 @@ class TriPatchRefiner(nn.Module):
         x_cur: Float[Array, "*batch r r"],
         f_coarse: Float[Array, "*batch 2"],
         f_prev: Float[Array, "*batch 2"],
+        masks: tuple[Float[Array, "*batch r r"], ...] | None = None,
     ) -> RefinerOutput:
         cfg = self.config
         r = cfg.patch_size
@@ -349,6 +350,10 @@ class TriPatchRefiner(nn.Module):
         x0, x_prev, x_cur, f_coarse, f_prev = (
             a.reshape((-1,) + a.shape[len(batch):]) for a in (x0, x_prev, x_cur, f_coarse, f_prev)
         )
+        if masks is not None:
+            if len(masks) != 3 or any(m.shape != batch + (r, r) for m in masks):
+                raise ValueError(f"TriPatchRefiner: masks must be three (*batch, {r}, {r}) arrays (X0, X_j-1, X_j)")
+            masks = tuple(m.reshape((-1, r, r)) for m in masks)
         B = x_cur.shape[0]
 
         # FeatEnc is shared: one pass over the stacked patches (one conv call, better batching).
@@ -407,7 +412,7 @@ class TriPatchRefiner(nn.Module):
         if cfg.lk_scale not in ("weights", "learned"):
             raise ValueError(f"unknown lk_scale {cfg.lk_scale!r}; choose 'weights' or 'learned'")
         if cfg.lk_iterations > 0:
-            offset, lk, n_templates = lk_readout(cfg, x0, x_prev, x_cur, offset)
+            offset, lk, n_templates = lk_readout(cfg, x0, x_prev, x_cur, offset, masks)
         hc = nn.relu(nn.Dense(cfg.hidden, name="ConfDec_hidden")(z))
         raw = nn.Dense(3, kernel_init=nn.initializers.zeros, name="ConfDec_out")(hc)
 
@@ -435,20 +440,26 @@ def lk_readout(
     x_prev: Float[Array, "B r r"],
     x_cur: Float[Array, "B r r"],
     offset: Float[Array, "B 2"],
+    masks: tuple[Float[Array, "B r r"], Float[Array, "B r r"], Float[Array, "B r r"]] | None = None,
 ) -> tuple[Float[Array, "B 2"], LKResult, int]:
     """FlowDec's offset polished by Lucas-Kanade against ``cfg.lk_template`` (px, per track), and
     the result of the last alignment and its number of templates (its Hessian and cost feed
-    ``lk_weights="hessian"``)."""
-    align = lambda t, x, o: lk_align_batch(  # noqa: E731
-        t, x, o, window=cfg.lk_window, iterations=cfg.lk_iterations, sigma=cfg.lk_sigma,
-        min_eig=cfg.lk_min_eig, eps=cfg.norm_eps,
-    )
-    templates = {"previous": (x_prev[:, None],), "reference": (x0[:, None],), "previous+reference": (x_prev[:, None], x0[:, None]),
-                 "joint": (jnp.stack([x_prev, x0], axis=1),)}
+    ``lk_weights="hessian"``).  ``masks`` (X0, X_{j-1}, X_j; 1 for a real pixel, 0 for the
+    replicated border) keep the alignment to real pixels near the image edge."""
+    def align(t, x, o, tm, pm):
+        return lk_align_batch(t, x, o, window=cfg.lk_window, iterations=cfg.lk_iterations, sigma=cfg.lk_sigma,
+                              min_eig=cfg.lk_min_eig, eps=cfg.norm_eps, template_mask=tm, patch_mask=pm)
+
+    m0, m_prev, m_cur = (None, None, None) if masks is None else masks
+    pair = lambda a, b: None if a is None else jnp.stack([a, b], axis=1)  # noqa: E731
+    one = lambda a: None if a is None else a[:, None]  # noqa: E731
+    templates = {"previous": ((x_prev[:, None], one(m_prev)),), "reference": ((x0[:, None], one(m0)),),
+                 "previous+reference": ((x_prev[:, None], one(m_prev)), (x0[:, None], one(m0))),
+                 "joint": ((jnp.stack([x_prev, x0], axis=1), pair(m_prev, m0)),)}
     if cfg.lk_template not in templates:
         raise ValueError(f"unknown lk_template {cfg.lk_template!r}; choose from {sorted(templates)}")
-    for t in templates[cfg.lk_template]:
-        res = align(t, x_cur, offset)
+    for t, tm in templates[cfg.lk_template]:
+        res = align(t, x_cur, offset, tm, m_cur)
         offset = res.offset
     return offset, res, t.shape[1]
 

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from kltnet_jax.ops import extract_patches, patch_inside
+from kltnet_jax.ops import extract_patches, in_border, patch_mask
 
 from ._coarse_flow import sparse_flow
 from ._refiner import RefinerOutput
@@ -42,10 +42,12 @@ class Unrolled(NamedTuple):
     scale: Float[Array, "Nm1 P"]
     raw: Float[Array, "Nm1 P 3"]
     patch_valid: Bool[Array, "Nm1 P"]
-    """Both X_{j-1} and X_j lie inside their images."""
+    """Both p_{j-1} and p_coarse_j are at least 1 px inside their images
+    (:func:`kltnet_jax.ops.in_border`, VINS-Mono's rule); the patches around them read the
+    replicated border where they leave the image, and the LK readout weighs only real pixels."""
     refined_inside: Bool[Array, "Nm1 P"]
-    """The patch around the refined position p_j lies inside frame j (else the observation is
-    outside or at the edge of the image, and the next step's X_{j-1} would not be valid)."""
+    """The refined position p_j is at least 1 px inside frame j (else the track has left the
+    image)."""
 
 
 def refine_sequence(
@@ -107,6 +109,8 @@ def refine_sequences(
     x0, _ = jax.vmap(lambda img, p: extract_patches(img, p, patch_size))(frames[:, 0], points0)
     if reference is not None:
         x0 = reference(x0)
+    H, W = frames.shape[-2:]
+    m0 = jax.vmap(lambda p: patch_mask(p, H, W, patch_size))(jax.lax.stop_gradient(points0))
 
     # The scan runs over frame indices and slices each step's images out of the batch: scanning
     # over time-major copies of the frames made XLA:CPU transpose and copy every frame of the
@@ -116,7 +120,7 @@ def refine_sequences(
     def step(carry, j):
         p_prev, p_prevprev = carry
         y = refine_step(refine, x0, p_prev, p_prevprev, at(frames, j), at(frames, j + 1), at(flows_quarter, j),
-                        patch_size=patch_size, flow_scale=flow_scale)
+                        patch_size=patch_size, flow_scale=flow_scale, x0_mask=m0)
         return (y.positions, jax.lax.stop_gradient(p_prev)), y
 
     _, ys = jax.lax.scan(step, (points0, points0), jnp.arange(N - 1))
@@ -134,9 +138,14 @@ def refine_step(
     *,
     patch_size: int = 31,
     flow_scale: int = 4,
+    x0_mask: Float[Array, "B P r r"] | None = None,
 ) -> Unrolled:
     """One step ``j`` of the recurrence for ``B`` images of ``P`` tracks each; the fields of the
     result are ``(B, P, ...)`` (no time axis).
+
+    ``refine`` also gets ``masks``, the real-pixel masks of X0 (``x0_mask``, from the track's
+    first position: :func:`kltnet_jax.ops.patch_mask`; all ones if not given), X_{j-1} and X_j,
+    so that the LK readout compares real pixels only at the image edge.
 
     The only implementation of the step: the ``lax.scan`` of :func:`refine_sequences` (stage-2
     training, offline evaluation) and the tracker's per-frame step (online and offline) both call
@@ -152,12 +161,17 @@ def refine_step(
     p_prev = jax.lax.stop_gradient(p_prev)
     f_coarse = sample(flow_quarter, p_prev)
     p_coarse = p_prev + f_coarse
-    x_prev, ok_prev = cut(img_prev, p_prev)
-    x_cur, ok_cur = cut(img_cur, p_coarse)
-    out = refine(jax.tree.map(flat, x0), flat(x_prev), flat(x_cur), flat(f_coarse), flat(p_prev - p_prevprev))
+    x_prev, _ = cut(img_prev, p_prev)
+    x_cur, _ = cut(img_cur, p_coarse)
+    H, W = img_cur.shape[-2:]
+    mask = jax.vmap(lambda p: patch_mask(p, H, W, patch_size))
+    pc = jax.lax.stop_gradient(p_coarse)
+    m0 = jnp.ones_like(x_prev) if x0_mask is None else x0_mask
+    masks = (flat(m0), flat(mask(p_prev)), flat(mask(pc)))
+    out = refine(jax.tree.map(flat, x0), flat(x_prev), flat(x_cur), flat(f_coarse), flat(p_prev - p_prevprev), masks)
     out = jax.tree.map(lambda a: a.reshape((B, P) + a.shape[1:]), out)
     p = p_coarse + out.offset
-    H, W = img_cur.shape[-2:]
-    inside = patch_inside(jax.lax.stop_gradient(p), H, W, patch_size)
-    return Unrolled(p, p_coarse, out.offset, out.W, out.scale, out.raw, ok_prev & ok_cur, inside)
+    valid = in_border(p_prev, H, W) & in_border(pc, H, W)
+    inside = in_border(jax.lax.stop_gradient(p), H, W)
+    return Unrolled(p, p_coarse, out.offset, out.W, out.scale, out.raw, valid, inside)
 

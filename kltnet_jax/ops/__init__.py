@@ -3,6 +3,9 @@
 from ._sampling import bilinear_sample as bilinear_sample
 from ._patches import extract_patches as extract_patches
 from ._patches import patch_inside as patch_inside
+from ._patches import BORDER_PX as BORDER_PX
+from ._patches import in_border as in_border
+from ._patches import patch_mask as patch_mask
 from ._conv import depthwise_conv2d as depthwise_conv2d
 from ._correlation import all_pairs_correlation as all_pairs_correlation
 from ._correlation import avg_pool2 as avg_pool2

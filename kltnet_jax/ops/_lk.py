@@ -100,6 +100,8 @@ def lk_align_batch(
     gain: bool = True,
     min_eig: float = 1e-3,
     eps: float = 1e-2,
+    template_mask: Float[Array, "B k r r"] | None = None,
+    patch_mask: Float[Array, "B r r"] | None = None,
 ) -> LKResult:
     """Align each ``patch`` to its ``k`` templates by translation, starting from ``offset0``;
     every field of the result has the leading batch axis ``B``.
@@ -113,6 +115,12 @@ def lk_align_batch(
     the inputs.  ``min_eig`` (normalised-intensity^2 per px^2, per window pixel and template) is
     the texture test of Shi-Tomasi/KLT.  The offset is kept within ``+-(r - window) / 2`` so every
     sample stays inside ``patch``.
+
+    ``template_mask`` / ``patch_mask`` (1 for a real pixel, 0 where the patch read the replicated
+    border: :func:`kltnet_jax.ops.patch_mask`) restrict every sum (means, contrasts, Hessian,
+    residual, the texture test) to window pixels that are real in the template, in its
+    gradient's four neighbours and, at the starting offset, in the current patch; each
+    template's weights are renormalised over what is left.  Without them every pixel counts.
 
     Written on whole batches (no vmap of a per-patch loop): the per-patch form ran ~5x slower on
     XLA:CPU for the tracker's 150 tracks.
@@ -128,15 +136,30 @@ def lk_align_batch(
     lo = (r - window) // 2
     limit = float(lo)
     g = _window_weights(window, sigma, dtype)
-    g_flat = g.reshape(-1)
+    c, c_left, c_right = slice(lo, lo + window), slice(lo - 1, lo + window - 1), slice(lo + 1, lo + window + 1)
+    start = jnp.clip(offset0, -limit, limit)
+    if template_mask is None and patch_mask is None:
+        g_flat = g.reshape(-1)
 
-    def wsum(v):  # weighted sum over the window
-        # A matvec: XLA:CPU runs it as a dot, where a multiply-and-reduce over the window became
-        # one slow small reduction fusion per call (LK with 150 tracks 2.3-2.8 vs 3.1-3.3 ms).
-        return v.reshape(v.shape[:-2] + (-1,)) @ g_flat
+        def wsum(v):  # weighted sum over the window
+            # A matvec: XLA:CPU runs it as a dot, where a multiply-and-reduce over the window became
+            # one slow small reduction fusion per call (LK with 150 tracks 2.3-2.8 vs 3.1-3.3 ms).
+            return v.reshape(v.shape[:-2] + (-1,)) @ g_flat
+        wg = g[None, None]
+    else:
+        B = patch.shape[0]
+        tm = jnp.ones((B, k, r, r), dtype) if template_mask is None else jax.lax.stop_gradient(template_mask)
+        # A gradient is real where the pixel and its four central-difference neighbours are.
+        tm = tm[:, :, c, c] * tm[:, :, c, c_left] * tm[:, :, c, c_right] * tm[:, :, c_left, c] * tm[:, :, c_right, c]
+        if patch_mask is not None:
+            tm = tm * shifted_window(jax.lax.stop_gradient(patch_mask), start, window)[:, None]
+        wg = g[None, None] * tm
+        wg = wg / jnp.maximum(jnp.sum(wg, axis=(-2, -1), keepdims=True), jnp.finfo(dtype).tiny)
+
+        def wsum(v):  # per-track, per-template weights: (B, 1 or k, w, w) -> (B, k)
+            return jnp.sum(v * wg, axis=(-2, -1))
 
     # Template windows and their central-difference gradients, normalised like the samples will be.
-    c, c_left, c_right = slice(lo, lo + window), slice(lo - 1, lo + window - 1), slice(lo + 1, lo + window + 1)
     t_raw = template[:, :, c, c]
     mean_t = wsum(t_raw)[..., None, None]
     if gain:
@@ -151,17 +174,17 @@ def lk_align_batch(
     min_eigval = 0.5 * (hxx + hyy - jnp.sqrt(jnp.maximum((hxx - hyy) ** 2 + 4 * hxy * hxy, 0.0)))
     textured = min_eigval >= min_eig * k
     safe_det = jnp.where(textured, det, 1.0)
-    wgx, wgy = g[None, None] * gx, g[None, None] * gy
+    wgx, wgy = wg * gx, wg * gy
 
     def residual(offset):
-        s = shifted_window(patch, offset, window)
-        s = s - wsum(s)[:, None, None]
+        # Normalised over each template's own pixels (the same for all templates without masks).
+        s = shifted_window(patch, offset, window)[:, None]
+        s = s - wsum(s)[..., None, None]
         if gain:
-            s = s / jnp.sqrt(wsum(s * s) + eps * eps)[:, None, None]
-        return s[:, None] - t
+            s = s / jnp.sqrt(wsum(s * s) + eps * eps)[..., None, None]
+        return s - t
 
     cost_of = lambda res: wsum(res * res).sum(1) / k  # noqa: E731
-    start = jnp.clip(offset0, -limit, limit)
     offset, cost0 = start, None
     # A Python loop: a handful of iterations, and XLA fuses across them (a scan did not help).
     for _ in range(iterations):

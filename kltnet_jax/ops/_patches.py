@@ -102,3 +102,31 @@ def patch_inside(centres: Float[Array, "*P 2"], height: int, width: int, size: i
     h = (size - 1) / 2
     x, y = centres[..., 0], centres[..., 1]
     return (x - h >= 0) & (x + h <= width - 1) & (y - h >= 0) & (y + h <= height - 1)
+
+
+BORDER_PX = 1
+"""How far inside the image a feature must stay (VINS-Mono's ``BORDER_SIZE``)."""
+
+
+def in_border(centres: Float[Array, "*P 2"], height: int, width: int, border: int = BORDER_PX) -> Bool[Array, "*P"]:
+    """VINS-Mono's ``inBorder``: the pixel nearest each centre is at least ``border`` px inside the
+    image, ``border <= round(x) <= W - 1 - border`` (and the same for y); False for NaN.
+
+    Written as ``x >= border - 1/2`` and ``x < W - border - 1/2`` (rounding half up), so that it
+    is one comparison for NumPy and JAX arrays alike.  A track is kept and a feature detected
+    under this rule: the patches around it read the replicated border (:func:`extract_patches`)
+    and :func:`patch_mask` says which of their samples are real.
+    """
+    x, y = centres[..., 0], centres[..., 1]
+    lo = border - 0.5
+    return (x >= lo) & (x < width - 1 - lo) & (y >= lo) & (y < height - 1 - lo)
+
+
+def patch_mask(centres: Float[Array, "P 2"], height: int, width: int, size: int = 31) -> Float[Array, "P r r"]:
+    """1.0 where a sample of :func:`extract_patches`' patch around each centre lies inside
+    ``[0, W-1] x [0, H-1]`` (a real pixel, or a blend of real ones), 0.0 where it reads the
+    replicated border; all zeros for a NaN centre."""
+    offsets = patch_offsets(size, centres.dtype)
+    s = centres[:, None, None, :] + offsets[None]
+    inside = (s[..., 0] >= 0) & (s[..., 0] <= width - 1) & (s[..., 1] >= 0) & (s[..., 1] <= height - 1)
+    return inside.astype(centres.dtype)

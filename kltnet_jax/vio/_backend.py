@@ -51,7 +51,7 @@ from ._config import VioConfig
 from ._imu import check_imu_covers, integrate, preintegration_params
 from ._keyframes import is_keyframe
 from ._landmarks import ray_angles_deg, reprojection_errors_px, triangulate_tracks, warm_up_triangulation
-from ._result import VioFailure, VioResult
+from ._result import VioFailure, VioResult, visual_warnings
 from ._types import Calibration, FrameObservations, ImuData, ImuNoise, VioState, check_increasing
 
 # A first frame may be this far from the initial state's time (and outside the IMU samples).
@@ -132,7 +132,7 @@ class _Estimator:
         self.K_inv = np.linalg.inv(K)
         self.landmark_prior = gtsam.noiseModel.Isotropic.Sigma(3, config.landmark_prior_sigma_m)
         self.failures: list[VioFailure] = []
-        self.counts = dict(landmarks=0, rejected=0, projections=0, imu=0, outliers=0)
+        self.counts = dict(landmarks=0, low_parallax=0, rejected=0, projections=0, imu=0, outliers=0)
         # Per keyframe: latest estimate (T_world_imu, v, bias_gyro, bias_accel); kept after it
         # leaves the window, which makes it the smoothed value.
         self.states: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
@@ -202,6 +202,8 @@ class _Estimator:
 
     def _initialise_landmarks(self, graph, values, stamps, new: list, kf: int, T_world_imu_kf: np.ndarray) -> None:
         c = self.config
+        if not c.visual_factors:
+            return
         ready = [tid for tid, v in self.pending.items() if len(v) >= c.landmark_min_observations]
         if not ready:
             return
@@ -212,9 +214,66 @@ class _Estimator:
         R_first = np.array([poses[self.pending[t][0][0]][:3, :3].T for t in ready])
         R_last = np.array([poses[self.pending[t][-1][0]][:3, :3].T for t in ready])
         angle = ray_angles_deg(first, last, R_first, R_last, self.K_inv)
+        low = [t for t, a in zip(ready, angle) if not a >= c.landmark_min_parallax_deg]
         ready = [t for t, a in zip(ready, angle) if a >= c.landmark_min_parallax_deg]
-        if not ready:
-            return
+        if ready:
+            self._triangulate_landmarks(graph, values, stamps, new, kf, ready, poses)
+        if low and c.low_parallax == "depth_prior":
+            self._low_parallax_landmarks(graph, values, stamps, new, kf, low, poses)
+
+    def _new_landmark(self, graph, values, stamps, new: list, kf: int, tid: int, point: np.ndarray, prior) -> None:
+        lm = self.next_landmark
+        self.next_landmark += 1
+        values.insert(L(lm), point)
+        graph.add(gtsam.PriorFactorPoint3(L(lm), point, prior))
+        for j, u, W in self.pending[tid]:
+            self._add_projection(graph, new, j, lm, u, W)
+        stamps[L(lm)] = float(kf)
+        self.points[lm] = point
+        self.track_landmark[tid] = lm
+        del self.pending[tid]
+        self.counts["landmarks"] += 1
+
+    def _low_parallax_landmarks(self, graph, values, stamps, new: list, kf: int, tids: list[int], poses: dict) -> None:
+        """Tracks below the parallax gate: a landmark at a default depth along the first view's
+        ray with a prior as wide as that depth (:attr:`VioConfig.low_parallax`).  One whose views
+        disagree with that point by more than ``outlier_threshold_px`` waits: it has parallax
+        enough to be triangulated soon, or is an outlier."""
+        c = self.config
+        depth: dict[int, float] = {}
+        centre = {j: -T[:3, :3].T @ T[:3, 3] for j, T in poses.items()}
+        for tid in tids:
+            views = self.pending[tid]
+            j0, uv0, _ = views[0]
+            if not np.linalg.norm(centre[views[-1][0]] - centre[j0]) < c.low_parallax_max_baseline_m:
+                continue
+            if j0 not in depth:
+                depth[j0] = self._median_depth(poses[j0])
+            d = depth[j0]
+            T_world_cam = np.linalg.inv(poses[j0])
+            point = T_world_cam[:3, :3] @ (d * (self.K_inv @ np.r_[uv0, 1.0])) + T_world_cam[:3, 3]
+            uv = np.array([v[1] for v in views])
+            T = np.array([poses[v[0]] for v in views])
+            err, _ = reprojection_errors_px(np.broadcast_to(point, (len(views), 3)), T, uv, self.calib.K)
+            if not np.all(err <= c.outlier_threshold_px):
+                self.counts["rejected"] += 1
+                continue
+            prior = gtsam.noiseModel.Isotropic.Sigma(3, c.landmark_depth_prior_ratio * d)
+            self._new_landmark(graph, values, stamps, new, kf, tid, point, prior)
+            self.counts["low_parallax"] += 1
+
+    def _median_depth(self, T_cam_world: np.ndarray) -> float:
+        """Median depth of the window's landmarks in front of a camera, or the default depth."""
+        if self.points:
+            P = np.array(list(self.points.values()))
+            z = P @ T_cam_world[2, :3] + T_cam_world[2, 3]
+            z = z[(z >= self.config.landmark_min_depth_m) & (z <= self.config.landmark_max_depth_m)]
+            if len(z):
+                return float(np.median(z))
+        return self.config.landmark_default_depth_m
+
+    def _triangulate_landmarks(self, graph, values, stamps, new: list, kf: int, ready: list[int], poses: dict) -> None:
+        c = self.config
         n_views = c.window_keyframes
         Bn = len(ready)
         uv = np.zeros((Bn, n_views, 2))
@@ -237,17 +296,7 @@ class _Estimator:
                     # Drop the views that disagree; the track retries at the next keyframe.
                     self.pending[tid] = [v for v, e in zip(views, err) if e <= c.outlier_threshold_px]
                 continue
-            lm = self.next_landmark
-            self.next_landmark += 1
-            values.insert(L(lm), tri.points[b])
-            graph.add(gtsam.PriorFactorPoint3(L(lm), tri.points[b], self.landmark_prior))
-            for j, u, W in views:
-                self._add_projection(graph, new, j, lm, u, W)
-            stamps[L(lm)] = float(kf)
-            self.points[lm] = tri.points[b]
-            self.track_landmark[tid] = lm
-            del self.pending[tid]
-            self.counts["landmarks"] += 1
+            self._new_landmark(graph, values, stamps, new, kf, tid, tri.points[b], self.landmark_prior)
 
     def _update(self, graph=None, values=None, stamps=None, remove_outliers: bool = False) -> None:
         graph = gtsam.NonlinearFactorGraph() if graph is None else graph
@@ -547,4 +596,6 @@ class VioStream:
             num_imu_factors=c["imu"],
             num_outliers=c["outliers"],
             failures=tuple(est.failures),
+            num_low_parallax_landmarks=c["low_parallax"],
+            warnings=visual_warnings(c["projections"], len(kf_frames), self._config),
         )

@@ -94,6 +94,35 @@ class VioConfig:
     projection factor, or a point drifting behind a camera zeroes a factor's Jacobian (GTSAM's
     cheirality handling), so the system is never singular; at 100 m it is ~4e-8 of the
     information of one 1.5 px observation at 5 m depth (400 px focal length)."""
+    low_parallax: Literal["depth_prior", "wait"] = "depth_prior"
+    """What a track with ``landmark_min_observations`` keyframe views but less ray parallax than
+    ``landmark_min_parallax_deg`` does.  ``"depth_prior"``: it becomes a landmark at
+    ``landmark_default_depth_m`` along its first view's ray (or the median depth of the window's
+    landmarks in that keyframe, once there are some), with a Gaussian prior of
+    ``landmark_depth_prior_ratio`` times that depth along the ray, as VINS-Mono starts every
+    feature at a default depth: its views then constrain rotation at any parallax and, through
+    the depth prior, translation, so a camera that stands still holds still instead of following
+    the IMU alone.  ``"wait"``: it waits for the parallax (no visual factor until then)."""
+    low_parallax_max_baseline_m: float = 0.05
+    """... only for a track whose first and latest views are less than this far apart (the current
+    estimates of their camera centres): a track whose parallax is low because the camera has
+    barely moved, where a wrong depth costs little (a reprojection error of ~``f * baseline *
+    |1/d - 1/d_true|``).  A track that is low because its point is far waits for the gate, since a
+    landmark started at a wrong depth under real motion is marginalised at a wrong linearisation
+    point (on a synthetic moving sequence with exact tracks, making every low-parallax track a
+    landmark took the ATE from 1.1 to 38 mm).  5 cm is about the baseline at which a point at the
+    default depth shows half the parallax gate (5 m * tan 0.5 deg = 4.4 cm)."""
+    landmark_default_depth_m: float = 5.0
+    """Depth of a low-parallax landmark when the window has no triangulated landmark to take the
+    median depth from (VINS-Mono's INIT_DEPTH)."""
+    landmark_depth_prior_ratio: float = 1.0
+    """Standard deviation of a low-parallax landmark's position prior, as a fraction of its
+    initial depth, along the ray and across it (across, the views pin it far more tightly)."""
+    min_projection_factors_per_keyframe: float = 5.0
+    """A run with fewer projection factors per keyframe than this is flagged as degraded (the
+    estimate is then mostly the IMU's): :meth:`VioResult.visual_warnings`."""
+    visual_factors: bool = True
+    """False: no landmark ever enters the graph (an IMU-only run, for ablations; flagged)."""
     triangulation_iterations: int = 2
     """Damped Gauss-Newton steps after the DLT (``kltnet_jax.geometry.triangulate``)."""
     triangulation_damping: float = 0.1
@@ -116,6 +145,14 @@ class VioConfig:
     """rad/s."""
     prior_accel_bias_sigma: float = 1e-1
     """m/s^2."""
+    prior_unknown_velocity_sigma_mps: float = 0.1
+    """Used instead of ``prior_velocity_sigma_mps`` when the velocity at the first frame is not
+    known but differenced from ground-truth poses (pose-only ground truth)."""
+    prior_unknown_gyro_bias_sigma: float = 0.1
+    """rad/s; used instead of ``prior_gyro_bias_sigma`` when the biases are not known and start at
+    zero (pose-only ground truth; EuRoC's gyro biases reach ~0.08 rad/s)."""
+    prior_unknown_accel_bias_sigma: float = 0.5
+    """m/s^2; the same for the accelerometer bias."""
 
     def __post_init__(self):
         positive_ints = ("keyframe_every", "window_keyframes", "optimizer_iterations")
@@ -152,6 +189,8 @@ class VioConfig:
             "landmark_prior_sigma_m", "triangulation_damping", "imu_integration_sigma",
             "prior_rotation_sigma_rad", "prior_position_sigma_m", "prior_velocity_sigma_mps",
             "prior_gyro_bias_sigma", "prior_accel_bias_sigma", "keyframe_parallax_px",
+            "landmark_default_depth_m", "landmark_depth_prior_ratio", "prior_unknown_velocity_sigma_mps",
+            "prior_unknown_gyro_bias_sigma", "prior_unknown_accel_bias_sigma", "low_parallax_max_baseline_m",
         )
         for name in positive:
             v = getattr(self, name)
@@ -161,6 +200,11 @@ class VioConfig:
             raise ValueError(
                 f"VioConfig.landmark_min_parallax_deg must be >= 0, got {self.landmark_min_parallax_deg!r}"
             )
+        if self.low_parallax not in ("depth_prior", "wait"):
+            raise ValueError(f"VioConfig.low_parallax must be 'depth_prior' or 'wait', got {self.low_parallax!r}")
+        if not (self.min_projection_factors_per_keyframe >= 0):
+            raise ValueError("VioConfig.min_projection_factors_per_keyframe must be >= 0, "
+                             f"got {self.min_projection_factors_per_keyframe!r}")
         if not math.isfinite(self.gravity):
             raise ValueError(f"VioConfig.gravity must be finite, got {self.gravity!r}")
         if self.landmark_max_depth_m <= self.landmark_min_depth_m:

@@ -67,3 +67,23 @@ class VioResult:
     num_imu_factors: int
     num_outliers: int
     failures: tuple[VioFailure, ...]
+    num_low_parallax_landmarks: int = 0
+    """Of ``num_landmarks``, those started below the parallax gate at a default depth
+    (:attr:`VioConfig.low_parallax`)."""
+    warnings: tuple[str, ...] = ()
+    """Why the estimate is degraded, if it is: no or few visual factors (:func:`visual_warnings`)."""
+
+
+def visual_warnings(projection_factors: int, keyframes: int, config) -> tuple[str, ...]:
+    """The warnings of a run with ``projection_factors`` over ``keyframes``: none while it has at
+    least ``config.min_projection_factors_per_keyframe`` per keyframe; else what the estimate is."""
+    if not config.visual_factors:
+        return ("visual factors are switched off (VioConfig.visual_factors=False): the estimate is the IMU alone",)
+    if projection_factors == 0:
+        return (f"no visual factors over {keyframes} keyframes (no track reached a landmark): "
+                "the estimate is the IMU alone",)
+    per = projection_factors / max(keyframes, 1)
+    if per < config.min_projection_factors_per_keyframe:
+        return (f"few visual factors: {per:.1f} projection factors per keyframe over {keyframes} keyframes "
+                f"(fewer than {config.min_projection_factors_per_keyframe:g}): the estimate is mostly the IMU's",)
+    return ()

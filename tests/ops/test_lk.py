@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import skimage.data
 
-from kltnet_jax.ops import extract_patches, lk_align
+from kltnet_jax.ops import extract_patches, lk_align, lk_align_batch
 
 R = 31
 
@@ -161,3 +161,44 @@ def test_shifted_window_is_bilinear_sampling(rng):
     want = jnp.stack([bilinear_sample(p, grid + o[None, None], mode="edge")[0] for p, o in zip(patches, offsets)])
     np.testing.assert_allclose(got, want, atol=2e-6)
     np.testing.assert_array_equal(got[-1], patches[-1][lo:lo + w, lo:lo + w])  # zero shift: the window itself
+
+
+def test_masks_keep_the_alignment_to_real_pixels_at_the_border():
+    """A feature 3 px from the left edge of a smooth image shifted by (0.6, -0.3) px: the patches
+    cut there read the replicated border over 12 of their 31 columns.  With the real-pixel masks
+    the LK recovers the shift to 0.02 px; treating the replicated columns as image pulls it off."""
+    from kltnet_jax.ops import extract_patches, patch_mask
+
+    H, W = 64, 80
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+
+    def scene(dx, dy):
+        x, y = xx - dx, yy - dy
+        return (0.5 + 0.2 * np.sin(0.45 * x + 0.2 * y) + 0.15 * np.cos(0.3 * y - 0.25 * x)
+                + 0.1 * np.sin(0.8 * x * 0.5 + 0.55 * y)).astype(np.float32)
+
+    shift = np.array([0.6, -0.3])
+    p = np.array([[3.0, 30.0]], np.float32)
+    t_img, c_img = jnp.asarray(scene(0, 0)), jnp.asarray(scene(*shift))
+    template, _ = extract_patches(t_img, jnp.asarray(p))
+    patch, _ = extract_patches(c_img, jnp.asarray(p))
+    tm, pm = patch_mask(jnp.asarray(p), H, W), patch_mask(jnp.asarray(p), H, W)
+    masked = lk_align_batch(template[:, None], patch, jnp.zeros((1, 2)), template_mask=tm[:, None], patch_mask=pm,
+                            iterations=10)
+    plain = lk_align_batch(template[:, None], patch, jnp.zeros((1, 2)), iterations=10)
+    err_masked = np.linalg.norm(np.asarray(masked.offset[0]) - shift)
+    err_plain = np.linalg.norm(np.asarray(plain.offset[0]) - shift)
+    assert bool(masked.accepted[0]) and err_masked < 0.02, err_masked
+    assert err_plain > 3 * err_masked, (err_plain, err_masked)
+
+
+def test_all_ones_masks_change_nothing(rng):
+    """Masks of ones give the unmasked alignment (to float32 rounding: another summation order)."""
+    r = 31
+    t = jnp.asarray(rng.random((6, 2, r, r)), jnp.float32)
+    x = jnp.asarray(rng.random((6, r, r)), jnp.float32)
+    o = jnp.asarray(rng.uniform(-1, 1, (6, 2)), jnp.float32)
+    a = lk_align_batch(t, x, o)
+    b = lk_align_batch(t, x, o, template_mask=jnp.ones_like(t), patch_mask=jnp.ones_like(x))
+    for u, v in zip(a, b):
+        np.testing.assert_allclose(np.asarray(u, np.float64), np.asarray(v, np.float64), atol=2e-5, rtol=1e-4)

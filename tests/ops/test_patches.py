@@ -115,3 +115,50 @@ def test_rejects_bad_shapes():
         extract_patches(jnp.zeros((10, 10)), jnp.zeros((1, 2)), size=4)
     with pytest.raises(ValueError, match="method"):
         extract_patches(jnp.zeros((10, 10)), jnp.zeros((1, 2)), method="fast")
+
+
+def _vins_in_border(p: np.ndarray, H: int, W: int, border: int = 1) -> np.ndarray:
+    # VINS-Mono's feature_tracker.cpp inBorder, on cvRound'ed coordinates.
+    x, y = np.rint(p[:, 0]).astype(int), np.rint(p[:, 1]).astype(int)
+    return (border <= x) & (x < W - border) & (border <= y) & (y < H - border)
+
+
+def test_in_border_is_vins_monos_rule(rng):
+    """Away from exact .5 ties (where cvRound's half-to-even and this rule's half-up differ) the
+    rule equals VINS-Mono's inBorder, for NumPy and JAX inputs; NaN is outside."""
+    from kltnet_jax.ops import in_border
+
+    H, W = 48, 64
+    p = np.stack([rng.uniform(-3, W + 2, 4000), rng.uniform(-3, H + 2, 4000)], -1)
+    p = p[np.all(np.abs(p - np.floor(p) - 0.5) > 1e-6, axis=1)]
+    want = _vins_in_border(p, H, W)
+    assert want.any() and not want.all()
+    np.testing.assert_array_equal(in_border(p, H, W), want)
+    np.testing.assert_array_equal(np.asarray(in_border(jnp.asarray(p, jnp.float32), H, W)), want)
+    assert not in_border(np.array([[np.nan, 10.0]]), H, W)[0]
+    # A corner 1 px inside is kept, one at the edge pixel is not.
+    np.testing.assert_array_equal(in_border(np.array([[1.0, 1.0], [0.0, 5.0], [W - 2.0, H - 2.0], [W - 1.0, 5.0]]), H, W),
+                                  [True, False, True, False])
+
+
+def test_patch_mask_marks_the_samples_read_from_the_replicated_border(rng):
+    """Where the mask is 1 the patch equals getRectSubPix on the image itself; where it is 0 the
+    sample lies outside [0, W-1] x [0, H-1], and there getRectSubPix's replicated border and a
+    zero-padded image differ (so the mask is what tells them apart)."""
+    from kltnet_jax.ops import patch_mask
+
+    H, W, r = 40, 50, 31
+    image = rng.random((H, W)).astype(np.float32) + 0.5
+    centres = np.array([[3.3, 2.7], [W - 2.6, 20.2], [25.0, 20.0], [1.0, H - 2.0]], np.float32)
+    m = np.asarray(patch_mask(jnp.asarray(centres), H, W, r))
+    ref = _cv_patches(image, centres, r)
+    h = (r - 1) // 2
+    padded = np.pad(image, 2 * r)  # zeros outside: differs from the replicated border wherever a sample is out
+    zero = _cv_patches(padded, centres + 2 * r, r)
+    for k, (cx, cy) in enumerate(centres):
+        xs, ys = cx + np.arange(-h, h + 1), cy + np.arange(-h, h + 1)
+        want = ((ys[:, None] >= 0) & (ys[:, None] <= H - 1) & (xs[None] >= 0) & (xs[None] <= W - 1))
+        np.testing.assert_array_equal(m[k] == 1, want)
+        np.testing.assert_allclose(ref[k][want], zero[k][want], atol=1e-5)
+        assert np.all(np.abs(ref[k][~want] - zero[k][~want]) > 0) or want.all()
+    assert m[2].all() and not m[0].all()

@@ -24,6 +24,8 @@ from typing import Iterator
 import cv2
 import numpy as np
 
+from kltnet_jax.io import read_image
+
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm"}
 
 
@@ -60,14 +62,14 @@ def iter_frames(path: Path, max_frames: int | None = None) -> Iterator[tuple[np.
             raise ValueError(f"input folder {path} holds no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
         size = None
         for f in files:
-            img = cv2.imread(str(f), cv2.IMREAD_COLOR)
-            if img is None:
-                raise ValueError(f"cannot read image {f}")
+            img = read_image(f)  # 8- or 16-bit, grey or colour; a one-line error naming the file
+            if img.ndim == 2:
+                img = np.repeat(img[..., None], 3, axis=-1)
             if size is None:
                 size = img.shape[:2]
             elif img.shape[:2] != size:
                 raise ValueError(f"image {f} is {img.shape[1]}x{img.shape[0]}, the first was {size[1]}x{size[0]}: all frames must have one size")
-            yield cv2.cvtColor(img, cv2.COLOR_BGR2RGB), (f.stem if f.stem.isdigit() else "")
+            yield img, (f.stem if f.stem.isdigit() else "")
             n += 1
             if max_frames is not None and n >= max_frames:
                 return

@@ -1,7 +1,8 @@
 """The KLTNet tracker: offline ``track(frames, points0)`` and the online ``init``/``step`` API a VIO
 front end calls.
 
-Conventions: frames are ``uint8`` ``(H, W)`` or ``(H, W, 3)`` RGB; positions are ``(x, y)`` pixels
+Conventions: frames are ``uint8`` ``(H, W)`` or ``(H, W, 3)`` RGB (``uint16`` frames are scaled to 8 bits,
+``round(v / 257)``); positions are ``(x, y)`` pixels
 with pixel centres at integers.  The confidence weights returned are the refiner's W (for
 residuals in normalised image coordinates, as learned through triangulation) divided by the
 median scale measured on the training set, so ``trace(W) ~ 1`` for a typical observation of the
@@ -80,8 +81,10 @@ def detect_features(
 
 def _check_frames(frames: np.ndarray, single: bool = False) -> np.ndarray:
     frames = np.asarray(frames)
+    if frames.dtype == np.uint16:  # 16-bit cameras and TUM-VI exports: to 8 bits (kltnet_jax.io.as_uint8)
+        frames = np.round(frames / 257.0).astype(np.uint8)
     if frames.dtype != np.uint8:
-        raise ValueError(f"frames must be uint8, got {frames.dtype}")
+        raise ValueError(f"frames must be uint8 or uint16, got {frames.dtype}")
     nd = frames.ndim - (0 if single else 1)
     if nd not in (2, 3) or (nd == 3 and frames.shape[-1] != 3):
         want = "(H, W) or (H, W, 3)" if single else "(T, H, W) or (T, H, W, 3)"

@@ -83,3 +83,35 @@ def test_track_input_errors(tmp_path):
     (tmp_path / "v.mp4").write_bytes(b"junk")
     with pytest.raises(ValueError, match="video"):
         list(iter_frames(tmp_path / "v.mp4"))
+
+
+def test_real_image_folders_as_they_come(tmp_path):
+    """8- and 16-bit, grey and colour (with or without alpha) files read as the same 8-bit image;
+    a float image is refused in one line naming the file."""
+    import cv2
+
+    from kltnet_jax.io import read_image
+    from kltnet_jax.track_cmd import iter_frames
+
+    rng = np.random.default_rng(0)
+    grey8 = rng.integers(0, 256, (24, 32), dtype=np.uint8)
+    files = {
+        "g8.png": grey8,
+        "g16.png": grey8.astype(np.uint16) * 257,
+        "c8.png": np.repeat(grey8[..., None], 3, -1),
+        "c16a.png": np.concatenate([np.repeat(grey8[..., None], 3, -1).astype(np.uint16) * 257,
+                                    np.full((24, 32, 1), 65535, np.uint16)], -1),
+    }
+    for name, img in files.items():
+        assert cv2.imwrite(str(tmp_path / name), img)
+    for name in files:
+        img = read_image(tmp_path / name)
+        assert img.dtype == np.uint8
+        np.testing.assert_array_equal(img if img.ndim == 2 else img[..., 0], grey8, err_msg=name)
+    frames = [f for f, _ in iter_frames(tmp_path)]
+    assert len(frames) == 4 and all(f.shape == (24, 32, 3) and f.dtype == np.uint8 for f in frames)
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    assert cv2.imwrite(str(bad / "f.tiff"), rng.random((24, 32)).astype(np.float32))
+    with pytest.raises(ValueError, match=r"f\.tiff: float32 pixels are not supported"):
+        list(iter_frames(bad))

@@ -1,5 +1,6 @@
 """Files the package reads and writes outside training: exported weights (a flax msgpack file and
-its JSON sidecar), JSON-safe records and arrays cached on disk.
+its JSON sidecar), JSON-safe records, arrays cached on disk, and image files as the tracker takes
+them (8- or 16-bit, grey or colour).
 
 This layer sits below the models' users (tracker, training, evaluation) and imports only jax,
 flax and numpy, so loading shipped weights never pulls in the training stack (optax, orbax).
@@ -7,6 +8,8 @@ Run directories and their orbax checkpoints belong to ``kltnet_jax.train``.
 """
 
 from ._arrays import cached_array as cached_array
+from ._image import as_uint8 as as_uint8
+from ._image import read_image as read_image
 from ._json import NO_DEFAULT as NO_DEFAULT
 from ._json import UNRECORDED as UNRECORDED
 from ._json import config_differences as config_differences

@@ -83,7 +83,7 @@ def _tracker_rows(quick: bool) -> list[Row]:
         "tracker_redetect_host": lambda: tracker._detect(gray_u8, pos_h, alive_h, max(n_free, 1)),
         # Starting new tracks: reference patches cut for every slot (masked), one jitted call.
         "tracker_spawn": lambda: jax.block_until_ready(tracker._spawn(
-            state.gray, state.x0, state.positions, state.prev_positions, state.alive, spawn_pos, spawn_mask)),
+            state.gray, state.x0, state.origin, state.positions, state.prev_positions, state.alive, spawn_pos, spawn_mask)),
     }
     frames_rest = frames[2:]
 

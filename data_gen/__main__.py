@@ -37,6 +37,9 @@ class Args:
     """Image width (default: the preset's, 640)."""
     height: int | None = None
     """Image height (default: the preset's, 480)."""
+    trajectory: Path | None = None
+    """A EuRoC folder with ``imu0`` and a 17-column ground truth (no images needed): render along its
+    real trajectory and keep its real IMU samples (``data_gen.semireal``; needs ``--format euroc``)."""
     verify: bool = False
     """Only check every file of an existing dataset against its checksums; exit 1 on any problem."""
 
@@ -58,8 +61,15 @@ def main(argv: list[str] | None = None) -> int:
             bar.update(done - bar.n)
 
         try:
-            write = write_euroc_dataset if args.format == "euroc" else write_dataset
-            write(args.out, cfg, preset=args.preset, progress=progress)
+            if args.trajectory is not None:
+                if args.format != "euroc":
+                    raise DatasetError("--trajectory writes the EuRoC layout: add --format euroc")
+                from .semireal import write_semireal_dataset
+
+                write_semireal_dataset(args.out, cfg, args.trajectory, preset=args.preset, progress=progress)
+            else:
+                write = write_euroc_dataset if args.format == "euroc" else write_dataset
+                write(args.out, cfg, preset=args.preset, progress=progress)
         except DatasetError as e:
             print(f"error: {e}", file=sys.stderr)
             return 1

@@ -68,6 +68,9 @@ def resimulate_imu(sequence_dir: "str | Path", noise_seed: int) -> ImuData:
     d = Path(sequence_dir)
     man = _read_manifest(d.parent)
     rec = _sequence_record(d)
+    if rec.get("trajectory"):
+        raise DatasetError(f"{d / 'sequence.json'}: a semi-real sequence (real IMU along {rec['trajectory']}): "
+                           "its IMU cannot be resimulated")
     cfg = config_from_dict(DatasetConfig, man["config"]).sequence
     if cfg.imu is None:
         raise DatasetError(f"{d.parent / 'manifest.json'}: the dataset was made without an IMU config")

@@ -8,8 +8,9 @@ Sets (none is used in training):
 
 - ``motorcycle``: scikit-image's Middlebury 2014 stereo pair, left -> right (GT from disparity;
   up to ~60 px of motion).
-- ``<photo>/<change>``: a scikit-image photograph (``camera``, ``chelsea``, ``coins``; the
-  probes' astronaut, coffee and rocket are left out) and the same view under a known homography
+- ``<photo>/<change>``: a scikit-image photograph of data_gen's evaluation texture pool
+  (``camera``, ``chelsea``, ``gravel``: never a training texture; the probes' astronaut, coffee
+  and rocket are left out) and the same view under a known homography
   (a 2 deg rotation, 2% zoom and a (3.3, -2.1) px shift), with Oxford-style photometric changes of
   the second image: ``none``, ``illumination`` (gain 0.55, gamma 1.3), ``blur`` (Gaussian,
   sigma 1.5 px), ``jpeg`` (quality 15), ``noise`` (Gaussian, sigma 8 grey levels).
@@ -30,7 +31,7 @@ import cv2
 import numpy as np
 import tyro
 
-PHOTOS = ("camera", "chelsea", "coins")
+PHOTOS = ("camera", "chelsea", "gravel")
 CHANGES = ("none", "illumination", "blur", "jpeg", "noise")
 BORDER_ZONE_PX = 15.0
 

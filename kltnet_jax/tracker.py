@@ -45,6 +45,9 @@ class TrackerConfig:
     """Drop an observation whose scale s divided by the training median is below this."""
     redetect: bool = True
     """Online: fill free slots with new features each frame."""
+    detect_border: int = BORDER_PX
+    """GFTT detects features at least this many px inside the image (VINS-Mono: 1, the rule that
+    keeps a track); a track is kept to 1 px whatever this is."""
 
 
 _SLOT_BUCKET = 32
@@ -310,7 +313,7 @@ class Tracker:
 
     def _detect(self, gray_u8: np.ndarray, positions: np.ndarray, alive: np.ndarray, n: int) -> np.ndarray:
         return detect_features(gray_u8, positions[alive], n, min_distance=self.config.min_distance,
-                               quality_level=self.config.quality_level, margin=BORDER_PX)
+                               quality_level=self.config.quality_level, margin=self.config.detect_border)
 
     def _fill(self, state: TrackerState, host: dict[str, np.ndarray], frame_u8: np.ndarray) -> tuple[TrackerState, dict[str, np.ndarray], np.ndarray]:
         """Detect features in the free slots (GFTT on the host) and start them on the device.

@@ -185,3 +185,17 @@ def test_a_back_end_error_in_the_pipeline_process_reaches_the_caller(sequence, t
         vio_cmd._pipelined(inputs, len(frames), track, observations, front_s)
     assert "VIO back-end process" in str(info.value.__cause__)
     assert len(observations) < len(frames), "the front end stops once the back end has failed"
+
+
+def test_differenced_velocity_recovers_a_linear_motion_through_noise():
+    """Pose-only ground truth: a line through 200 Hz positions with 1 mm of noise gives the
+    velocity to a few mm/s (a two-sample difference would be ~0.3 m/s off)."""
+    from kltnet_jax.vio_cmd import differenced_velocity
+
+    rng = np.random.default_rng(0)
+    t_ns = np.arange(400, dtype=np.int64) * 5_000_000
+    v = np.array([0.3, -0.2, 0.05])
+    p = (t_ns * 1e-9)[:, None] * v + rng.normal(0, 1e-3, (400, 3))
+    for row in (0, 200, 399):
+        np.testing.assert_allclose(differenced_velocity(t_ns, p, row), v, atol=0.02)
+    np.testing.assert_allclose(differenced_velocity(t_ns, p, 200), v, atol=0.01)

@@ -31,7 +31,9 @@ with ``--runner-out DIR --runner-train-data PATH`` they are the refiners that
 (sequence, row) whose ``metrics.json`` records the same seeds and back-end settings is skipped
 (``--lambda-initial``: the back end's initial damping, ``VioConfig.lambda_initial``).  A sequence
 ``DATASET/seq_NNNNN`` is labelled ``DATASET``, or ``DATASET_NNNNN`` where several of one dataset
-are given (``sequence_labels``); its results live in ``--out/<label>/<row>/``.  Writes
+are given (``sequence_labels``); its results live in ``--out/<label>/<row>/``.  A sequence with a
+recorded IMU (real data, or semi-real from ``python -m data_gen --trajectory``) runs once, with
+that IMU (spread 0).  Writes
 ``vio_ablation.json`` and ``vio_ablation.md`` in ``--out``.
 """
 
@@ -115,16 +117,42 @@ def run_row(seq: Path, row: str, seeds: tuple[int, ...], out: Path, vio: VioConf
     """``kltnet vio`` for one row on one sequence over ``seeds``, or its stored summary when that
     was made with the same seeds and back-end settings (fields added to ``VioConfig`` since then
     count as the same while they keep their defaults)."""
+    if real_imu(seq):
+        seeds = ()  # the recorded IMU, once: there is no motion model to redraw its noise on
     path = out / "metrics.json"
     if path.exists():
         m = json.loads(path.read_text())
         if "sequence" in m and Path(m["sequence"]).resolve() != Path(seq).resolve():
             raise ValueError(f"{out} holds the results of {m['sequence']}, not of {seq}: give another --out")
         stored = m.get("args", {}).get("vio", {})
+        if "stats" not in m and not seeds:
+            m = _one_run_summary(m)
         if m.get("imu_noise_seeds") == list(seeds) and not config_differences(stored, jsonable(vio), field_defaults(vio)):
             return m
-    return run_vio_command(VioArgs(sequence=seq, out=out, imu_noise_seeds=seeds, vio=vio,
-                                   **(ROWS[row] if overrides is None else overrides)))
+    m = run_vio_command(VioArgs(sequence=seq, out=out, imu_noise_seeds=seeds, vio=vio,
+                                **(ROWS[row] if overrides is None else overrides)))
+    return m if seeds else _one_run_summary(m)
+
+
+def real_imu(seq: Path) -> bool:
+    """Whether a sequence's IMU was recorded (a real sequence, or a semi-real one of ``python -m
+    data_gen --trajectory``), so it runs once with that IMU instead of once per noise seed."""
+    rec = Path(seq) / "sequence.json"
+    if not rec.is_file():
+        return True
+    return bool(json.loads(rec.read_text()).get("trajectory"))
+
+
+def _one_run_summary(m: dict) -> dict:
+    """A single run's metrics in the shape of a seeds summary (the recorded IMU; spread 0)."""
+    from kltnet_jax.vio_cmd import _SUMMARISED
+
+    stats = {f"{part}/{key}": {"mean": m[part][key], "std": 0.0, "min": m[part][key], "max": m[part][key],
+                               "values": [m[part][key]]} for part, key in _SUMMARISED}
+    return {**{k: m[k] for k in ("sequence", "tracker", "frames", "duration_s", "frontend_ms_per_frame",
+                                 "backend_ms_per_frame", "realtime_factor", "realtime_factor_serial", "pipelined",
+                                 "args")},
+            "imu_noise_seeds": [], "stats": stats, "failures": len(m["failures"]), "warnings": m.get("warnings", [])}
 
 
 def sequence_labels(seqs: list[Path]) -> list[str]:

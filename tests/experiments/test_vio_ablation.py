@@ -154,3 +154,23 @@ def test_summary_counts_the_lowest_row_per_sequence():
     assert summ["KLT"] == {"mean": pytest.approx(0.03), "median": 0.03, "max": 0.04, "lowest_on": 1, "sequences": 3}
     assert summ["R6"] == {"mean": pytest.approx(0.08 / 3), "median": 0.02, "max": 0.05, "lowest_on": 2, "sequences": 3}
     assert "| R6 | 2.67 | 2.00 | 5.00 | 2 of 3 |" in vio_ablation.summary_table(summ)
+
+
+SEMIREAL_SOURCE = REPO.parent / "shared" / "realdata" / "euroc_V1_02_medium_imu_gt_40s"
+
+
+@pytest.mark.skipif(not SEMIREAL_SOURCE.is_dir(), reason="the project's shared/realdata is not here")
+def test_a_recorded_imu_runs_once_and_resumes(tmp_path, monkeypatch):
+    """A semi-real sequence (real IMU) is one run with its own IMU, whatever --seeds says, and
+    reads back as a finished row."""
+    from data_gen.semireal import write_semireal_dataset
+
+    data = tmp_path / "v102"
+    write_semireal_dataset(data, dg.preset("vio", sequences=1, frames=30, width=160, height=128), SEMIREAL_SOURCE)
+    assert vio_ablation.real_imu(data / "seq_00000")
+    argv = ["--out", str(tmp_path / "out"), "--data", str(data / "seq_00000"), "--seeds", "0", "1", "--only", "KLT"]
+    assert vio_ablation.main(argv) == 0
+    m = json.loads((tmp_path / "out" / "vio_ablation.json").read_text())["v102"]["KLT"]
+    assert m["imu_noise_seeds"] == [] and len(m["stats"]["keyframes/ate_se3_rmse_m"]["values"]) == 1
+    monkeypatch.setattr(vio_ablation, "run_vio_command", lambda *a, **k: (_ for _ in ()).throw(AssertionError("rerun")))
+    assert vio_ablation.main(argv) == 0

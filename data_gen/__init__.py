@@ -29,6 +29,7 @@ from .config import CameraConfig as CameraConfig
 from .config import DatasetConfig as DatasetConfig
 from .config import ImuConfig as ImuConfig
 from .config import PhotometricConfig as PhotometricConfig
+from .config import SensorConfig as SensorConfig
 from .config import RenderConfig as RenderConfig
 from .config import SceneConfig as SceneConfig
 from .config import SequenceConfig as SequenceConfig

@@ -20,7 +20,7 @@ class Args:
 
     out: Path
     """Dataset directory (created; a rerun resumes and skips finished sequences)."""
-    preset: Literal["train", "train_mix", "eval", "eval_fast", "lowtex", "train_lowtex", "vio", "vio_fast",
+    preset: Literal["train", "train_mix", "train_real", "eval", "eval_fast", "lowtex", "train_lowtex", "vio", "vio_fast",
                     "vio_lowtex", "debug"] = "train"
     """Named configuration (see data_gen/presets.py)."""
     format: Literal["native", "euroc"] = "native"

@@ -14,7 +14,7 @@ from typing import Any, Literal
 
 Layout = Literal["room", "corridor"]
 Motion = Literal["smooth", "slow", "rotation_burst"]
-TextureSplit = Literal["train", "eval"]
+TextureSplit = Literal["train", "eval", "train_real"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,6 +94,29 @@ class CameraConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class SensorConfig:
+    """A camera sensor beyond gain, gamma and Gaussian noise (``PhotometricConfig.sensor``; None
+    there, the default, leaves it out, so the presets made before it render exactly as they did).
+    Ranges are drawn once per sequence.
+
+    Real cameras add signal-dependent (shot) noise to the read noise, darken towards the corners
+    (vignetting), step their exposure (auto-exposure) and are often stored as JPEG."""
+
+    shot_noise: tuple[float, float] = (0.02, 0.3)
+    """Shot-noise coefficient ``k``: the noise variance is ``sigma_read^2 + k * I`` (I in grey
+    levels; ``k`` ~ 255 / full-well electrons)."""
+    vignetting: tuple[float, float] = (0.0, 0.35)
+    """Relative darkening at the image corners: gain ``1 - v * (r / r_corner)^2``."""
+    exposure_jump_prob: float = 0.02
+    """Per-frame probability of an auto-exposure step, a jump of the gain by a factor from
+    ``exposure_jump``."""
+    exposure_jump: tuple[float, float] = (0.75, 1.33)
+    jpeg_prob: float = 0.5
+    """Probability that a sequence is JPEG-compressed, at a quality drawn from ``jpeg_quality``."""
+    jpeg_quality: tuple[int, int] = (30, 95)
+
+
+@dataclasses.dataclass(frozen=True)
 class PhotometricConfig:
     """Per-frame illumination, sensor noise and motion blur (applied after rendering)."""
 
@@ -120,6 +143,8 @@ class PhotometricConfig:
     time).  See :func:`data_gen.sequence.exposure_times`."""
     enabled: bool = True
     """False renders clean frames (no gain, gamma, noise or blur), e.g. for photometric tests."""
+    sensor: SensorConfig | None = None
+    """Shot noise, vignetting, exposure steps, JPEG; None: none of them."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 
 from .config import (
-    CameraConfig, DatasetConfig, ImuConfig, PhotometricConfig, RenderConfig, SceneConfig, SequenceConfig,
+    CameraConfig, DatasetConfig, ImuConfig, PhotometricConfig, RenderConfig, SceneConfig, SensorConfig, SequenceConfig,
 )
 
 _EVAL_SCENE = SceneConfig(texture_split="eval")
@@ -34,6 +34,14 @@ PRESETS: dict[str, DatasetConfig] = {
     "train_mix": DatasetConfig(
         SequenceConfig(frames=24, camera=_MIX_CAMERA, photometric=PhotometricConfig(blur_ends="shrink")),
         sequences=600, seed_salt=7,
+    ),
+    # Stage-2 training mix closer to real cameras: train_mix's motion, the training photographs
+    # without the probes' (texture split train_real) and the sensor model (shot noise,
+    # vignetting, auto-exposure steps, JPEG).
+    "train_real": DatasetConfig(
+        SequenceConfig(frames=24, camera=_MIX_CAMERA, scene=SceneConfig(texture_split="train_real"),
+                       photometric=PhotometricConfig(blur_ends="shrink", sensor=SensorConfig())),
+        sequences=600, seed_salt=11,
     ),
     # Held-out evaluation: long sequences (the paper reports frames 0-40 and 160-200), eval textures.
     # Handheld-like motion (the paper evaluates on Replica): at the training speeds features leave

@@ -97,7 +97,7 @@ def build_scene(cfg: SceneConfig, extent: np.ndarray, cam_positions: np.ndarray,
     photos = tx.photo_names(cfg.texture_split)
     # Textures get their own stream keyed by the split, so even equal seeds never give a training
     # and an evaluation scene the same procedural texture.
-    trng = np.random.default_rng([int(rng.integers(2**63)), 0 if cfg.texture_split == "train" else 1])
+    trng = np.random.default_rng([int(rng.integers(2**63)), {"train": 0, "eval": 1, "train_real": 2}[cfg.texture_split]])
     textures: list[np.ndarray] = []
     if cfg.low_texture:
         n_flat = n_slots // 2

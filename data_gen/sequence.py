@@ -84,7 +84,8 @@ def render_sequence(
             n = cfg.photometric.blur_samples
             times = exposure_times(j, T, photo.exposure, n, cfg.photometric.blur_ends)
             rgb = sum(renderer.render_device(K, pose)[0] for pose in poses.poses(times)) / n
-        frames[j] = apply_photometry(rgb, photo.gain[j], photo.gamma[j], photo.noise_sigma, rng)
+        frames[j] = apply_photometry(rgb, photo.gain[j], photo.gamma[j], photo.noise_sigma, rng,
+                                     photo.shot_noise, photo.vignetting, photo.jpeg_quality)
     return Sequence(frames, depth, K, T_world_cam)
 
 

@@ -91,7 +91,8 @@ def sequence_seed(cfg: DatasetConfig, index: int) -> np.random.SeedSequence:
 
 # Config fields added after format version 1, left out of the manifest while unset (None), so
 # datasets made before they existed keep byte-identical manifests and still resume.
-_LATER_FIELDS = (("sequence", "imu"), ("sequence", "camera", "max_accel"), ("sequence", "camera", "max_view_turn_deg"))
+_LATER_FIELDS = (("sequence", "imu"), ("sequence", "camera", "max_accel"), ("sequence", "camera", "max_view_turn_deg"),
+                 ("sequence", "photometric", "sensor"))
 
 
 def config_dict(cfg: DatasetConfig) -> dict:

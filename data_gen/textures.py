@@ -35,11 +35,21 @@ def _photo(name: str) -> np.ndarray:
     return np.ascontiguousarray(img[..., :3].astype(np.uint8))
 
 
+PROBE_PHOTOS: tuple[str, ...] = ("astronaut", "coffee", "rocket")
+"""The photographs the precision probes shift (``kltnet_jax.eval.probes``): in the original
+'train' pool, which the shipped weights were trained on, and left out of 'train_real'."""
+
+
 def photo_names(split: str) -> tuple[str, ...]:
-    """The photographs of the 'train' or 'eval' pool."""
-    if split not in ("train", "eval"):
-        raise ValueError(f"texture split must be 'train' or 'eval', got {split!r}")
-    return TRAIN_PHOTOS if split == "train" else EVAL_PHOTOS
+    """The photographs of the 'train', 'eval' or 'train_real' pool ('train' without the probes'
+    photographs; none of them is an evaluation photograph or the Middlebury motorcycle)."""
+    if split == "train":
+        return TRAIN_PHOTOS
+    if split == "eval":
+        return EVAL_PHOTOS
+    if split == "train_real":
+        return tuple(p for p in TRAIN_PHOTOS if p not in PROBE_PHOTOS)
+    raise ValueError(f"texture split must be 'train', 'eval' or 'train_real', got {split!r}")
 
 
 def photo_texture(name: str, size: int, rng: np.random.Generator) -> np.ndarray:

@@ -7,6 +7,7 @@ import dataclasses
 
 from .config import (
     CameraConfig, DatasetConfig, ImuConfig, PhotometricConfig, RenderConfig, SceneConfig, SensorConfig, SequenceConfig,
+    TrackConfig,
 )
 
 _EVAL_SCENE = SceneConfig(texture_split="eval")
@@ -37,11 +38,11 @@ PRESETS: dict[str, DatasetConfig] = {
     ),
     # Stage-2 training mix closer to real cameras: train_mix's motion, the training photographs
     # without the probes' (texture split train_real) and the sensor model (shot noise,
-    # vignetting, auto-exposure steps, JPEG).
+    # vignetting, auto-exposure steps, JPEG); GT tracks to 1 px of the border, as the tracker keeps them.
     "train_real": DatasetConfig(
         SequenceConfig(frames=24, camera=_MIX_CAMERA, scene=SceneConfig(texture_split="train_real"),
                        photometric=PhotometricConfig(blur_ends="shrink", sensor=SensorConfig())),
-        sequences=600, seed_salt=11,
+        sequences=600, seed_salt=11, tracks=TrackConfig(margin=1),
     ),
     # Held-out evaluation: long sequences (the paper reports frames 0-40 and 160-200), eval textures.
     # Handheld-like motion (the paper evaluates on Replica): at the training speeds features leave

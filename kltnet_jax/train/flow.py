@@ -17,6 +17,7 @@ import numpy as np
 
 from kltnet_jax import losses
 from kltnet_jax.models import CoarseFlowConfig, init_coarse_flow
+from kltnet_jax.train._init import initial_params
 from kltnet_jax.train._augment import AugmentConfig, augment_pair
 from kltnet_jax.train._config import LoopConfig, OptimConfig
 from kltnet_jax.train._loop import fit
@@ -57,6 +58,10 @@ class FlowTrainConfig:
     (``train._precision``).  "bfloat16" halves activation memory and speeds up accelerators."""
     seed: int = 0
     """Data-order and initialisation seed."""
+    init_weights: Path | None = None
+    """Start from these exported CoarseFlowNet weights (fine-tuning, e.g. the shipped
+    ``kltnet_jax/weights/coarse_flow.msgpack`` on another data mix) instead of a random
+    initialisation; ``model`` must be their architecture."""
     optim: OptimConfig = OptimConfig(total_steps=2500, lr=1e-3, warmup_steps=50, weight_decay=1e-5)
     loop: LoopConfig = LoopConfig(checkpoint_every=100, log_every=10)
 
@@ -152,6 +157,7 @@ def train_flow(cfg: FlowTrainConfig):
     source = PairSource(cfg)
     H, W = cfg.augment.crop_size or source.item(0)["img1"].shape[:2]
     model, params = init_coarse_flow(jax.random.key(cfg.seed), cfg.model, (H, W))
+    params, init_sha = initial_params(params, cfg.init_weights)
     result = fit(make_loss_fn(model, cfg), params, source.batch, cfg.workdir, optim=cfg.optim, loop=cfg.loop, config=cfg)
     meta = {
         "kind": "coarse_flow",
@@ -161,6 +167,8 @@ def train_flow(cfg: FlowTrainConfig):
         "data": str(cfg.data),
         "data_manifest_seed": source.ds.manifest.get("seed"),
         "train_wall_time_s": result.wall_time_s,
+        "init_weights": None if cfg.init_weights is None else str(cfg.init_weights),
+        "init_weights_sha256": init_sha,
     }
     if is_primary():
         save_params(Path(cfg.workdir) / "coarse_flow.msgpack", result.params, meta)

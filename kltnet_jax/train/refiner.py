@@ -39,6 +39,7 @@ from kltnet_jax.models import (
 )
 from kltnet_jax.ops import to_gray
 from kltnet_jax.train._config import LoopConfig, OptimConfig
+from kltnet_jax.train._init import initial_params
 from kltnet_jax.train._loop import fit
 from kltnet_jax.train._parallel import is_primary
 from kltnet_jax.train._precision import ComputeDtype, mixed_apply
@@ -63,6 +64,9 @@ class RefinerTrainConfig:
     """Run directory: config.json, metrics.jsonl, checkpoints/, flow_cache/, refiner.msgpack."""
     flow_weights: Path | None = None
     """CoarseFlowNet weights (``save_params`` file); None uses the weights shipped in the package."""
+    init_weights: Path | None = None
+    """Start from these exported refiner weights (fine-tuning) instead of a random initialisation;
+    the refiner architecture must be theirs."""
     strategy: Strategy = "tri_aniso"
     """Weight-supervision strategy (table in the module docstring); also fixes ``refiner.weights``."""
     refiner: RefinerConfig = RefinerConfig()
@@ -369,13 +373,16 @@ def train_refiner(
     flow_fn, flow_id, flow_sha256 = _flow(cfg, flow_fn, flow_id, flow_sha256)
     source = SequenceSource(cfg, flow_fn, flow_id)
     model, params = init_refiner(jax.random.key(cfg.seed), cfg.model_config)
+    params, init_sha = initial_params(params, cfg.init_weights)
     result = fit(
         make_loss_fn(model, cfg), params, source.batch, cfg.workdir, optim=cfg.optim, loop=cfg.loop, config=cfg,
         eval_fn=None if eval_fn_for is None else eval_fn_for(model),
     )
     # Every process measures the median scale (the parameters are global arrays), process 0 writes.
+    init_meta = {"init_weights": None if cfg.init_weights is None else str(cfg.init_weights),
+                 "init_weights_sha256": init_sha}
     med = _export(cfg, model, result.params, source, Path(cfg.workdir) / "refiner.msgpack",
-                  cfg.optim.total_steps, result.wall_time_s, flow_sha256)
+                  cfg.optim.total_steps, result.wall_time_s, flow_sha256, extra=init_meta)
     if is_primary():
         (Path(cfg.workdir) / "median_scale.json").write_text(json.dumps({"median_scale": med}))
     return result

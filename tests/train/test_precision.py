@@ -119,3 +119,23 @@ def test_flow_trains_in_bfloat16(dataset):
     # the float32 loss on one machine and 2.2x (0.46 vs 0.21, from 171) on another, so their end
     # values are no test of the compute path; both must still converge (above).
     np.testing.assert_allclose(results["bfloat16"][:5], results["float32"][:5], rtol=0.1)
+
+
+def test_flow_fine_tuning_starts_from_the_given_export(dataset, tmp_path):
+    """``FlowTrainConfig.init_weights``: a learning-rate-0 run exports the weights it started from."""
+    from kltnet_jax.io import load_exported_params, read_params_metadata, save_params
+    from kltnet_jax.train import LoopConfig, OptimConfig
+    from kltnet_jax.train.flow import train_flow
+
+    _, params = init_coarse_flow(jax.random.key(7), TINY_FLOW, (64, 96))
+    start = tmp_path / "start.msgpack"
+    save_params(start, params, {"kind": "coarse_flow"})
+    cfg = FlowTrainConfig(data=dataset, workdir=tmp_path / "ft", model=TINY_FLOW, batch_size=2, init_weights=start,
+                          augment=dataclasses.replace(FlowTrainConfig().augment, crop_size=(64, 96)),
+                          optim=OptimConfig(total_steps=1, warmup_steps=0, lr=0.0),
+                          loop=LoopConfig(checkpoint_every=1, progress=False))
+    train_flow(cfg)
+    out = load_exported_params(tmp_path / "ft" / "coarse_flow.msgpack")
+    for x, y in zip(jax.tree.leaves(load_exported_params(start)), jax.tree.leaves(out)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert read_params_metadata(tmp_path / "ft" / "coarse_flow.msgpack")["init_weights"] == str(start)

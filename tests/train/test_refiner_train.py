@@ -172,3 +172,23 @@ def test_export_checkpoint_writes_any_saved_step_as_weights(probed_run, tmp_path
         export_checkpoint(cfg.workdir, tmp_path / "x.msgpack", step=3, flow_fn=zero_flow, flow_id="zero")
     with pytest.raises(FileNotFoundError, match="no config.json"):
         export_checkpoint(tmp_path, tmp_path / "x.msgpack")
+
+
+def test_fine_tuning_starts_from_the_given_export(probed_run, dataset, tmp_path):
+    """``init_weights``: a run at learning rate 0 exports exactly the weights it started from,
+    and records them; an export of another architecture is refused naming the file."""
+    from kltnet_jax.io import load_exported_params
+    from kltnet_jax.models import RefinerConfig
+
+    cfg, _ = probed_run
+    start = cfg.workdir / "refiner.msgpack"
+    tuned = _cfg(dataset, tmp_path / "ft", init_weights=start, optim=OptimConfig(total_steps=1, warmup_steps=0, lr=0.0))
+    train_refiner(tuned, flow_fn=zero_flow, flow_id="zero")
+    a, b = load_exported_params(start), load_exported_params(tmp_path / "ft" / "refiner.msgpack")
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    meta = read_params_metadata(tmp_path / "ft" / "refiner.msgpack")
+    assert meta["init_weights"] == str(start) and len(meta["init_weights_sha256"]) == 64
+    other = _cfg(dataset, tmp_path / "bad", init_weights=start, refiner=RefinerConfig(hidden=24))
+    with pytest.raises(ValueError, match="refiner.msgpack: its parameters do not fit"):
+        train_refiner(other, flow_fn=zero_flow, flow_id="zero")

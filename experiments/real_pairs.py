@@ -41,7 +41,12 @@ class Args:
     out: Path = Path("runs/real_pairs")
     """Output directory."""
     refiner: str = "refiner"
-    """Shipped refiner name (``kltnet_jax.pretrained.PRETRAINED_REFINERS``)."""
+    """Shipped refiner name (``kltnet_jax.pretrained.PRETRAINED_REFINERS``) or a ``.msgpack`` export
+    (with the shipped LK readout of ``refiner`` when ``lk_readout``)."""
+    flow_weights: Path | None = None
+    """CoarseFlowNet weights (None: the shipped ones)."""
+    lk_readout: bool = True
+    """For a ``.msgpack`` refiner: run it with the shipped tracker's LK readout fields."""
     corners: int = 300
     seed: int = 0
     """Seed of the noise change."""
@@ -124,11 +129,23 @@ def _score(tracks1, valid1, gt, known, near) -> dict:
     return out
 
 
+def make_tracker(args: Args):
+    """The tracker ``args`` names: shipped or exported refiner, shipped or given CoarseFlowNet."""
+    from kltnet_jax.pretrained import pretrained_refiner
+    from kltnet_jax.tracker import Tracker
+
+    if args.refiner.endswith(".msgpack"):
+        path, overrides = args.refiner, (pretrained_refiner("refiner")[1] if args.lk_readout else None)
+    else:
+        path, overrides = pretrained_refiner(args.refiner)
+    return Tracker.from_files(args.flow_weights, path, refiner_overrides=overrides or None)
+
+
 def run(args: Args) -> dict:
     from kltnet_jax.eval.baselines import klt_track
     from kltnet_jax.tracker import Tracker
 
-    tracker = Tracker.pretrained(args.refiner)
+    tracker = make_tracker(args)
     rows = {}
     for name, f0, f1, gt_fn in pairs(args.seed):
         H, W = f0.shape
@@ -147,7 +164,8 @@ def run(args: Args) -> dict:
         rows[name] = {"kltnet": _score(net.tracks[1], net.valid[1], gt, known, near),
                       "klt": _score(klt.tracks[1], klt.valid[1], gt, known, near)}
         print(name, {k: round(v["within_1px"], 3) for k, v in rows[name].items()}, flush=True)
-    return {"refiner": args.refiner, "rows": rows}
+    return {"refiner": args.refiner, "flow_weights": None if args.flow_weights is None else str(args.flow_weights),
+            "rows": rows}
 
 
 def table(res: dict) -> str:

@@ -45,9 +45,14 @@ class TrackerConfig:
     """Drop an observation whose scale s divided by the training median is below this."""
     redetect: bool = True
     """Online: fill free slots with new features each frame."""
-    detect_border: int = BORDER_PX
-    """GFTT detects features at least this many px inside the image (VINS-Mono: 1, the rule that
-    keeps a track); a track is kept to 1 px whatever this is."""
+    detect_border: int | None = None
+    """GFTT detects features at least this many px inside the image; None (default): where the
+    reference patch X0 is whole, half the patch + 1 (16 px for 31x31).  A track is kept to 1 px
+    (``kltnet_jax.ops.BORDER_PX``, VINS-Mono's rule) whatever this is; 1 detects as VINS-Mono
+    does.  Why not 1 by default: tracks born within 15 px of the edge, with a partly replicated
+    X0, were less accurate (46% vs 61% of observations within 1 px, median 1.16 vs 0.64 px, on the
+    synthetic VIO sequence vio/seq_00001) and took its VIO ATE from 0.97 to 2.14 cm; with 16 the
+    mean over the nine synthetic VIO sequences was 2.82 cm against 3.06 (docs/RESULTS.md)."""
 
 
 _SLOT_BUCKET = 32
@@ -206,6 +211,12 @@ class Tracker:
     def patch_size(self) -> int:
         return self.refiner.config.patch_size
 
+    @property
+    def detect_border(self) -> int:
+        """How far inside the image new features are detected (``TrackerConfig.detect_border``)."""
+        b = self.config.detect_border
+        return (self.patch_size - 1) // 2 + 1 if b is None else int(b)
+
     # -----------------------------------------------------------------------------------------
     # compiled pieces
 
@@ -313,7 +324,7 @@ class Tracker:
 
     def _detect(self, gray_u8: np.ndarray, positions: np.ndarray, alive: np.ndarray, n: int) -> np.ndarray:
         return detect_features(gray_u8, positions[alive], n, min_distance=self.config.min_distance,
-                               quality_level=self.config.quality_level, margin=self.config.detect_border)
+                               quality_level=self.config.quality_level, margin=self.detect_border)
 
     def _fill(self, state: TrackerState, host: dict[str, np.ndarray], frame_u8: np.ndarray) -> tuple[TrackerState, dict[str, np.ndarray], np.ndarray]:
         """Detect features in the free slots (GFTT on the host) and start them on the device.

@@ -27,7 +27,8 @@ def frames():
 
 
 def test_a_corner_3px_from_the_edge_is_tracked_online_and_offline_alike(frames):
-    tracker = Tracker.pretrained(config=TrackerConfig(capacity=80, min_distance=8, redetect=False))
+    # Detection to 1 px as VINS-Mono (the default detects where X0 is whole: TrackerConfig).
+    tracker = Tracker.pretrained(config=TrackerConfig(capacity=80, min_distance=8, redetect=False, detect_border=1))
     state, out = tracker.init(frames[0])
     slots = np.flatnonzero(out.valid)
     p0 = out.positions[slots]
@@ -57,3 +58,11 @@ def test_a_corner_3px_from_the_edge_is_tracked_online_and_offline_alike(frames):
     assert valid[-1, near].sum() >= 2
     assert np.max(err[valid[:, near].nonzero()[0], near[valid[:, near].nonzero()[1]]]) < 0.25
     assert np.median(err[-1][valid[-1]]) < 0.08
+
+
+def test_default_detection_keeps_the_reference_patch_whole(frames):
+    tracker = Tracker.pretrained(config=TrackerConfig(capacity=80, min_distance=8))
+    assert tracker.detect_border == 16
+    _, out = tracker.init(frames[0])
+    p = out.positions[out.valid]
+    assert len(p) > 10 and np.minimum.reduce([p[:, 0], p[:, 1], W - 1 - p[:, 0], H - 1 - p[:, 1]]).min() >= 16

@@ -66,7 +66,7 @@ def static_runs(tmp_path_factory):
 
 def test_a_still_real_camera_holds_still(static_runs):
     """Measured (SE(3)-aligned keyframe ATE over the 3.7 s the original ground truth covers):
-    4.1 mm with KLT, 3.7 mm with KLTNet, where the IMU alone (zero-initialised biases) is off by
+    4.1 mm with KLT, 3.8 mm with KLTNet, where the IMU alone (zero-initialised biases) is off by
     2.6 m and the run without low-parallax landmarks by 11 mm."""
     klt, net = static_runs["klt"][0], static_runs["kltnet"][0]
     for m in (klt, net):

@@ -218,8 +218,9 @@ def main(argv: list[str] | None = None) -> int:
         for seq, name in zip(a.data, names):
             m = run_row(seq, row, seeds, a.out / name / row, vio, table_rows[row])
             results.setdefault(name, {})[row] = m
+            used = m.get("imu_noise_seeds") or "the recorded IMU"
             print(f"{name} {row}: ATE SE(3) {100 * m['stats']['keyframes/ate_se3_rmse_m']['mean']:.2f} cm "
-                  f"(seeds {list(seeds)})", flush=True)
+                  f"(IMU noise seeds {used})", flush=True)
             a.out.mkdir(parents=True, exist_ok=True)
             (a.out / "vio_ablation.json").write_text(json.dumps(results, indent=2) + "\n")
             (a.out / "vio_ablation.md").write_text(table(results))

@@ -143,7 +143,6 @@ def make_tracker(args: Args):
 
 def run(args: Args) -> dict:
     from kltnet_jax.eval.baselines import klt_track
-    from kltnet_jax.tracker import Tracker
 
     tracker = make_tracker(args)
     rows = {}

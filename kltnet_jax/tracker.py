@@ -27,7 +27,7 @@ import numpy as np
 from kltnet_jax._malloc import tune_malloc
 from kltnet_jax._track_result import TrackResult
 from kltnet_jax.models import CoarseOnlyRefiner, TriPatchRefiner, Unrolled, refine_step
-from kltnet_jax.ops import BORDER_PX, extract_patches, patch_mask, to_gray
+from kltnet_jax.ops import extract_patches, patch_mask, to_gray
 from kltnet_jax.pretrained import SHIPPED, FlowPredictor, load_coarse_flow, load_refiner, pad_to_multiple, pretrained_refiner
 
 

@@ -28,6 +28,8 @@ class Args:
     """Shipped refiner name or a ``.msgpack`` export (then with the shipped LK readout)."""
     flow_weights: Path | None = None
     """CoarseFlowNet weights (None: the shipped ones)."""
+    coarse_lk: bool = False
+    """``TrackerConfig.coarse_lk``."""
     klt: bool = True
     """Also OpenCV KLT (pyramidal LK, 21 px window, 3 levels)."""
 
@@ -38,7 +40,7 @@ def run(args: Args) -> dict:
     from experiments.real_pairs import make_tracker
     from kltnet_jax.eval import baselines, metrics
 
-    tracker = make_tracker(PairArgs(refiner=args.refiner, flow_weights=args.flow_weights))
+    tracker = make_tracker(PairArgs(refiner=args.refiner, flow_weights=args.flow_weights, coarse_lk=args.coarse_lk))
     out: dict = {"refiner": args.refiner, "flow_weights": None if args.flow_weights is None else str(args.flow_weights),
                  "sets": {}}
     for d in args.data:

@@ -47,6 +47,8 @@ class Args:
     """CoarseFlowNet weights (None: the shipped ones)."""
     lk_readout: bool = True
     """For a ``.msgpack`` refiner: run it with the shipped tracker's LK readout fields."""
+    coarse_lk: bool = False
+    """``TrackerConfig.coarse_lk``: a half-resolution LK level before the refiner."""
     corners: int = 300
     seed: int = 0
     """Seed of the noise change."""
@@ -132,13 +134,14 @@ def _score(tracks1, valid1, gt, known, near) -> dict:
 def make_tracker(args: Args):
     """The tracker ``args`` names: shipped or exported refiner, shipped or given CoarseFlowNet."""
     from kltnet_jax.pretrained import pretrained_refiner
-    from kltnet_jax.tracker import Tracker
+    from kltnet_jax.tracker import Tracker, TrackerConfig
 
     if args.refiner.endswith(".msgpack"):
         path, overrides = args.refiner, (pretrained_refiner("refiner")[1] if args.lk_readout else None)
     else:
         path, overrides = pretrained_refiner(args.refiner)
-    return Tracker.from_files(args.flow_weights, path, refiner_overrides=overrides or None)
+    return Tracker.from_files(args.flow_weights, path, TrackerConfig(coarse_lk=args.coarse_lk),
+                              refiner_overrides=overrides or None)
 
 
 def run(args: Args) -> dict:

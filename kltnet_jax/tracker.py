@@ -45,6 +45,9 @@ class TrackerConfig:
     """Drop an observation whose scale s divided by the training median is below this."""
     redetect: bool = True
     """Online: fill free slots with new features each frame."""
+    coarse_lk: bool = False
+    """Move each coarse position by a half-resolution LK against the previous frame before the
+    refiner (``kltnet_jax.models.half_resolution_lk``): doubles the readout's reach."""
     detect_border: int | None = None
     """GFTT detects features at least this many px inside the image; None (default): where the
     reference patch X0 is whole, half the patch + 1 (16 px for 31x31).  A track is kept to 1 px
@@ -243,7 +246,7 @@ class Tracker:
             u = refine_step(
                 lambda *a: model.apply(rp, *a), state.x0[None], state.positions[None], state.prev_positions[None],
                 state.gray[None], gray[None], out.flows[-1], patch_size=r, flow_scale=downsample,
-                x0_mask=patch_mask(state.origin, H, W, r)[None],
+                x0_mask=patch_mask(state.origin, H, W, r)[None], coarse_lk=self.config.coarse_lk,
             )
             u = jax.tree.map(lambda a: a[0], u)
             med, min_scale = scales[0], scales[1]

@@ -15,4 +15,5 @@ from ._coarse_flow import sparse_flow as sparse_flow
 from ._unroll import Unrolled as Unrolled
 from ._unroll import refine_sequence as refine_sequence
 from ._unroll import refine_sequences as refine_sequences
+from ._unroll import half_resolution_lk as half_resolution_lk
 from ._unroll import refine_step as refine_step

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from kltnet_jax.ops import extract_patches, in_border, patch_mask
+from kltnet_jax.ops import extract_patches, in_border, lk_align_batch, patch_mask
 
 from ._coarse_flow import sparse_flow
 from ._refiner import RefinerOutput
@@ -85,6 +85,7 @@ def refine_sequences(
     patch_size: int = 31,
     flow_scale: int = 4,
     reference: Callable[[Float[Array, "B P r r"]], Any] | None = None,
+    coarse_lk: bool = False,
 ) -> Unrolled:
     """:func:`refine_sequence` for ``B`` sequences of one length at once; every field of the
     result is ``(B, N-1, P, ...)``.
@@ -120,11 +121,49 @@ def refine_sequences(
     def step(carry, j):
         p_prev, p_prevprev = carry
         y = refine_step(refine, x0, p_prev, p_prevprev, at(frames, j), at(frames, j + 1), at(flows_quarter, j),
-                        patch_size=patch_size, flow_scale=flow_scale, x0_mask=m0)
+                        patch_size=patch_size, flow_scale=flow_scale, x0_mask=m0, coarse_lk=coarse_lk)
         return (y.positions, jax.lax.stop_gradient(p_prev)), y
 
     _, ys = jax.lax.scan(step, (points0, points0), jnp.arange(N - 1))
     return jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), ys)
+
+
+COARSE_LK_ITERATIONS = 8
+"""Gauss-Newton iterations of the half-resolution alignment (:func:`half_resolution_lk`)."""
+
+
+def _half(img: Float[Array, "B H W"]) -> Float[Array, "B h w"]:
+    """2x2 box average (odd trailing rows/columns dropped): half-resolution pixel ``u`` is centred
+    on full-resolution ``2 u + 1/2``."""
+    B, H, W = img.shape
+    h, w = H // 2, W // 2
+    return img[:, : 2 * h, : 2 * w].reshape(B, h, 2, w, 2).mean(axis=(2, 4))
+
+
+def half_resolution_lk(
+    img_prev: Float[Array, "B H W"], img_cur: Float[Array, "B H W"], p_prev: Float[Array, "B P 2"],
+    p_coarse: Float[Array, "B P 2"], patch_size: int = 31, window: int = 21,
+) -> Float[Array, "B P 2"]:
+    """``p_coarse`` moved by a translation-only LK of the previous frame's patch at ``p_prev``
+    into the current frame, both at half resolution (one pyramid level of OpenCV's KLT, seeded by
+    the coarse flow): the full-resolution readout reaches +-(patch - window) / 2 px around its
+    start, this level twice as far.  Tracks whose alignment is not accepted (too little texture on
+    real pixels, cost not lowered) keep ``p_coarse``; no gradient flows through it."""
+    hp, hc = _half(img_prev), _half(img_cur)
+    h, w = hp.shape[-2:]
+    to_half = lambda p: (jax.lax.stop_gradient(p) - 0.5) / 2.0  # noqa: E731
+    qp, qc = to_half(p_prev), to_half(p_coarse)
+    cut = jax.vmap(lambda img, q: extract_patches(img, q, patch_size))
+    mask = jax.vmap(lambda q: patch_mask(q, h, w, patch_size))
+    B, P = p_prev.shape[:2]
+    flat = lambda a: a.reshape((B * P,) + a.shape[2:])  # noqa: E731
+    t, _ = cut(hp, qp)
+    x, _ = cut(hc, qc)
+    res = lk_align_batch(flat(t)[:, None], flat(x), jnp.zeros((B * P, 2), t.dtype), window=window,
+                         iterations=COARSE_LK_ITERATIONS, template_mask=flat(mask(qp))[:, None],
+                         patch_mask=flat(mask(qc)))
+    moved = p_coarse + 2.0 * res.offset.reshape(B, P, 2)
+    return jax.lax.stop_gradient(jnp.where(res.accepted.reshape(B, P, 1), moved, p_coarse))
 
 
 def refine_step(
@@ -139,6 +178,7 @@ def refine_step(
     patch_size: int = 31,
     flow_scale: int = 4,
     x0_mask: Float[Array, "B P r r"] | None = None,
+    coarse_lk: bool = False,
 ) -> Unrolled:
     """One step ``j`` of the recurrence for ``B`` images of ``P`` tracks each; the fields of the
     result are ``(B, P, ...)`` (no time axis).
@@ -146,6 +186,10 @@ def refine_step(
     ``refine`` also gets ``masks``, the real-pixel masks of X0 (``x0_mask``, from the track's
     first position: :func:`kltnet_jax.ops.patch_mask`; all ones if not given), X_{j-1} and X_j,
     so that the LK readout compares real pixels only at the image edge.
+
+    ``coarse_lk``: the coarse position is first moved by :func:`half_resolution_lk` (the
+    readout's reach doubles for a coarse flow that is several pixels off); ``coarse`` and
+    ``f_coarse`` are then the moved position and its displacement.
 
     The only implementation of the step: the ``lax.scan`` of :func:`refine_sequences` (stage-2
     training, offline evaluation) and the tracker's per-frame step (online and offline) both call
@@ -161,6 +205,9 @@ def refine_step(
     p_prev = jax.lax.stop_gradient(p_prev)
     f_coarse = sample(flow_quarter, p_prev)
     p_coarse = p_prev + f_coarse
+    if coarse_lk:
+        p_coarse = half_resolution_lk(img_prev, img_cur, p_prev, p_coarse, patch_size)
+        f_coarse = p_coarse - p_prev
     x_prev, _ = cut(img_prev, p_prev)
     x_cur, _ = cut(img_cur, p_coarse)
     H, W = img_cur.shape[-2:]

@@ -130,6 +130,9 @@ def refine_sequences(
 
 COARSE_LK_ITERATIONS = 8
 """Gauss-Newton iterations of the half-resolution alignment (:func:`half_resolution_lk`)."""
+COARSE_LK_MIN_SHIFT_PX = 2.0
+"""Smaller half-resolution corrections (full-resolution px) are left to the full-resolution
+readout, which is the more precise of the two within its reach."""
 
 
 def _half(img: Float[Array, "B H W"]) -> Float[Array, "B h w"]:
@@ -148,7 +151,8 @@ def half_resolution_lk(
     into the current frame, both at half resolution (one pyramid level of OpenCV's KLT, seeded by
     the coarse flow): the full-resolution readout reaches +-(patch - window) / 2 px around its
     start, this level twice as far.  Tracks whose alignment is not accepted (too little texture on
-    real pixels, cost not lowered) keep ``p_coarse``; no gradient flows through it."""
+    real pixels, cost not lowered) or whose correction is below ``COARSE_LK_MIN_SHIFT_PX`` keep
+    ``p_coarse``; no gradient flows through it."""
     hp, hc = _half(img_prev), _half(img_cur)
     h, w = hp.shape[-2:]
     to_half = lambda p: (jax.lax.stop_gradient(p) - 0.5) / 2.0  # noqa: E731
@@ -162,8 +166,9 @@ def half_resolution_lk(
     res = lk_align_batch(flat(t)[:, None], flat(x), jnp.zeros((B * P, 2), t.dtype), window=window,
                          iterations=COARSE_LK_ITERATIONS, template_mask=flat(mask(qp))[:, None],
                          patch_mask=flat(mask(qc)))
-    moved = p_coarse + 2.0 * res.offset.reshape(B, P, 2)
-    return jax.lax.stop_gradient(jnp.where(res.accepted.reshape(B, P, 1), moved, p_coarse))
+    shift = 2.0 * res.offset.reshape(B, P, 2)
+    use = res.accepted.reshape(B, P) & (jnp.linalg.norm(shift, axis=-1) >= COARSE_LK_MIN_SHIFT_PX)
+    return jax.lax.stop_gradient(jnp.where(use[..., None], p_coarse + shift, p_coarse))
 
 
 def refine_step(

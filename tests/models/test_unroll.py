@@ -93,3 +93,30 @@ def test_reference_hook_gives_the_same_recurrence_and_gradients(rng, refiner):
     np.testing.assert_array_equal(ub.patch_valid, ua.patch_valid)
     for a, b in zip(jax.tree.leaves(ga), jax.tree.leaves(gb)):
         np.testing.assert_allclose(b, a, rtol=1e-3, atol=1e-5 * float(jnp.abs(a).max()) + 1e-9)
+
+
+def test_half_resolution_lk_reaches_twice_as_far_and_leaves_small_errors_alone():
+    """A photograph moved by (5.6, -4.3) px with the coarse position left at the old one (7.1 px
+    off, beyond the full-resolution readout's +-5 px): the half-resolution level brings most
+    corners within 1 px; a coarse position already within 2 px of the truth is left as it is."""
+    import cv2
+    import skimage.data
+
+    from kltnet_jax.models import half_resolution_lk
+
+    big = skimage.data.camera().astype(np.float32) / 255.0
+    shift = np.array([5.6, -4.3])
+    H, W = 200, 240
+    c = np.array([150.0 + (W - 1) / 2, 160.0 + (H - 1) / 2])
+    f0 = cv2.getRectSubPix(big, (W, H), tuple(c))
+    f1 = cv2.getRectSubPix(big, (W, H), tuple(c - shift))
+    g = cv2.goodFeaturesToTrack((f0 * 255).astype(np.uint8), 40, 0.05, 10)
+    p = g.reshape(-1, 2).astype(np.float32)
+    p = p[np.all((p > 30) & (p < np.array([W - 31, H - 31])), axis=1)][None]
+    imgs = jnp.asarray(f0)[None], jnp.asarray(f1)[None]
+    moved = np.asarray(half_resolution_lk(*imgs, jnp.asarray(p), jnp.asarray(p)))
+    err = np.linalg.norm(moved[0] - (p[0] + shift), axis=1)
+    assert p.shape[1] >= 10 and np.median(err) < 0.5 and np.mean(err < 1.0) > 0.8, err
+    near = p + shift + 1.2
+    kept = np.asarray(half_resolution_lk(*imgs, jnp.asarray(p), jnp.asarray(near, jnp.float32)))
+    np.testing.assert_array_equal(kept, near.astype(np.float32))

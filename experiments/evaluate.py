@@ -6,7 +6,9 @@ tracked from their frame-0 positions; frame 0 is not scored; a lost track is a m
 
 KLTNet rows share one frozen CoarseFlowNet, so its flows for each eval sequence are computed once
 and cached (``<out>/cache/eval_flow``); :func:`kltnet_track` then runs the same recurrence and the
-same validity rule as ``Tracker.track`` on them (``tests/experiments`` checks the two agree).
+same validity rule as ``Tracker.track`` on them, without the tracker's half-resolution LK level
+(``TrackerConfig(coarse_lk=False)``: the rows are the paper's recurrence; ``tests/experiments``
+checks the two agree).
 """
 
 from __future__ import annotations

@@ -28,7 +28,7 @@ class Args:
     """Shipped refiner name or a ``.msgpack`` export (then with the shipped LK readout)."""
     flow_weights: Path | None = None
     """CoarseFlowNet weights (None: the shipped ones)."""
-    coarse_lk: bool = False
+    coarse_lk: bool = True
     """``TrackerConfig.coarse_lk``."""
     klt: bool = True
     """Also OpenCV KLT (pyramidal LK, 21 px window, 3 levels)."""

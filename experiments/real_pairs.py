@@ -47,7 +47,7 @@ class Args:
     """CoarseFlowNet weights (None: the shipped ones)."""
     lk_readout: bool = True
     """For a ``.msgpack`` refiner: run it with the shipped tracker's LK readout fields."""
-    coarse_lk: bool = False
+    coarse_lk: bool = True
     """``TrackerConfig.coarse_lk``: a half-resolution LK level before the refiner."""
     corners: int = 300
     seed: int = 0

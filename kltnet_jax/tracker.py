@@ -45,9 +45,12 @@ class TrackerConfig:
     """Drop an observation whose scale s divided by the training median is below this."""
     redetect: bool = True
     """Online: fill free slots with new features each frame."""
-    coarse_lk: bool = False
+    coarse_lk: bool = True
     """Move each coarse position by a half-resolution LK against the previous frame before the
-    refiner (``kltnet_jax.models.half_resolution_lk``): doubles the readout's reach."""
+    refiner (``kltnet_jax.models.half_resolution_lk``): doubles the readout's reach for a coarse
+    flow several pixels off.  Chosen on held-out numbers (docs/RESULTS.md): level or up to +0.7
+    points within 1 px on the held-out synthetic sets (seed 7) and mean VIO ATE over the nine
+    synthetic sequences 2.65 cm against 2.82 without (lower on 6 of 9)."""
     detect_border: int | None = None
     """GFTT detects features at least this many px inside the image; None (default): where the
     reference patch X0 is whole, half the patch + 1 (16 px for 31x31).  A track is kept to 1 px
@@ -183,9 +186,11 @@ class Tracker:
 
     @classmethod
     def coarse_only(cls, flow_path=None, config: TrackerConfig = TrackerConfig()) -> "Tracker":
-        """CoarseFlowNet alone (the paper's R1): coarse positions, W = I, the same track management."""
+        """CoarseFlowNet alone (the paper's R1): coarse positions, W = I, the same track management;
+        no half-resolution LK level (``config.coarse_lk`` is set False: R1 is the flow alone)."""
         flow_path = Path(flow_path or SHIPPED["coarse_flow"])
         fmodel, fparams, _ = load_coarse_flow(flow_path)
+        config = dataclasses.replace(config, coarse_lk=False)
         return cls(FlowPredictor(fmodel, fparams), CoarseOnlyRefiner(), {}, 1.0, config)
 
     @classmethod

@@ -67,15 +67,19 @@ def test_offline_track_compiles_once_for_every_length(long_sequence):
     assert _compiled() == before
 
 
-def test_online_without_redetection_equals_offline(long_sequence):
+@pytest.mark.parametrize("coarse_lk, atol", [(False, 1e-4), (True, 1e-2)])
+def test_online_without_redetection_equals_offline(long_sequence, coarse_lk, atol):
     """One recurrence: ``init``/``step`` with redetection off give ``track``'s tracks (the two differ
-    only in their slot counts: capacity 24 online, 32 padded slots offline)."""
+    only in their slot counts: capacity 24 online, 32 padded slots offline, so XLA sums in another
+    order).  With the half-resolution LK level its eight Gauss-Newton steps amplify that float32
+    rounding over 48 frames (measured: at most 6e-3 px, on 19% of the coordinates)."""
     frames = long_sequence.frames
     # Random networks move little, so no patch leaves the image: set the median scale so that
     # the min-scale test drops tracks at various frames (trace W = s / median for anisotropic W).
-    probe = _random_tracker().track(frames, np.array([[40.0, 40.0], [80.0, 60.0], [100.0, 50.0]], np.float32))
+    probe = _random_tracker(coarse_lk=coarse_lk).track(frames, np.array([[40.0, 40.0], [80.0, 60.0], [100.0, 50.0]], np.float32))
     s = np.trace(probe.weights[1:], axis1=-2, axis2=-1)
-    tracker = _random_tracker(median_scale=float(np.quantile(s, 0.02)) / TrackerConfig().min_scale, redetect=False)
+    tracker = _random_tracker(median_scale=float(np.quantile(s, 0.02)) / TrackerConfig().min_scale, redetect=False,
+                              coarse_lk=coarse_lk)
     state, out = tracker.init(frames[0])
     ids = out.ids[out.valid]
     assert len(ids) > 5
@@ -92,8 +96,9 @@ def test_online_without_redetection_equals_offline(long_sequence):
     np.testing.assert_array_equal(np.stack(online_valid), res.valid)
     assert res.valid[-1].any() and not res.valid[-1].all()  # some tracks are lost on the way: validity is tested
     v = res.valid
-    np.testing.assert_allclose(np.stack(online_pos)[v], res.tracks[v], atol=1e-4)
-    np.testing.assert_allclose(np.stack(online_W)[v], res.weights[v], rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(np.stack(online_pos)[v], res.tracks[v], atol=atol)
+    # W follows the positions: its entries (~1e-3 .. 1) then differ by up to 2e-5.
+    np.testing.assert_allclose(np.stack(online_W)[v], res.weights[v], rtol=1e-4, atol=1e-6 if not coarse_lk else 5e-5)
     # Refinement is visible: the refined positions are not the coarse flow's alone (non-zero heads).
     assert np.abs(res.tracks[1] - res.tracks[0]).max() > 0
 
@@ -250,7 +255,7 @@ def test_coarse_only_tracker_chains_the_coarse_flow(sequence):
     flow = FlowPredictor(fm, fp)
     from kltnet_jax.models import CoarseOnlyRefiner
 
-    tr = Tracker(flow, CoarseOnlyRefiner(), {}, 1.0, TrackerConfig(capacity=24, min_distance=10))
+    tr = Tracker(flow, CoarseOnlyRefiner(), {}, 1.0, TrackerConfig(capacity=24, min_distance=10, coarse_lk=False))
     frames = sequence.frames
     H, W = frames.shape[1:3]
     pts = np.stack(np.meshgrid(np.linspace(30, W - 31, 4), np.linspace(30, H - 31, 3)), -1).reshape(-1, 2).astype(np.float32)

@@ -170,7 +170,7 @@ def test_rerun_with_another_config_is_refused(run_copy):
 def test_cached_flow_tracking_matches_tracker(smoke_run):
     from experiments.evaluate import kltnet_track, load_eval_sequences
     from kltnet_jax.pretrained import FlowPredictor
-    from kltnet_jax.tracker import Tracker
+    from kltnet_jax.tracker import Tracker, TrackerConfig
 
     out = smoke_run
     cfg = configs.make_experiment("smoke", out)
@@ -181,7 +181,9 @@ def test_cached_flow_tracking_matches_tracker(smoke_run):
     seq = load_eval_sequences(cfg.eval_data, cfg.eval)[0]
     flows = np.load(next((out / "cache" / "eval_flow" / flow_sha[:16]).glob(f"{seq.name}_*.npy")))
     ours = kltnet_track(model, params, med, seq.frames, flows, seq.gt[0])
-    ref = Tracker(FlowPredictor(flow.model, flow.params), model, params, med).track(seq.frames, seq.gt[0])
+    # The runner scores the paper's recurrence: the tracker without its half-resolution LK level.
+    ref = Tracker(FlowPredictor(flow.model, flow.params), model, params, med,
+                  TrackerConfig(coarse_lk=False)).track(seq.frames, seq.gt[0])
     np.testing.assert_array_equal(ours.valid, ref.valid)
     np.testing.assert_allclose(ours.tracks, ref.tracks, atol=1e-3)
     np.testing.assert_allclose(ours.weights, ref.weights, rtol=1e-3, atol=1e-6)

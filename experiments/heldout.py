@@ -10,11 +10,12 @@ last-interval median error, survival), every GT track scored while visible, a lo
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import numpy as np
 import tyro
+
+from experiments._trackers import make_tracker, write_results
 
 KEYS = ("prec@1px", "prec@3px", "median_last", "survival_final")
 
@@ -36,11 +37,9 @@ class Args:
 
 def run(args: Args) -> dict:
     import data_gen as dg
-    from experiments.real_pairs import Args as PairArgs
-    from experiments.real_pairs import make_tracker
     from kltnet_jax.eval import baselines, metrics
 
-    tracker = make_tracker(PairArgs(refiner=args.refiner, flow_weights=args.flow_weights, coarse_lk=args.coarse_lk))
+    tracker = make_tracker(args.refiner, args.flow_weights, args.coarse_lk)
     out: dict = {"refiner": args.refiner, "flow_weights": None if args.flow_weights is None else str(args.flow_weights),
                  "sets": {}}
     for d in args.data:
@@ -74,10 +73,7 @@ def table(res: dict) -> str:
 def main() -> None:
     args = tyro.cli(Args)
     res = run(args)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "results.json").write_text(json.dumps(res, indent=2) + "\n")
-    (args.out / "results.md").write_text(table(res))
-    print(table(res))
+    write_results(args.out, res, table(res))
 
 
 if __name__ == "__main__":

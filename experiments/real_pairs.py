@@ -24,12 +24,13 @@ counted.  Expected with the shipped weights (2026-12-24, 2-core AMD EPYC): see
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 import tyro
+
+from experiments._trackers import make_tracker, write_results
 
 PHOTOS = ("camera", "chelsea", "gravel")
 CHANGES = ("none", "illumination", "blur", "jpeg", "noise")
@@ -131,23 +132,10 @@ def _score(tracks1, valid1, gt, known, near) -> dict:
     return out
 
 
-def make_tracker(args: Args):
-    """The tracker ``args`` names: shipped or exported refiner, shipped or given CoarseFlowNet."""
-    from kltnet_jax.pretrained import pretrained_refiner
-    from kltnet_jax.tracker import Tracker, TrackerConfig
-
-    if args.refiner.endswith(".msgpack"):
-        path, overrides = args.refiner, (pretrained_refiner("refiner")[1] if args.lk_readout else None)
-    else:
-        path, overrides = pretrained_refiner(args.refiner)
-    return Tracker.from_files(args.flow_weights, path, TrackerConfig(coarse_lk=args.coarse_lk),
-                              refiner_overrides=overrides or None)
-
-
 def run(args: Args) -> dict:
     from kltnet_jax.eval.baselines import klt_track
 
-    tracker = make_tracker(args)
+    tracker = make_tracker(args.refiner, args.flow_weights, args.coarse_lk, args.lk_readout)
     rows = {}
     for name, f0, f1, gt_fn in pairs(args.seed):
         H, W = f0.shape
@@ -184,10 +172,7 @@ def table(res: dict) -> str:
 def main() -> None:
     args = tyro.cli(Args)
     res = run(args)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "results.json").write_text(json.dumps(res, indent=2) + "\n")
-    (args.out / "results.md").write_text(table(res))
-    print(table(res))
+    write_results(args.out, res, table(res))
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ import numpy as np
 
 from kltnet_jax._malloc import tune_malloc
 from kltnet_jax._track_result import TrackResult
+from kltnet_jax.io import scale_to_uint8
 from kltnet_jax.models import CoarseOnlyRefiner, TriPatchRefiner, Unrolled, refine_step
 from kltnet_jax.ops import extract_patches, patch_mask, to_gray
 from kltnet_jax.pretrained import SHIPPED, FlowPredictor, load_coarse_flow, load_refiner, pad_to_multiple, pretrained_refiner
@@ -94,11 +95,7 @@ def detect_features(
 
 
 def _check_frames(frames: np.ndarray, single: bool = False) -> np.ndarray:
-    frames = np.asarray(frames)
-    if frames.dtype == np.uint16:  # 16-bit cameras and TUM-VI exports: to 8 bits (kltnet_jax.io.as_uint8)
-        frames = np.round(frames / 257.0).astype(np.uint8)
-    if frames.dtype != np.uint8:
-        raise ValueError(f"frames must be uint8 or uint16, got {frames.dtype}")
+    frames = scale_to_uint8(frames, "frames")  # 16-bit cameras and TUM-VI exports: to 8 bits
     nd = frames.ndim - (0 if single else 1)
     if nd not in (2, 3) or (nd == 3 and frames.shape[-1] != 3):
         want = "(H, W) or (H, W, 3)" if single else "(T, H, W) or (T, H, W, 3)"

@@ -10,6 +10,7 @@ Run directories and their orbax checkpoints belong to ``kltnet_jax.train``.
 from ._arrays import cached_array as cached_array
 from ._image import as_uint8 as as_uint8
 from ._image import read_image as read_image
+from ._image import scale_to_uint8 as scale_to_uint8
 from ._json import NO_DEFAULT as NO_DEFAULT
 from ._json import UNRECORDED as UNRECORDED
 from ._json import config_differences as config_differences

@@ -8,6 +8,17 @@ import cv2
 import numpy as np
 
 
+def scale_to_uint8(pixels: np.ndarray, name: str = "image") -> np.ndarray:
+    """``uint8`` pixels as they are, ``uint16`` ones scaled to 8 bits as ``round(v / 257)``
+    (65535 -> 255); any other dtype raises ValueError naming ``name``.  Any shape."""
+    a = np.asarray(pixels)
+    if a.dtype == np.uint16:
+        return np.round(a / 257.0).astype(np.uint8)
+    if a.dtype != np.uint8:
+        raise ValueError(f"{name}: {a.dtype} pixels are not supported (uint8, or uint16 scaled to 8 bits)")
+    return a
+
+
 def as_uint8(image: np.ndarray, name: str = "image") -> np.ndarray:
     """``image`` as the tracker's ``uint8`` grey ``(H, W)`` or RGB ``(H, W, 3)``.
 
@@ -18,11 +29,7 @@ def as_uint8(image: np.ndarray, name: str = "image") -> np.ndarray:
     - Anything else (float images, signed integers, other channel counts) raises ValueError
       naming ``name``.
     """
-    a = np.asarray(image)
-    if a.dtype == np.uint16:
-        a = np.round(a / 257.0).astype(np.uint8)
-    elif a.dtype != np.uint8:
-        raise ValueError(f"{name}: {a.dtype} pixels are not supported (8- or 16-bit unsigned integers)")
+    a = scale_to_uint8(image, name)
     if a.ndim == 3 and a.shape[2] in (1, 2):
         a = a[..., 0]
     elif a.ndim == 3 and a.shape[2] == 4:

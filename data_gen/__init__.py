@@ -29,9 +29,9 @@ from .config import CameraConfig as CameraConfig
 from .config import DatasetConfig as DatasetConfig
 from .config import ImuConfig as ImuConfig
 from .config import PhotometricConfig as PhotometricConfig
-from .config import SensorConfig as SensorConfig
 from .config import RenderConfig as RenderConfig
 from .config import SceneConfig as SceneConfig
+from .config import SensorConfig as SensorConfig
 from .config import SequenceConfig as SequenceConfig
 from .config import TrackConfig as TrackConfig
 from .config import config_from_dict as config_from_dict
@@ -40,7 +40,7 @@ from .distortion import undistort_points as undistort_points
 from .euroc import EurocCalibration as EurocCalibration
 from .euroc import EurocError as EurocError
 from .euroc import EurocSequence as EurocSequence
-from .euroc import load_extras as load_euroc_extras
+from .euroc import load_extras as load_euroc_extras  # noqa: F401 (re-exported under a longer name)
 from .euroc import read_euroc as read_euroc
 from .euroc_write import write_euroc as write_euroc
 from .euroc_write import write_euroc_dataset as write_euroc_dataset
@@ -69,8 +69,8 @@ from .scene import Scene as Scene
 from .scene import build_scene as build_scene
 from .scene import merge_scenes as merge_scenes
 from .scene import single_quad_scene as single_quad_scene
-from .sequence import generate_motion as generate_motion
 from .sequence import Sequence as Sequence
+from .sequence import generate_motion as generate_motion
 from .sequence import generate_sequence as generate_sequence
 from .sequence import render_sequence as render_sequence
 from .storage import Dataset as Dataset

@@ -20,8 +20,19 @@ class Args:
 
     out: Path
     """Dataset directory (created; a rerun resumes and skips finished sequences)."""
-    preset: Literal["train", "train_mix", "train_real", "eval", "eval_fast", "lowtex", "train_lowtex", "vio", "vio_fast",
-                    "vio_lowtex", "debug"] = "train"
+    preset: Literal[
+        "train",
+        "train_mix",
+        "train_real",
+        "eval",
+        "eval_fast",
+        "lowtex",
+        "train_lowtex",
+        "vio",
+        "vio_fast",
+        "vio_lowtex",
+        "debug",
+    ] = "train"
     """Named configuration (see data_gen/presets.py)."""
     format: Literal["native", "euroc"] = "native"
     """On-disk layout: ``native`` (data_gen/storage.py) or ``euroc`` (EuRoC ASL ``mav0/`` with a simulated
@@ -52,11 +63,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {p}", file=sys.stderr)
         print(f"{args.out}: {'OK' if not problems else f'{len(problems)} problem(s)'}")
         return 1 if problems else 0
-    cfg = preset(args.preset, sequences=args.sequences, frames=args.frames, seed=args.seed,
-                 width=args.width, height=args.height)
+    cfg = preset(
+        args.preset, sequences=args.sequences, frames=args.frames, seed=args.seed, width=args.width, height=args.height
+    )
     from tqdm import tqdm
 
     with tqdm(total=cfg.sequences, unit="seq", desc=f"data_gen {args.preset}") as bar:
+
         def progress(done: int, total: int) -> None:
             bar.update(done - bar.n)
 

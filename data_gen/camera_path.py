@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+
 from kltnet_jax.geometry import make_pose, rotation_from_axis_angle
 
 from .config import CameraConfig
@@ -24,8 +25,8 @@ def catmull_rom(ctrl: np.ndarray, samples_per_segment: int) -> np.ndarray:
     for i in range(1, len(p) - 2):
         p0, p1, p2, p3 = p[i - 1], p[i], p[i + 1], p[i + 2]
         out.append(
-            0.5 * ((2 * p1) + (-p0 + p2) * s + (2 * p0 - 5 * p1 + 4 * p2 - p3) * s**2
-                   + (-p0 + 3 * p1 - 3 * p2 + p3) * s**3)
+            0.5
+            * ((2 * p1) + (-p0 + p2) * s + (2 * p0 - 5 * p1 + 4 * p2 - p3) * s**2 + (-p0 + 3 * p1 - 3 * p2 + p3) * s**3)
         )
     out.append(ctrl[-1:])
     return np.concatenate(out, axis=0)
@@ -91,9 +92,7 @@ class CameraPath:
         return make_pose(R, self.positions(tau))
 
 
-def limit_speed(
-    dense: np.ndarray, arc: np.ndarray, per_frame: np.ndarray, max_accel: float
-) -> np.ndarray:
+def limit_speed(dense: np.ndarray, arc: np.ndarray, per_frame: np.ndarray, max_accel: float) -> np.ndarray:
     """Per-frame travel ``(T,)`` no faster than ``per_frame`` whose accelerations stay below ``max_accel``.
 
     ``dense (M, 3)`` is the path with cumulative arc length ``arc (M,)``.  The speed limit along the

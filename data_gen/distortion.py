@@ -17,9 +17,15 @@ from jaxtyping import Float
 DistortionModel = Literal["none", "radtan", "equidistant"]
 
 _ALIASES = {
-    "none": "none", "": "none",
-    "radtan": "radtan", "radial-tangential": "radtan", "plumb_bob": "radtan",
-    "equidistant": "equidistant", "equi": "equidistant", "fisheye": "equidistant", "kannala-brandt": "equidistant",
+    "none": "none",
+    "": "none",
+    "radtan": "radtan",
+    "radial-tangential": "radtan",
+    "plumb_bob": "radtan",
+    "equidistant": "equidistant",
+    "equi": "equidistant",
+    "fisheye": "equidistant",
+    "kannala-brandt": "equidistant",
 }
 # Far below float64 pixel noise: the iteration stops once a step moves a point by < 1e-14 (normalised).
 _CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
@@ -38,14 +44,19 @@ def _coefficients(distortion: np.ndarray, model: DistortionModel) -> np.ndarray:
     if model == "equidistant" and len(d) != 4:
         raise ValueError(f"equidistant distortion needs 4 coefficients (k1..k4), got {len(d)}")
     if model == "radtan" and len(d) not in (4, 5, 8):
-        raise ValueError(f"radial-tangential distortion needs 4, 5 or 8 coefficients (k1, k2, p1, p2, ...), "
-                         f"got {len(d)}")
+        raise ValueError(
+            f"radial-tangential distortion needs 4, 5 or 8 coefficients (k1, k2, p1, p2, ...), got {len(d)}"
+        )
     return d
 
 
 def undistort_points(
-    points: Float[np.ndarray, "N 2"], K: Float[np.ndarray, "3 3"], distortion: Float[np.ndarray, "D"],
-    model: str, *, normalized: bool = False,
+    points: Float[np.ndarray, "N 2"],
+    K: Float[np.ndarray, "3 3"],
+    distortion: Float[np.ndarray, " D"],
+    model: str,
+    *,
+    normalized: bool = False,
 ) -> Float[np.ndarray, "N 2"]:
     """Undistorted pixels (or, with ``normalized``, normalised coordinates) of distorted pixels ``points``."""
     model = canonical_distortion_model(model)
@@ -54,18 +65,22 @@ def undistort_points(
     if model == "none":
         x = cv2.undistortPoints(pts, K, None).reshape(-1, 2)
     elif model == "radtan":
-        x = cv2.undistortPoints(pts, K, _coefficients(distortion, model), R=np.eye(3), P=np.eye(3),
-                                criteria=_CRITERIA).reshape(-1, 2)
+        x = cv2.undistortPoints(
+            pts, K, _coefficients(distortion, model), R=np.eye(3), P=np.eye(3), criteria=_CRITERIA
+        ).reshape(-1, 2)
     else:
-        x = cv2.fisheye.undistortPoints(pts, K, _coefficients(distortion, model), R=np.eye(3), P=np.eye(3),
-                                        criteria=_CRITERIA).reshape(-1, 2)
+        x = cv2.fisheye.undistortPoints(
+            pts, K, _coefficients(distortion, model), R=np.eye(3), P=np.eye(3), criteria=_CRITERIA
+        ).reshape(-1, 2)
     if normalized:
         return x
     return x @ K[:2, :2].T + K[:2, 2]
 
 
 def distort_points(
-    normalized: Float[np.ndarray, "N 2"], K: Float[np.ndarray, "3 3"], distortion: Float[np.ndarray, "D"],
+    normalized: Float[np.ndarray, "N 2"],
+    K: Float[np.ndarray, "3 3"],
+    distortion: Float[np.ndarray, " D"],
     model: str,
 ) -> Float[np.ndarray, "N 2"]:
     """Distorted pixels of undistorted normalised coordinates (the inverse of :func:`undistort_points`)."""

@@ -43,12 +43,34 @@ from .sequence import Sequence
 from .storage import DatasetError, _load_npy, load_track_arrays
 
 CAM_COLUMNS = ("#timestamp [ns]", "filename")
-IMU_COLUMNS = ("#timestamp [ns]", "w_RS_S_x [rad s^-1]", "w_RS_S_y [rad s^-1]", "w_RS_S_z [rad s^-1]",
-               "a_RS_S_x [m s^-2]", "a_RS_S_y [m s^-2]", "a_RS_S_z [m s^-2]")
-STATE_COLUMNS = ("#timestamp", "p_RS_R_x [m]", "p_RS_R_y [m]", "p_RS_R_z [m]", "q_RS_w []", "q_RS_x []",
-                 "q_RS_y []", "q_RS_z []", "v_RS_R_x [m s^-1]", "v_RS_R_y [m s^-1]", "v_RS_R_z [m s^-1]",
-                 "b_w_RS_S_x [rad s^-1]", "b_w_RS_S_y [rad s^-1]", "b_w_RS_S_z [rad s^-1]",
-                 "b_a_RS_S_x [m s^-2]", "b_a_RS_S_y [m s^-2]", "b_a_RS_S_z [m s^-2]")
+IMU_COLUMNS = (
+    "#timestamp [ns]",
+    "w_RS_S_x [rad s^-1]",
+    "w_RS_S_y [rad s^-1]",
+    "w_RS_S_z [rad s^-1]",
+    "a_RS_S_x [m s^-2]",
+    "a_RS_S_y [m s^-2]",
+    "a_RS_S_z [m s^-2]",
+)
+STATE_COLUMNS = (
+    "#timestamp",
+    "p_RS_R_x [m]",
+    "p_RS_R_y [m]",
+    "p_RS_R_z [m]",
+    "q_RS_w []",
+    "q_RS_x []",
+    "q_RS_y []",
+    "q_RS_z []",
+    "v_RS_R_x [m s^-1]",
+    "v_RS_R_y [m s^-1]",
+    "v_RS_R_z [m s^-1]",
+    "b_w_RS_S_x [rad s^-1]",
+    "b_w_RS_S_y [rad s^-1]",
+    "b_w_RS_S_z [rad s^-1]",
+    "b_a_RS_S_x [m s^-2]",
+    "b_a_RS_S_y [m s^-2]",
+    "b_a_RS_S_z [m s^-2]",
+)
 """The columns of state_groundtruth_estimate0/data.csv (EuRoC writes them separated by ", ")."""
 MOCAP_COLUMNS = STATE_COLUMNS[:8]
 """TUM-VI's mocap0/data.csv: pose only."""
@@ -68,7 +90,7 @@ class EurocCalibration:
 
     K: Float[np.ndarray, "3 3"]
     """Pinhole intrinsics (pixel centres at integers)."""
-    distortion: Float[np.ndarray, "D"]
+    distortion: Float[np.ndarray, " D"]
     """Distortion coefficients (radtan: k1, k2, p1, p2[, k3]; equidistant: k1..k4)."""
     distortion_model: DistortionModel
     """``"radtan"``, ``"equidistant"`` or ``"none"``."""
@@ -100,17 +122,17 @@ class EurocSequence:
 
     root: Path
     """The ``mav0`` directory."""
-    cam_t_ns: Int[np.ndarray, "T"]
+    cam_t_ns: Int[np.ndarray, " T"]
     """Frame timestamps (int64 ns)."""
     image_paths: tuple[Path, ...]
     """Frame files, in timestamp order."""
-    imu_t_ns: Int[np.ndarray, "N"]
+    imu_t_ns: Int[np.ndarray, " N"]
     """IMU timestamps (int64 ns)."""
     gyro: Float[np.ndarray, "N 3"]
     """Angular velocity (rad/s, IMU frame)."""
     accel: Float[np.ndarray, "N 3"]
     """Specific force (m/s^2, IMU frame)."""
-    gt_t_ns: Int[np.ndarray, "M"]
+    gt_t_ns: Int[np.ndarray, " M"]
     """Ground-truth timestamps (empty if the sequence has none)."""
     gt_T_world_imu: Float[np.ndarray, "M 4 4"]
     """Ground-truth IMU-to-world poses."""
@@ -195,8 +217,10 @@ def _read_csv(
         raise EurocError(f"{path}:1: expected a '#' header line naming {need} columns ({','.join(columns[:need])})")
     header = [c.strip() for c in lines[0].split(",")]
     if len(header) < need:
-        raise EurocError(f"{path}:1: header has {len(header)} columns, expected {need}: missing "
-                         f"{', '.join(columns[len(header):need])}")
+        raise EurocError(
+            f"{path}:1: header has {len(header)} columns, expected {need}: missing "
+            f"{', '.join(columns[len(header) : need])}"
+        )
     ncol = len(header) if min_columns is not None else need
     numbers, rows = [], []
     for n, line in enumerate(lines[1:], start=2):
@@ -220,8 +244,10 @@ def _timestamps(path: Path, numbers: list[int], rows: list[list[str]]) -> np.nda
         except ValueError:
             raise EurocError(f"{path}:{n}: timestamp {row[0]!r} is not an integer (nanoseconds)") from None
         if k and t[k] <= t[k - 1]:
-            raise EurocError(f"{path}:{n}: timestamp {t[k]} is not after the previous row's {t[k - 1]} "
-                             f"(line {numbers[k - 1]}): timestamps must increase")
+            raise EurocError(
+                f"{path}:{n}: timestamp {t[k]} is not after the previous row's {t[k - 1]} "
+                f"(line {numbers[k - 1]}): timestamps must increase"
+            )
     return t
 
 
@@ -284,8 +310,9 @@ class _Yaml:
         try:
             T = np.asarray([float(x) for x in np.ravel(np.asarray(data, dtype=object))], np.float64).reshape(4, 4)
         except (TypeError, ValueError):
-            raise EurocError(f"{self.where(key)}: {key} must hold a 4x4 matrix "
-                             "(rows: 4, cols: 4, data: [16 numbers])") from None
+            raise EurocError(
+                f"{self.where(key)}: {key} must hold a 4x4 matrix (rows: 4, cols: 4, data: [16 numbers])"
+            ) from None
         if not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-5):
             raise EurocError(f"{self.where(key)}: {key} is not a rigid transform")
         return T
@@ -314,8 +341,10 @@ def _check_rate(sensor: _Yaml, t_ns: np.ndarray, csv: Path) -> float:
     if len(t_ns) > 1:
         spacing = float(np.median(np.diff(t_ns)))
         if abs(spacing * rate * 1e-9 - 1.0) > RATE_TOLERANCE:
-            raise EurocError(f"{sensor.where('rate_hz')}: rate_hz {rate:g} disagrees with {csv}: median "
-                             f"timestamp spacing {spacing:.0f} ns ({1e9 / spacing:.3f} Hz)")
+            raise EurocError(
+                f"{sensor.where('rate_hz')}: rate_hz {rate:g} disagrees with {csv}: median "
+                f"timestamp spacing {spacing:.0f} ns ({1e9 / spacing:.3f} Hz)"
+            )
     return rate
 
 
@@ -370,8 +399,10 @@ def _read_ground_truth(mav0: Path, T_body_imu: np.ndarray, gt_csv: str | Path | 
     # converted files) or the full 17-column state; anything in between is malformed.
     numbers, rows, ncol = _read_csv(csv, STATE_COLUMNS, min_columns=len(MOCAP_COLUMNS))
     if len(MOCAP_COLUMNS) < ncol < len(STATE_COLUMNS):
-        raise EurocError(f"{csv}:1: header has {ncol} columns, expected {len(MOCAP_COLUMNS)} (pose) or "
-                         f"{len(STATE_COLUMNS)} (pose, velocity, biases)")
+        raise EurocError(
+            f"{csv}:1: header has {ncol} columns, expected {len(MOCAP_COLUMNS)} (pose) or "
+            f"{len(STATE_COLUMNS)} (pose, velocity, biases)"
+        )
     t = _timestamps(csv, numbers, rows)
     values = _floats(csv, numbers, rows, slice(1, min(ncol, len(STATE_COLUMNS))))
     if values.shape[1] < len(STATE_COLUMNS) - 1:
@@ -396,9 +427,15 @@ def _calibration(cam: _Yaml, imu: _Yaml, cam_rate: float, imu_rate: float) -> Eu
     width, height = (int(x) for x in cam.numbers("resolution", 2))
     T_imu_cam = np.linalg.inv(imu.transform()) @ cam.transform()
     return EurocCalibration(
-        K=np.array([[fu, 0.0, cu], [0.0, fv, cv], [0.0, 0.0, 1.0]]), distortion=dist, distortion_model=dist_model,
-        resolution=(width, height), camera_rate_hz=cam_rate, T_imu_cam=T_imu_cam, imu_rate_hz=imu_rate,
-        gyro_noise_density=imu.number("gyroscope_noise_density"), gyro_random_walk=imu.number("gyroscope_random_walk"),
+        K=np.array([[fu, 0.0, cu], [0.0, fv, cv], [0.0, 0.0, 1.0]]),
+        distortion=dist,
+        distortion_model=dist_model,
+        resolution=(width, height),
+        camera_rate_hz=cam_rate,
+        T_imu_cam=T_imu_cam,
+        imu_rate_hz=imu_rate,
+        gyro_noise_density=imu.number("gyroscope_noise_density"),
+        gyro_random_walk=imu.number("gyroscope_random_walk"),
         accel_noise_density=imu.number("accelerometer_noise_density"),
         accel_random_walk=imu.number("accelerometer_random_walk"),
     )
@@ -424,10 +461,10 @@ def load_extras(seq: EurocSequence) -> tuple[Sequence, Tracks]:
     """data_gen's RGB-D sequence (frames from cam0, depth and poses from ``kltnet_extra/``) and GT tracks."""
     extra = seq.extra_dir
     if extra is None:
-        raise EurocError(f"{seq.root.parent / EXTRA_DIR}: missing "
-                         "(only data_gen sequences have depth and GT tracks)")
+        raise EurocError(f"{seq.root.parent / EXTRA_DIR}: missing (only data_gen sequences have depth and GT tracks)")
     frames = seq.frames()
     rgb = frames if frames.ndim == 4 else np.repeat(frames[..., None], 3, -1)
-    rgbd = Sequence(rgb, _load_npy(extra / "depth.npy"), _load_npy(extra / "K.npy"),
-                    _load_npy(extra / "T_world_cam.npy"))
+    rgbd = Sequence(
+        rgb, _load_npy(extra / "depth.npy"), _load_npy(extra / "K.npy"), _load_npy(extra / "T_world_cam.npy")
+    )
     return rgbd, load_track_arrays(extra)

@@ -12,8 +12,8 @@ loop resumes EuRoC output the same way.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -45,8 +45,12 @@ def _yaml_T_BS(T: np.ndarray) -> str:
 
 
 def camera_sensor_yaml(
-    K: np.ndarray, resolution: tuple[int, int], rate_hz: float, T_imu_cam: np.ndarray,
-    distortion: np.ndarray = np.zeros(4), distortion_model: str = "radial-tangential",
+    K: np.ndarray,
+    resolution: tuple[int, int],
+    rate_hz: float,
+    T_imu_cam: np.ndarray,
+    distortion: np.ndarray = np.zeros(4),
+    distortion_model: str = "radial-tangential",
 ) -> str:
     """cam0/sensor.yaml text (EuRoC keys; ``T_BS`` = camera-to-body = ``T_imu_cam``)."""
     return (
@@ -64,7 +68,8 @@ def imu_sensor_yaml(cfg: ImuConfig) -> str:
     """imu0/sensor.yaml text (EuRoC keys; the IMU is the body, so ``T_BS`` is the identity)."""
     return (
         "# data_gen simulated IMU\nsensor_type: imu\ncomment: data_gen simulated IMU (EuRoC-like noise)\n\n"
-        "# Sensor extrinsics wrt. the body-frame.\n" + _yaml_T_BS(np.eye(4))
+        "# Sensor extrinsics wrt. the body-frame.\n"
+        + _yaml_T_BS(np.eye(4))
         + f"rate_hz: {_yaml_float(cfg.rate_hz)}\n\n"
         "# inertial sensor noise model parameters (static)\n"
         f"gyroscope_noise_density: {_yaml_float(cfg.gyro_noise_density)}     # [ rad / s / sqrt(Hz) ]\n"
@@ -85,8 +90,9 @@ def state_rows(vi: VISequence) -> np.ndarray:
     """``(N, 16)`` ground-truth columns after the timestamp: p, q (w, x, y, z; w >= 0), v, b_w, b_a."""
     q = Rotation.from_matrix(vi.T_world_imu[:, :3, :3]).as_quat()  # x, y, z, w
     q = np.where(q[:, 3:] < 0, -q, q)
-    return np.concatenate([vi.T_world_imu[:, :3, 3], q[:, [3, 0, 1, 2]], vi.v_world,
-                           vi.imu.bias_gyro, vi.imu.bias_accel], 1)
+    return np.concatenate(
+        [vi.T_world_imu[:, :3, 3], q[:, [3, 0, 1, 2]], vi.v_world, vi.imu.bias_gyro, vi.imu.bias_accel], 1
+    )
 
 
 def write_euroc(out: str | Path, vi: VISequence, tracks: Tracks | None = None) -> dict[str, str]:
@@ -125,7 +131,11 @@ def _with_imu(cfg: DatasetConfig) -> DatasetConfig:
 
 
 def _generate_and_write(
-    out: Path, cfg: DatasetConfig, seed: "int | np.random.SeedSequence", noise_seed: int | None, meta: dict,
+    out: Path,
+    cfg: DatasetConfig,
+    seed: "int | np.random.SeedSequence",
+    noise_seed: int | None,
+    meta: dict,
 ) -> tuple[VISequence, dict[str, str]]:
     """Generate, compute GT tracks, write; adds ``frames``/``tracks`` to ``meta``; ``sequence.json`` last."""
     vi = generate_vi_sequence(cfg.sequence, seed, noise_seed)
@@ -139,7 +149,10 @@ def _generate_and_write(
 
 
 def write_euroc_sequence(
-    out: str | Path, cfg: DatasetConfig, seed: "int | np.random.SeedSequence", noise_seed: int | None = None,
+    out: str | Path,
+    cfg: DatasetConfig,
+    seed: "int | np.random.SeedSequence",
+    noise_seed: int | None = None,
 ) -> VISequence:
     """Generate one visual-inertial sequence (``cfg.sequence``, default IMU if it has none) with GT
     tracks (``cfg.tracks``) and write it to ``out`` in the EuRoC layout plus ``kltnet_extra/`` and
@@ -154,7 +167,9 @@ def _write_one(seq_dir: Path, cfg: DatasetConfig, seed: np.random.SeedSequence, 
 
 
 def write_euroc_dataset(
-    root: str | Path, cfg: DatasetConfig, preset: str = "custom",
+    root: str | Path,
+    cfg: DatasetConfig,
+    preset: str = "custom",
     progress: Callable[[int, int], None] | None = None,
 ) -> list[str]:
     """:func:`data_gen.write_dataset` in the EuRoC layout: ``root/seq_00000/mav0/...`` per sequence."""

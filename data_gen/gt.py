@@ -26,6 +26,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 from jaxtyping import Bool, Float
+
 from kltnet_jax.geometry import backproject, invert_pose, project_to_pixels, transform_points
 
 from .config import TrackConfig
@@ -39,7 +40,8 @@ class Tracks:
     tracks: Float[np.ndarray, "T P 2"]
     """Projected positions (pixels, float32); NaN where the point is behind the camera."""
     visible: Bool[np.ndarray, "T P"]
-    """Visibility (in front, inside the patch margin, not occluded); compute_tracks keeps only tracks visible in frame 0."""
+    """Visibility (in front, inside the patch margin, not occluded); compute_tracks keeps only tracks visible in
+    frame 0."""
     parallax: Float[np.ndarray, "T P"]
     """Angle (radians, float32) between the frame-0 viewing ray and frame j's, both through the point."""
     points_world: Float[np.ndarray, "P 3"]
@@ -67,8 +69,12 @@ def depth_edges(depth: Float[np.ndarray, "H W"], rel_tol: float) -> Bool[np.ndar
 
 
 def visible_in(
-    pix: Float[np.ndarray, "... 2"], z: Float[np.ndarray, "..."], depth: Float[np.ndarray, "H W"],
-    margin: float, abs_tol: float, rel_tol: float,
+    pix: Float[np.ndarray, "... 2"],
+    z: Float[np.ndarray, "..."],
+    depth: Float[np.ndarray, "H W"],
+    margin: float,
+    abs_tol: float,
+    rel_tol: float,
 ) -> Bool[np.ndarray, "..."]:
     """The module's visibility test for points projected to ``pix`` with camera depth ``z``."""
     H, W = depth.shape
@@ -86,18 +92,20 @@ def visible_in(
     return ok
 
 
-def detect_features(
-    image: np.ndarray, depth: Float[np.ndarray, "H W"], cfg: TrackConfig
-) -> Float[np.ndarray, "P 2"]:
+def detect_features(image: np.ndarray, depth: Float[np.ndarray, "H W"], cfg: TrackConfig) -> Float[np.ndarray, "P 2"]:
     """GFTT corners ``(x, y)`` (float64) away from the border, invalid depth and depth edges."""
     gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
     H, W = depth.shape
     mask = ~depth_edges(depth, cfg.edge_rel_tol)
     m = int(np.ceil(cfg.margin))
-    mask[:m], mask[H - m:], mask[:, :m], mask[:, W - m:] = False, False, False, False
+    mask[:m], mask[H - m :], mask[:, :m], mask[:, W - m :] = False, False, False, False
     pts = cv2.goodFeaturesToTrack(
-        np.ascontiguousarray(gray), maxCorners=cfg.max_corners, qualityLevel=cfg.quality,
-        minDistance=cfg.min_distance, mask=mask.astype(np.uint8), blockSize=cfg.block_size,
+        np.ascontiguousarray(gray),
+        maxCorners=cfg.max_corners,
+        qualityLevel=cfg.quality,
+        minDistance=cfg.min_distance,
+        mask=mask.astype(np.uint8),
+        blockSize=cfg.block_size,
     )
     return np.zeros((0, 2)) if pts is None else pts.reshape(-1, 2).astype(np.float64)
 
@@ -110,19 +118,19 @@ def _lookup_depth(depth: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return depth[yi, xi].astype(np.float64)
 
 
-def track_points(
-    seq: Sequence, points0: Float[np.ndarray, "P 2"], cfg: TrackConfig = TrackConfig()
-) -> Tracks:
+def track_points(seq: Sequence, points0: Float[np.ndarray, "P 2"], cfg: TrackConfig = TrackConfig()) -> Tracks:
     """Project frame-0 pixels ``points0`` (with their frame-0 depth) into every frame; no filtering."""
     K, T_wc = np.asarray(seq.K, np.float64), np.asarray(seq.T_world_cam, np.float64)
     z0 = _lookup_depth(seq.depth[0], points0)
     P = transform_points(T_wc[0], backproject(points0.astype(np.float64), z0, K))
     T_cw = invert_pose(T_wc)
     pix, z = project_to_pixels(P[None], K, T_cw[:, None])  # (T, P, 2), (T, P)
-    visible = np.stack([
-        visible_in(pix[j], z[j], seq.depth[j], cfg.margin, cfg.depth_abs_tol, cfg.depth_rel_tol)
-        for j in range(len(seq))
-    ])
+    visible = np.stack(
+        [
+            visible_in(pix[j], z[j], seq.depth[j], cfg.margin, cfg.depth_abs_tol, cfg.depth_rel_tol)
+            for j in range(len(seq))
+        ]
+    )
     rays = P[None] - T_wc[:, None, :3, 3]
     r0 = rays[:1]
     cross = np.linalg.norm(np.cross(r0, rays), axis=-1)
@@ -141,8 +149,11 @@ def compute_tracks(seq: Sequence, cfg: TrackConfig = TrackConfig()) -> Tracks:
 
 
 def gt_flow(
-    depth0: Float[np.ndarray, "H W"], depth1: Float[np.ndarray, "H W"], K: Float[np.ndarray, "3 3"],
-    T_world_cam0: Float[np.ndarray, "4 4"], T_world_cam1: Float[np.ndarray, "4 4"],
+    depth0: Float[np.ndarray, "H W"],
+    depth1: Float[np.ndarray, "H W"],
+    K: Float[np.ndarray, "3 3"],
+    T_world_cam0: Float[np.ndarray, "4 4"],
+    T_world_cam1: Float[np.ndarray, "4 4"],
     cfg: TrackConfig = TrackConfig(),
 ) -> tuple[Float[np.ndarray, "H W 2"], Bool[np.ndarray, "H W"]]:
     """Dense flow (full-resolution pixels, float32) from frame 0 to frame 1 and its validity mask.
@@ -195,8 +206,9 @@ class GroundTruthFrontEnd:
     comes from ``seq`` (depth, poses, intrinsics).
     """
 
-    def __init__(self, seq: Sequence, capacity: int = 150, cfg: TrackConfig = TrackConfig(), noise_px: float = 0.0,
-                 seed: int = 0):
+    def __init__(
+        self, seq: Sequence, capacity: int = 150, cfg: TrackConfig = TrackConfig(), noise_px: float = 0.0, seed: int = 0
+    ):
         self.seq, self.capacity, self.cfg = seq, capacity, cfg
         self.noise_px, self.rng = float(noise_px), np.random.default_rng(seed)
         self.K = np.asarray(seq.K, np.float64)
@@ -215,8 +227,9 @@ class GroundTruthFrontEnd:
                 d = np.linalg.norm(cand[:, None] - pix[None], axis=-1).min(axis=1)
                 cand = cand[d >= cfg.min_distance]
             fresh = cand[:n_new]
-        P_new = transform_points(np.asarray(self.seq.T_world_cam[j], np.float64),
-                                 backproject(fresh, _lookup_depth(depth, fresh), self.K))
+        P_new = transform_points(
+            np.asarray(self.seq.T_world_cam[j], np.float64), backproject(fresh, _lookup_depth(depth, fresh), self.K)
+        )
         new_ids = np.arange(next_id, next_id + len(fresh))
         points = np.concatenate([points, P_new])
         ids = np.concatenate([ids, new_ids]).astype(np.int64)
@@ -224,11 +237,15 @@ class GroundTruthFrontEnd:
         if self.noise_px > 0:
             pos = pos + self.rng.normal(0.0, self.noise_px, pos.shape)
         C, n = self.capacity, len(ids)
-        out = FrontEndOutput(np.full(C, -1, np.int32), np.zeros((C, 2), np.float32),
-                             np.broadcast_to(np.eye(2, dtype=np.float32), (C, 2, 2)).copy(), np.zeros(C, bool),
-                             np.zeros(C, bool))
+        out = FrontEndOutput(
+            np.full(C, -1, np.int32),
+            np.zeros((C, 2), np.float32),
+            np.broadcast_to(np.eye(2, dtype=np.float32), (C, 2, 2)).copy(),
+            np.zeros(C, bool),
+            np.zeros(C, bool),
+        )
         out.ids[:n], out.positions[:n], out.valid[:n] = ids, pos, True
-        out.new[len(ids) - len(fresh):n] = True
+        out.new[len(ids) - len(fresh) : n] = True
         return (j, points, ids, next_id + len(fresh)), out
 
     def init(self, frame=None):

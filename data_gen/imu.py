@@ -25,7 +25,7 @@ from .spline import RigidSpline
 class ImuData:
     """IMU samples with their true biases (all float64 except the timestamps)."""
 
-    t_ns: Int[np.ndarray, "N"]
+    t_ns: Int[np.ndarray, " N"]
     """Sample timestamps (int64 nanoseconds)."""
     gyro: Float[np.ndarray, "N 3"]
     """Measured angular velocity (rad/s, IMU frame)."""
@@ -43,7 +43,7 @@ def gravity_vector(cfg: ImuConfig) -> Float[np.ndarray, "3"]:
 
 
 def imu_truth(
-    spline: RigidSpline, t: Float[np.ndarray, "N"], gravity: Float[np.ndarray, "3"]
+    spline: RigidSpline, t: Float[np.ndarray, " N"], gravity: Float[np.ndarray, "3"]
 ) -> tuple[Float[np.ndarray, "N 3"], Float[np.ndarray, "N 3"]]:
     """Noise-free ``(gyro, accel)`` of the body the spline moves, at ``t`` seconds."""
     s = spline.evaluate(t)
@@ -66,7 +66,10 @@ def bias_walk(
 
 
 def simulate_imu(
-    spline: RigidSpline, t_ns: Int[np.ndarray, "N"], cfg: ImuConfig, rng: np.random.Generator,
+    spline: RigidSpline,
+    t_ns: Int[np.ndarray, " N"],
+    cfg: ImuConfig,
+    rng: np.random.Generator,
     start_ns: int = 0,
 ) -> ImuData:
     """IMU samples at ``t_ns`` (spline time ``(t_ns - start_ns) * 1e-9`` s) with noise from ``rng``."""

@@ -62,15 +62,18 @@ def draw_photometry(cfg: PhotometricConfig, frames: int, rng: np.random.Generato
     jpeg = bool(rng.random() < sc.jpeg_prob)
     quality = int(rng.integers(sc.jpeg_quality[0], sc.jpeg_quality[1] + 1))
     return dataclasses.replace(
-        photo, gain=photo.gain * np.cumprod(jumps), shot_noise=float(rng.uniform(*sc.shot_noise)),
-        vignetting=float(rng.uniform(*sc.vignetting)), jpeg_quality=quality if jpeg else None,
+        photo,
+        gain=photo.gain * np.cumprod(jumps),
+        shot_noise=float(rng.uniform(*sc.shot_noise)),
+        vignetting=float(rng.uniform(*sc.vignetting)),
+        jpeg_quality=quality if jpeg else None,
     )
 
 
 @jax.jit
 def _apply(rgb, gain, gamma, sigma, key):
     x = jnp.clip(rgb, 0.0, 255.0) / 255.0
-    x = jnp.where(gamma == 1.0, x, x ** gamma) * (255.0 * gain)
+    x = jnp.where(gamma == 1.0, x, x**gamma) * (255.0 * gain)
     x = x + sigma * jax.random.normal(key, x.shape, jnp.float32)
     return jnp.clip(jnp.rint(x), 0, 255).astype(jnp.uint8)
 
@@ -82,7 +85,7 @@ def _apply_sensor(rgb, gain, gamma, sigma, shot, vignetting, key):
     cy, cx = (H - 1) / 2.0, (W - 1) / 2.0
     r2 = ((x - cx) ** 2 + (y - cy) ** 2) / (cx * cx + cy * cy)
     x = jnp.clip(rgb, 0.0, 255.0) / 255.0
-    x = jnp.where(gamma == 1.0, x, x ** gamma) * (255.0 * gain) * (1.0 - vignetting * r2)[..., None]
+    x = jnp.where(gamma == 1.0, x, x**gamma) * (255.0 * gain) * (1.0 - vignetting * r2)[..., None]
     std = jnp.sqrt(sigma * sigma + shot * jnp.clip(x, 0.0, 255.0))
     x = x + std * jax.random.normal(key, x.shape, jnp.float32)
     return jnp.clip(jnp.rint(x), 0, 255).astype(jnp.uint8)
@@ -96,8 +99,14 @@ def vignetting_gain(height: int, width: int, strength: float) -> Float[np.ndarra
 
 
 def apply_photometry(
-    rgb: Float[np.ndarray, "H W 3"], gain: float, gamma: float, noise_sigma: float, rng: np.random.Generator,
-    shot_noise: float = 0.0, vignetting: float = 0.0, jpeg_quality: int | None = None,
+    rgb: Float[np.ndarray, "H W 3"],
+    gain: float,
+    gamma: float,
+    noise_sigma: float,
+    rng: np.random.Generator,
+    shot_noise: float = 0.0,
+    vignetting: float = 0.0,
+    jpeg_quality: int | None = None,
 ) -> UInt8[np.ndarray, "H W 3"]:
     """``255 * gain * (rgb / 255) ** gamma * vignetting + noise``, rounded to uint8, then JPEG
     round-tripped at ``jpeg_quality`` if given; the noise has variance ``noise_sigma^2 +

@@ -41,11 +41,14 @@ def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, np.float64)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     x, y, z, w = np.moveaxis(q, -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
 
 
 def tartanair_pose_to_T_world_cam(rows: np.ndarray) -> np.ndarray:
@@ -91,13 +94,22 @@ def read_tartanair(
     idx = _select(len(images), stride, max_frames)
     frames = np.stack([_read_rgb(images[i]) for i in idx])
     depth = np.stack([np.load(depths[i]).astype(np.float32) for i in idx])
-    return Sequence(frames, depth, np.asarray(TARTANAIR_K if K is None else K, np.float64),
-                    tartanair_pose_to_T_world_cam(poses[idx]))
+    return Sequence(
+        frames,
+        depth,
+        np.asarray(TARTANAIR_K if K is None else K, np.float64),
+        tartanair_pose_to_T_world_cam(poses[idx]),
+    )
 
 
 def read_replica(
-    root: str | Path, K: np.ndarray | None = None, *, depth_scale: float = 6553.5,
-    trajectory: str = "traj.txt", stride: int = 1, max_frames: int | None = None,
+    root: str | Path,
+    K: np.ndarray | None = None,
+    *,
+    depth_scale: float = 6553.5,
+    trajectory: str = "traj.txt",
+    stride: int = 1,
+    max_frames: int | None = None,
 ) -> Sequence:
     """A Replica-style folder: ``results/frame*`` colour, ``results/depth*.png`` 16-bit depth, 4x4 poses."""
     root = Path(root)
@@ -118,5 +130,6 @@ def read_replica(
         if d is None or d.dtype != np.uint16:
             raise ValueError(f"{depths[i]}: expected a 16-bit depth PNG")
         dep.append(d.astype(np.float32) / np.float32(depth_scale))
-    return Sequence(frames, np.stack(dep), np.asarray(REPLICA_K if K is None else K, np.float64),
-                    traj[idx].reshape(-1, 4, 4))
+    return Sequence(
+        frames, np.stack(dep), np.asarray(REPLICA_K if K is None else K, np.float64), traj[idx].reshape(-1, 4, 4)
+    )

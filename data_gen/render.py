@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 from jaxtyping import Float
+
 from kltnet_jax.geometry import invert_pose
 
 from .config import RenderConfig
@@ -33,8 +34,12 @@ _W_FAR = 1e-4  # 1 / (10 km): anything farther counts as "no surface"
 
 
 def quad_forms(
-    scene: Scene, K: Float[np.ndarray, "3 3"], T_cam_world: Float[np.ndarray, "4 4"],
-    width: int, height: int, near: float,
+    scene: Scene,
+    K: Float[np.ndarray, "3 3"],
+    T_cam_world: Float[np.ndarray, "4 4"],
+    width: int,
+    height: int,
+    near: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Linear forms ``(Q', 9)`` = (w, a, b coefficients) and texture params ``(Q', 6)`` of visible quads.
 
@@ -49,15 +54,21 @@ def quad_forms(
     dn = np.einsum("qi,qi->q", n, o)
     keep = np.abs(dn) > 1e-9
     keep &= scene.two_sided | (dn < 0)  # camera on the normal's side: n . (0 - o) > 0
-    corners = o[:, None] + np.array([0, 1, 0, 1])[None, :, None] * eu[:, None] \
+    corners = (
+        o[:, None]
+        + np.array([0, 1, 0, 1])[None, :, None] * eu[:, None]
         + np.array([0, 0, 1, 1])[None, :, None] * ev[:, None]
+    )
     x, y, z = corners[..., 0], corners[..., 1], corners[..., 2]
     Ki = np.linalg.inv(K)
     # Frustum planes through the centre: the image spans [-0.5, W-0.5] x [-0.5, H-0.5].
     xl, yt = Ki @ np.array([-0.5, -0.5, 1.0]), Ki @ np.array([width - 0.5, height - 0.5, 1.0])
     outside = (
-        np.all(z < near, 1) | np.all(x < xl[0] * z, 1) | np.all(x > yt[0] * z, 1)
-        | np.all(y < xl[1] * z, 1) | np.all(y > yt[1] * z, 1)
+        np.all(z < near, 1)
+        | np.all(x < xl[0] * z, 1)
+        | np.all(x > yt[0] * z, 1)
+        | np.all(y < xl[1] * z, 1)
+        | np.all(y > yt[1] * z, 1)
     )
     keep &= ~outside
     idx = np.nonzero(keep)[0]
@@ -68,8 +79,17 @@ def quad_forms(
     bv = ((ev @ Ki) - np.einsum("qi,qi->q", ev, o)[:, None] * wv) / lv[:, None]
     forms = np.concatenate([wv, av, bv], axis=1)
     S = scene.textures[0].shape[0]
-    tex = np.stack([scene.slot[idx].astype(float), scene.tiles[idx, 0] * S, scene.tiles[idx, 1] * S,
-                    scene.tex_offset[idx, 0], scene.tex_offset[idx, 1], scene.shade[idx]], axis=1)
+    tex = np.stack(
+        [
+            scene.slot[idx].astype(float),
+            scene.tiles[idx, 0] * S,
+            scene.tiles[idx, 1] * S,
+            scene.tex_offset[idx, 0],
+            scene.tex_offset[idx, 1],
+            scene.shade[idx],
+        ],
+        axis=1,
+    )
     return forms, tex
 
 
@@ -137,16 +157,20 @@ def _shade(forms, tex, n_active, w_near, table, offsets, u, v, step, size, level
     f = (lam - l0)[..., None]
     X = s * su + jnp.take(tex[:, 3], q)
     Y = t * sv + jnp.take(tex[:, 4], q)
-    rgb = _bilinear(table, offsets, slot, X, Y, l0, size) * (1 - f) \
-        + _bilinear(table, offsets, slot, X, Y, l1, size) * f
+    rgb = (
+        _bilinear(table, offsets, slot, X, Y, l0, size) * (1 - f) + _bilinear(table, offsets, slot, X, Y, l1, size) * f
+    )
     return jnp.where(hit[..., None], rgb * jnp.take(tex[:, 5], q)[..., None], 0.0)
 
 
 # Compute-bound: compiled at XLA:CPU's full backend optimisation (its default, 3) whatever the
 # process-wide XLA_FLAGS say.  At level 0, which the test suite sets for its many
 # compile-bound programs, a 30-frame 320x240 sequence took 31 s to render instead of 6 s.
-@functools.partial(jax.jit, static_argnames=("height", "width", "ss", "size", "levels"),
-                   compiler_options={"xla_backend_optimization_level": 3})
+@functools.partial(
+    jax.jit,
+    static_argnames=("height", "width", "ss", "size", "levels"),
+    compiler_options={"xla_backend_optimization_level": 3},
+)
 def _render(forms, tex, n_active, w_near, table, offsets, *, height, width, ss, size, levels):
     uc = jnp.arange(width, dtype=jnp.float32)[None]
     vc = jnp.arange(height, dtype=jnp.float32)[:, None]
@@ -156,8 +180,7 @@ def _render(forms, tex, n_active, w_near, table, offsets, *, height, width, ss, 
     def sub(k, acc):
         du = ((k % ss).astype(jnp.float32) + 0.5) / ss - 0.5
         dv = ((k // ss).astype(jnp.float32) + 0.5) / ss - 0.5
-        return acc + _shade(forms, tex, n_active, w_near, table, offsets, uc + du, vc + dv, 1.0 / ss,
-                            size, levels)
+        return acc + _shade(forms, tex, n_active, w_near, table, offsets, uc + du, vc + dv, 1.0 / ss, size, levels)
 
     rgb = lax.fori_loop(0, ss * ss, sub, jnp.zeros((height, width, 3), jnp.float32)) / (ss * ss)
     bwc, bic = _nearest_hit(forms, n_active, uc, vc, w_near)
@@ -193,8 +216,16 @@ class Renderer:
         pt = np.zeros((cfg.max_quads, 6), np.float32)
         pf[:n], pt[:n] = forms, tex
         rgb, depth = _render(
-            jnp.asarray(pf), jnp.asarray(pt), jnp.int32(n), jnp.float32(1.0 / cfg.near),
-            self._table, self._offsets, height=cfg.height, width=cfg.width, ss=cfg.supersample,
-            size=self.atlas.size, levels=self.atlas.levels,
+            jnp.asarray(pf),
+            jnp.asarray(pt),
+            jnp.int32(n),
+            jnp.float32(1.0 / cfg.near),
+            self._table,
+            self._offsets,
+            height=cfg.height,
+            width=cfg.width,
+            ss=cfg.supersample,
+            size=self.atlas.size,
+            levels=self.atlas.levels,
         )
         return rgb, depth

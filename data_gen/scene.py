@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+
 from kltnet_jax.geometry import rotation_from_axis_angle
 
 from . import textures as tx
@@ -55,8 +56,9 @@ class _Builder:
         tiles = (np.linalg.norm(eu) / tile, np.linalg.norm(ev) / tile) if tile else (1.0, 1.0)
         off = rng.uniform(0, self.period, 2) if tile else np.zeros(2)
         sh = rng.uniform(0.65, 1.1) if shade is None else shade
-        self.quads.append((np.asarray(o, float), np.asarray(eu, float), np.asarray(ev, float),
-                           two_sided, slot, tiles, off, sh))
+        self.quads.append(
+            (np.asarray(o, float), np.asarray(eu, float), np.asarray(ev, float), two_sided, slot, tiles, off, sh)
+        )
 
 
 def box_faces(lo: np.ndarray, hi: np.ndarray, inward: bool) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -86,8 +88,13 @@ def enclosure(cfg: SceneConfig, layout: str, rng: np.random.Generator) -> np.nda
     if layout == "room":
         return rng.uniform(cfg.room_size_min, cfg.room_size_max)
     if layout == "corridor":
-        return np.array([rng.uniform(*cfg.corridor_length), rng.uniform(*cfg.corridor_width),
-                         rng.uniform(cfg.room_size_min[2], cfg.room_size_max[2])])
+        return np.array(
+            [
+                rng.uniform(*cfg.corridor_length),
+                rng.uniform(*cfg.corridor_width),
+                rng.uniform(cfg.room_size_min[2], cfg.room_size_max[2]),
+            ]
+        )
     raise ValueError(f"unknown layout {layout!r}")
 
 
@@ -97,7 +104,9 @@ def build_scene(cfg: SceneConfig, extent: np.ndarray, cam_positions: np.ndarray,
     photos = tx.photo_names(cfg.texture_split)
     # Textures get their own stream keyed by the split, so even equal seeds never give a training
     # and an evaluation scene the same procedural texture.
-    trng = np.random.default_rng([int(rng.integers(2**63)), {"train": 0, "eval": 1, "train_real": 2}[cfg.texture_split]])
+    trng = np.random.default_rng(
+        [int(rng.integers(2**63)), {"train": 0, "eval": 1, "train_real": 2}[cfg.texture_split]]
+    )
     textures: list[np.ndarray] = []
     if cfg.low_texture:
         n_flat = n_slots // 2
@@ -160,8 +169,10 @@ def build_scene(cfg: SceneConfig, extent: np.ndarray, cam_positions: np.ndarray,
             base = rng.uniform([0.5, 0.5, 0.0], [extent[0] - 0.5, extent[1] - 0.5, 0.0])
             if rng.random() < 0.3:  # some boxes float (shelves, hanging objects)
                 base[2] = rng.uniform(0.2, max(extent[2] - size[2] - 0.1, 0.2))
-            faces = [(base + R @ (o - np.array([size[0] / 2, size[1] / 2, 0.0])), R @ eu, R @ ev)
-                     for o, eu, ev in box_faces(np.zeros(3), size, inward=False)]
+            faces = [
+                (base + R @ (o - np.array([size[0] / 2, size[1] / 2, 0.0])), R @ eu, R @ ev)
+                for o, eu, ev in box_faces(np.zeros(3), size, inward=False)
+            ]
             if clear(faces):
                 s_box, t_box = slot(), tile()
                 for o, eu, ev in faces:
@@ -173,21 +184,38 @@ def build_scene(cfg: SceneConfig, extent: np.ndarray, cam_positions: np.ndarray,
 def _pack(b: _Builder, textures: list[np.ndarray]) -> Scene:
     cols = list(zip(*b.quads))
     return Scene(
-        origin=np.stack(cols[0]), edge_u=np.stack(cols[1]), edge_v=np.stack(cols[2]),
-        two_sided=np.asarray(cols[3], bool), slot=np.asarray(cols[4], np.int32),
-        tiles=np.asarray(cols[5], float), tex_offset=np.asarray(cols[6], float),
-        shade=np.asarray(cols[7], float), textures=tuple(textures),
+        origin=np.stack(cols[0]),
+        edge_u=np.stack(cols[1]),
+        edge_v=np.stack(cols[2]),
+        two_sided=np.asarray(cols[3], bool),
+        slot=np.asarray(cols[4], np.int32),
+        tiles=np.asarray(cols[5], float),
+        tex_offset=np.asarray(cols[6], float),
+        shade=np.asarray(cols[7], float),
+        textures=tuple(textures),
     )
 
 
 def single_quad_scene(
-    origin: np.ndarray, edge_u: np.ndarray, edge_v: np.ndarray, texture: np.ndarray,
-    tiles: tuple[float, float] = (1.0, 1.0), two_sided: bool = True,
+    origin: np.ndarray,
+    edge_u: np.ndarray,
+    edge_v: np.ndarray,
+    texture: np.ndarray,
+    tiles: tuple[float, float] = (1.0, 1.0),
+    two_sided: bool = True,
 ) -> Scene:
     """A one-quad scene (tests, examples): ``texture (S, S, 3)`` uint8 stretched ``tiles`` times."""
-    return Scene(np.asarray([origin], float), np.asarray([edge_u], float), np.asarray([edge_v], float),
-                 np.array([two_sided]), np.zeros(1, np.int32), np.asarray([tiles], float),
-                 np.zeros((1, 2)), np.ones(1), (np.asarray(texture, np.uint8),))
+    return Scene(
+        np.asarray([origin], float),
+        np.asarray([edge_u], float),
+        np.asarray([edge_v], float),
+        np.array([two_sided]),
+        np.zeros(1, np.int32),
+        np.asarray([tiles], float),
+        np.zeros((1, 2)),
+        np.ones(1),
+        (np.asarray(texture, np.uint8),),
+    )
 
 
 def merge_scenes(*scenes: Scene) -> Scene:
@@ -197,6 +225,14 @@ def merge_scenes(*scenes: Scene) -> Scene:
         slots.append(s.slot + shift)
         shift += len(s.textures)
     cat = lambda name: np.concatenate([getattr(s, name) for s in scenes])  # noqa: E731
-    return Scene(cat("origin"), cat("edge_u"), cat("edge_v"), cat("two_sided"),
-                 np.concatenate(slots).astype(np.int32), cat("tiles"), cat("tex_offset"), cat("shade"),
-                 tuple(t for s in scenes for t in s.textures))
+    return Scene(
+        cat("origin"),
+        cat("edge_u"),
+        cat("edge_v"),
+        cat("two_sided"),
+        np.concatenate(slots).astype(np.int32),
+        cat("tiles"),
+        cat("tex_offset"),
+        cat("shade"),
+        tuple(t for s in scenes for t in s.textures),
+    )

@@ -10,7 +10,8 @@ interpolation); depth and GT tracks come from the rendered scene as for any data
 Written in the EuRoC layout (:mod:`data_gen.euroc_write`): ``imu0/data.csv`` and
 ``state_groundtruth_estimate0/data.csv`` hold the source rows of the rendered span verbatim (the
 IMU from ``IMU_MARGIN_S`` before the first frame to as long after the last), ``imu0/sensor.yaml``
-is the source's (EuRoC's ADIS16448 model, :data:`EUROC_IMU`, where the source's is empty), cam0's extrinsic is the EuRoC MAV's (:data:`EUROC_CAM0_T_BS`), so the camera looks
+is the source's (EuRoC's ADIS16448 model, :data:`EUROC_IMU`, where the source's is empty), cam0's extrinsic is the
+EuRoC MAV's (:data:`EUROC_CAM0_T_BS`), so the camera looks
 where the real one did.  The scene is a data_gen room that encloses the trajectory with
 ``ROOM_MARGIN_M`` to spare, in the trajectory's own (z-up, gravity -z) world.
 """
@@ -18,16 +19,23 @@ where the real one did.  The scene is a data_gen room that encloses the trajecto
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from . import camera_path as cp
-from .config import DatasetConfig
-from .config import ImuConfig
+from .config import DatasetConfig, ImuConfig
 from .euroc import (
-    CAM_COLUMNS, EXTRA_DIR, IMU_COLUMNS, STATE_COLUMNS, EurocError, _floats, _mav0, _read_csv, _read_yaml,
+    CAM_COLUMNS,
+    EXTRA_DIR,
+    IMU_COLUMNS,
+    STATE_COLUMNS,
+    EurocError,
+    _floats,
+    _mav0,
+    _read_csv,
+    _read_yaml,
     _timestamps,
 )
 from .euroc_write import camera_sensor_yaml, imu_sensor_yaml
@@ -39,16 +47,23 @@ from .storage import _png_bytes, atomic_write, generate_dataset, write_arrays, w
 
 LAYOUT = "euroc"
 
-EUROC_CAM0_T_BS = np.array([
-    [0.0148655429818, -0.999880929698, 0.00414029679422, -0.0216401454975],
-    [0.999557249008, 0.0149672133247, 0.025715529948, -0.064676986768],
-    [-0.0257744366974, 0.00375618835797, 0.999660727178, 0.00981073058949],
-    [0.0, 0.0, 0.0, 1.0],
-])
+EUROC_CAM0_T_BS = np.array(
+    [
+        [0.0148655429818, -0.999880929698, 0.00414029679422, -0.0216401454975],
+        [0.999557249008, 0.0149672133247, 0.025715529948, -0.064676986768],
+        [-0.0257744366974, 0.00375618835797, 0.999660727178, 0.00981073058949],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+)
 """cam0-to-body transform of the EuRoC MAV (its ``cam0/sensor.yaml``; the body is imu0)."""
 
-EUROC_IMU = ImuConfig(rate_hz=200.0, gyro_noise_density=1.6968e-4, gyro_random_walk=1.9393e-5,
-                      accel_noise_density=2.0e-3, accel_random_walk=3.0e-3)
+EUROC_IMU = ImuConfig(
+    rate_hz=200.0,
+    gyro_noise_density=1.6968e-4,
+    gyro_random_walk=1.9393e-5,
+    accel_noise_density=2.0e-3,
+    accel_random_walk=3.0e-3,
+)
 """The EuRoC MAV's ADIS16448 noise model (its ``imu0/sensor.yaml``), for sources whose yaml is empty."""
 
 IMU_MARGIN_S = 0.1
@@ -116,8 +131,10 @@ def frame_rows(motion: RealMotion, rate_hz: float, frames: int) -> np.ndarray:
     t = motion.gt_t_ns
     step = int(round(1e9 / rate_hz / float(np.median(np.diff(t)))))
     if step < 1:
-        raise EurocError(f"{motion.root}: ground truth at {1e9 / np.median(np.diff(t)):.1f} Hz is slower than "
-                         f"the {rate_hz:g} Hz camera")
+        raise EurocError(
+            f"{motion.root}: ground truth at {1e9 / np.median(np.diff(t)):.1f} Hz is slower than "
+            f"the {rate_hz:g} Hz camera"
+        )
     margin = int(IMU_MARGIN_S * 1e9)
     ok = (t >= motion.imu_t_ns[0] + margin) & (t <= motion.imu_t_ns[-1] - margin)
     first = int(np.flatnonzero(ok)[0]) if ok.any() else None
@@ -126,8 +143,9 @@ def frame_rows(motion: RealMotion, rate_hz: float, frames: int) -> np.ndarray:
     rows = np.arange(first, len(t), step)
     rows = rows[ok[rows]][:frames]
     if len(rows) < frames:
-        raise EurocError(f"{motion.root}: IMU and ground truth overlap for {len(rows)} frames at {rate_hz:g} Hz, "
-                         f"{frames} asked")
+        raise EurocError(
+            f"{motion.root}: IMU and ground truth overlap for {len(rows)} frames at {rate_hz:g} Hz, {frames} asked"
+        )
     return rows
 
 
@@ -153,8 +171,9 @@ def render_along(motion: RealMotion, cfg: DatasetConfig, seed: np.random.SeedSeq
     return seq, motion.gt_t_ns[rows], T_imu_cam
 
 
-def write_semireal(out: Path, motion: RealMotion, cfg: DatasetConfig, seed: np.random.SeedSequence,
-                   meta: dict) -> dict[str, str]:
+def write_semireal(
+    out: Path, motion: RealMotion, cfg: DatasetConfig, seed: np.random.SeedSequence, meta: dict
+) -> dict[str, str]:
     """Render and write one semi-real sequence to ``out`` (EuRoC layout, ``kltnet_extra/``,
     ``sequence.json`` last); returns ``{path: sha256}``."""
     seq, cam_t, T_imu_cam = render_along(motion, cfg, seed)
@@ -167,8 +186,10 @@ def write_semireal(out: Path, motion: RealMotion, cfg: DatasetConfig, seed: np.r
     names = [f"{t}.png" for t in cam_t.tolist()]
     for name, frame in zip(names, seq.frames):
         put(f"mav0/cam0/data/{name}", _png_bytes(frame))
-    put("mav0/cam0/data.csv", ("\n".join([",".join(CAM_COLUMNS)] + [f"{t},{n}" for t, n in zip(cam_t.tolist(), names)])
-                               + "\n").encode())
+    put(
+        "mav0/cam0/data.csv",
+        ("\n".join([",".join(CAM_COLUMNS)] + [f"{t},{n}" for t, n in zip(cam_t.tolist(), names)]) + "\n").encode(),
+    )
     H, W = seq.depth.shape[1:]
     rate = cfg.sequence.imu.camera_rate_hz if cfg.sequence.imu is not None else 20.0
     put("mav0/cam0/sensor.yaml", camera_sensor_yaml(seq.K, (W, H), rate, T_imu_cam).encode())
@@ -187,7 +208,10 @@ def write_semireal(out: Path, motion: RealMotion, cfg: DatasetConfig, seed: np.r
 
 
 def write_semireal_dataset(
-    root: str | Path, cfg: DatasetConfig, trajectory: str | Path, preset: str = "custom",
+    root: str | Path,
+    cfg: DatasetConfig,
+    trajectory: str | Path,
+    preset: str = "custom",
     progress: Callable[[int, int], None] | None = None,
 ) -> list[str]:
     """``cfg.sequences`` semi-real sequences along ``trajectory`` (each its own scene and photometry)."""

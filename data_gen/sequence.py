@@ -63,7 +63,11 @@ def exposure_times(j: int, frames: int, exposure: float, samples: int, ends: str
 
 
 def render_sequence(
-    scene: Scene, K: np.ndarray, poses: "Motion | np.ndarray", cfg: SequenceConfig, rng: np.random.Generator,
+    scene: Scene,
+    K: np.ndarray,
+    poses: "Motion | np.ndarray",
+    cfg: SequenceConfig,
+    rng: np.random.Generator,
 ) -> Sequence:
     """Render ``scene`` along ``poses`` (a CameraPath or RigTrajectory, or ``(T, 4, 4)`` T_world_cam)
     with photometry; motion blur needs a continuous trajectory."""
@@ -84,8 +88,16 @@ def render_sequence(
             n = cfg.photometric.blur_samples
             times = exposure_times(j, T, photo.exposure, n, cfg.photometric.blur_ends)
             rgb = sum(renderer.render_device(K, pose)[0] for pose in poses.poses(times)) / n
-        frames[j] = apply_photometry(rgb, photo.gain[j], photo.gamma[j], photo.noise_sigma, rng,
-                                     photo.shot_noise, photo.vignetting, photo.jpeg_quality)
+        frames[j] = apply_photometry(
+            rgb,
+            photo.gain[j],
+            photo.gamma[j],
+            photo.noise_sigma,
+            rng,
+            photo.shot_noise,
+            photo.vignetting,
+            photo.jpeg_quality,
+        )
     return Sequence(frames, depth, K, T_world_cam)
 
 
@@ -115,9 +127,7 @@ def generate_motion(cfg: SequenceConfig, seed: "int | np.random.SeedSequence") -
     return _draw_motion(cfg, np.random.default_rng(seed))[0]
 
 
-def generate_sequence_and_motion(
-    cfg: SequenceConfig, seed: "int | np.random.SeedSequence"
-) -> tuple[Sequence, Motion]:
+def generate_sequence_and_motion(cfg: SequenceConfig, seed: "int | np.random.SeedSequence") -> tuple[Sequence, Motion]:
     """:func:`generate_sequence` and the continuous trajectory it rendered along."""
     rng = np.random.default_rng(seed)
     traj, extent = _draw_motion(cfg, rng)

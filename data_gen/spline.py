@@ -27,19 +27,25 @@ import dataclasses
 
 import numpy as np
 from jaxtyping import Float
-from kltnet_jax.geometry import rotation_from_axis_angle
 from scipy.spatial.transform import Rotation
 
+from kltnet_jax.geometry import rotation_from_axis_angle
+
 # Rows: cumulative basis functions b_0..b_3 as polynomials in u (columns: 1, u, u^2, u^3).
-_CUMULATIVE = np.array([
-    [6.0, 0.0, 0.0, 0.0],
-    [5.0, 3.0, -3.0, 1.0],
-    [1.0, 3.0, 3.0, -2.0],
-    [0.0, 0.0, 0.0, 1.0],
-]) / 6.0
+_CUMULATIVE = (
+    np.array(
+        [
+            [6.0, 0.0, 0.0, 0.0],
+            [5.0, 3.0, -3.0, 1.0],
+            [1.0, 3.0, 3.0, -2.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
+    / 6.0
+)
 
 
-def cumulative_basis(u: Float[np.ndarray, "N"]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def cumulative_basis(u: Float[np.ndarray, " N"]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(b, db/du, d2b/du2)``, each ``(N, 4)``: the uniform cubic cumulative basis at ``u in [0, 1]``."""
     u = np.asarray(u, np.float64)[:, None]
     one, zero = np.ones_like(u), np.zeros_like(u)
@@ -57,11 +63,14 @@ def so3_log(R: Float[np.ndarray, "... 3 3"]) -> Float[np.ndarray, "... 3"]:
 
 def _skew(w: np.ndarray) -> np.ndarray:
     z = np.zeros_like(w[..., 0])
-    return np.stack([
-        np.stack([z, -w[..., 2], w[..., 1]], -1),
-        np.stack([w[..., 2], z, -w[..., 0]], -1),
-        np.stack([-w[..., 1], w[..., 0], z], -1),
-    ], -2)
+    return np.stack(
+        [
+            np.stack([z, -w[..., 2], w[..., 1]], -1),
+            np.stack([w[..., 2], z, -w[..., 0]], -1),
+            np.stack([-w[..., 1], w[..., 0], z], -1),
+        ],
+        -2,
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,7 +123,7 @@ class RigidSpline:
         i = np.clip(np.floor(s).astype(np.int64), 0, self.segments - 1)
         return i, np.clip(s - i, 0.0, 1.0)
 
-    def evaluate(self, t: Float[np.ndarray, "N"]) -> SplineState:
+    def evaluate(self, t: Float[np.ndarray, " N"]) -> SplineState:
         """Pose, body angular velocity, world velocity and acceleration at times ``t (N,)`` seconds."""
         t = np.atleast_1d(np.asarray(t, np.float64))
         i, u = self._locate(t)
@@ -132,7 +141,7 @@ class RigidSpline:
         a = np.einsum("nj,njk->nk", ddb[:, 1:], dc) / self.dt**2
         return SplineState(R, p, omega / self.dt, v, a)
 
-    def poses(self, t: Float[np.ndarray, "N"]) -> Float[np.ndarray, "N 4 4"]:
+    def poses(self, t: Float[np.ndarray, " N"]) -> Float[np.ndarray, "N 4 4"]:
         """``T_world_body (N, 4, 4)`` at times ``t`` seconds."""
         s = self.evaluate(t)
         T = np.tile(np.eye(4), (len(s.p_world), 1, 1))
@@ -165,5 +174,4 @@ def extend_controls(
     R_first = R[0] @ R[1].T @ R[0]
     R_last = R[-1] @ R[-2].T @ R[-1]
     p_first, p_last = 2 * p[0] - p[1], 2 * p[-1] - p[-2]
-    return (np.concatenate([R_first[None], R, R_last[None]]),
-            np.concatenate([p_first[None], p, p_last[None]]))
+    return (np.concatenate([R_first[None], R, R_last[None]]), np.concatenate([p_first[None], p, p_last[None]]))

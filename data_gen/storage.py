@@ -35,8 +35,8 @@ import io as _io
 import json
 import os
 import shutil
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -91,8 +91,12 @@ def sequence_seed(cfg: DatasetConfig, index: int) -> np.random.SeedSequence:
 
 # Config fields added after format version 1, left out of the manifest while unset (None), so
 # datasets made before they existed keep byte-identical manifests and still resume.
-_LATER_FIELDS = (("sequence", "imu"), ("sequence", "camera", "max_accel"), ("sequence", "camera", "max_view_turn_deg"),
-                 ("sequence", "photometric", "sensor"))
+_LATER_FIELDS = (
+    ("sequence", "imu"),
+    ("sequence", "camera", "max_accel"),
+    ("sequence", "camera", "max_view_turn_deg"),
+    ("sequence", "photometric", "sensor"),
+)
 
 
 def config_dict(cfg: DatasetConfig) -> dict:
@@ -112,9 +116,15 @@ def write_arrays(out: Path, seq: Sequence, tracks: Tracks, prefix: str = "") -> 
 
     Returns ``{relative path: sha256}`` with paths relative to ``out`` (``prefix`` included).
     """
-    arrays = dict(depth=seq.depth.astype(np.float32), K=seq.K.astype(np.float64),
-                  T_world_cam=seq.T_world_cam.astype(np.float64), tracks=tracks.tracks,
-                  visible=tracks.visible, parallax=tracks.parallax, points_world=tracks.points_world)
+    arrays = dict(
+        depth=seq.depth.astype(np.float32),
+        K=seq.K.astype(np.float64),
+        T_world_cam=seq.T_world_cam.astype(np.float64),
+        tracks=tracks.tracks,
+        visible=tracks.visible,
+        parallax=tracks.parallax,
+        points_world=tracks.points_world,
+    )
     files: dict[str, str] = {}
     for name in ARRAYS:
         rel = f"{prefix}{name}.npy"
@@ -168,9 +178,16 @@ NATIVE = "native"
 
 
 def _write_manifest(root: Path, cfg: DatasetConfig, preset: str, records: list[dict], layout: str) -> None:
-    man = dict(format=FORMAT, format_version=FORMAT_VERSION, generator_version=GENERATOR_VERSION,
-               preset=preset, seed=cfg.seed, config=config_dict(cfg), complete=len(records) == cfg.sequences,
-               sequences=records)
+    man = dict(
+        format=FORMAT,
+        format_version=FORMAT_VERSION,
+        generator_version=GENERATOR_VERSION,
+        preset=preset,
+        seed=cfg.seed,
+        config=config_dict(cfg),
+        complete=len(records) == cfg.sequences,
+        sequences=records,
+    )
     if layout != NATIVE:
         man["layout"] = layout  # absent = native, so native manifests keep their original bytes
     atomic_write(root / "manifest.json", (json.dumps(man, indent=1, sort_keys=True) + "\n").encode())
@@ -189,7 +206,9 @@ def _write_native(seq_dir: Path, cfg: DatasetConfig, seed: np.random.SeedSequenc
 
 
 def write_dataset(
-    root: str | Path, cfg: DatasetConfig, preset: str = "custom",
+    root: str | Path,
+    cfg: DatasetConfig,
+    preset: str = "custom",
     progress: Callable[[int, int], None] | None = None,
 ) -> list[str]:
     """Generate (or resume) ``cfg.sequences`` sequences under ``root``; returns the sequence names.
@@ -202,7 +221,11 @@ def write_dataset(
 
 
 def generate_dataset(
-    root: str | Path, cfg: DatasetConfig, write: SequenceWriter, layout: str, preset: str = "custom",
+    root: str | Path,
+    cfg: DatasetConfig,
+    write: SequenceWriter,
+    layout: str,
+    preset: str = "custom",
     progress: Callable[[int, int], None] | None = None,
 ) -> list[str]:
     """:func:`write_dataset` with any per-sequence layout (``write``), recorded in the manifest."""
@@ -213,8 +236,9 @@ def generate_dataset(
         if man["config"] != config_dict(cfg):
             raise DatasetError(f"{root}: existing dataset was made with a different config; use a new --out")
         if man.get("layout", NATIVE) != layout:
-            raise DatasetError(f"{root}: existing dataset has layout {man.get('layout', NATIVE)!r}, not "
-                               f"{layout!r}; use a new --out")
+            raise DatasetError(
+                f"{root}: existing dataset has layout {man.get('layout', NATIVE)!r}, not {layout!r}; use a new --out"
+            )
     records, names = [], []
     for i in range(cfg.sequences):
         name = f"seq_{i:05d}"
@@ -301,8 +325,9 @@ def load_sequence(seq_dir: str | Path, verify: bool = False) -> Sequence:
         raise DatasetError("; ".join(problems))
     n = rec["frames"]
     frames = np.stack([_load_png(seq_dir / f"frames/{j:06d}.png") for j in range(n)])
-    return Sequence(frames, _load_npy(seq_dir / "depth.npy"), _load_npy(seq_dir / "K.npy"),
-                    _load_npy(seq_dir / "T_world_cam.npy"))
+    return Sequence(
+        frames, _load_npy(seq_dir / "depth.npy"), _load_npy(seq_dir / "K.npy"), _load_npy(seq_dir / "T_world_cam.npy")
+    )
 
 
 def load_frames(seq_dir: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -348,8 +373,10 @@ class Dataset:
         self.root = Path(root)
         man = _read_manifest(self.root)
         if man.get("layout", NATIVE) != NATIVE:
-            raise DatasetError(f"{self.root / 'manifest.json'}: layout {man['layout']!r} is not the native "
-                               "training layout (read EuRoC sequences with data_gen.read_euroc)")
+            raise DatasetError(
+                f"{self.root / 'manifest.json'}: layout {man['layout']!r} is not the native "
+                "training layout (read EuRoC sequences with data_gen.read_euroc)"
+            )
         if verify and (problems := verify_dataset(self.root)):
             raise DatasetError("; ".join(problems))
         self.manifest = man
@@ -387,7 +414,7 @@ class Dataset:
         d = self.root / self.names[s]
         depth = _load_npy(d / "depth.npy", mmap=True)
         T = _load_npy(d / "T_world_cam.npy")
-        flow, valid = gt_flow(np.asarray(depth[i]), np.asarray(depth[i + 1]), _load_npy(d / "K.npy"),
-                              T[i], T[i + 1], self._track_cfg)
-        return FlowPair(_load_png(d / f"frames/{i:06d}.png"), _load_png(d / f"frames/{i + 1:06d}.png"),
-                        flow, valid)
+        flow, valid = gt_flow(
+            np.asarray(depth[i]), np.asarray(depth[i + 1]), _load_npy(d / "K.npy"), T[i], T[i + 1], self._track_cfg
+        )
+        return FlowPair(_load_png(d / f"frames/{i:06d}.png"), _load_png(d / f"frames/{i + 1:06d}.png"), flow, valid)

@@ -14,16 +14,31 @@ import cv2
 import numpy as np
 
 TRAIN_PHOTOS: tuple[str, ...] = (
-    "astronaut", "coffee", "brick", "grass", "rocket", "coins", "page",
-    "hubble_deep_field", "cell", "colorwheel", "clock",
+    "astronaut",
+    "coffee",
+    "brick",
+    "grass",
+    "rocket",
+    "coins",
+    "page",
+    "hubble_deep_field",
+    "cell",
+    "colorwheel",
+    "clock",
 )
 EVAL_PHOTOS: tuple[str, ...] = (
-    "camera", "chelsea", "gravel", "moon", "text", "immunohistochemistry", "retina",
+    "camera",
+    "chelsea",
+    "gravel",
+    "moon",
+    "text",
+    "immunohistochemistry",
+    "retina",
 )
 PROCEDURAL: tuple[str, ...] = ("noise", "checker", "stripes", "blobs")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _photo(name: str) -> np.ndarray:
     import skimage.data
 

@@ -19,6 +19,7 @@ import dataclasses
 
 import numpy as np
 from jaxtyping import Float, Int
+
 from kltnet_jax.geometry import invert_pose, make_pose, rotation_from_axis_angle
 
 from .camera_path import CameraPath
@@ -59,23 +60,23 @@ class RigTrajectory:
         """Time from the first to the last frame (ns)."""
         return (self.frames - 1) * self.camera_period_ns
 
-    def camera_times_ns(self) -> Int[np.ndarray, "T"]:
+    def camera_times_ns(self) -> Int[np.ndarray, " T"]:
         """Frame times (ns since the first frame)."""
         return np.arange(self.frames, dtype=np.int64) * self.camera_period_ns
 
-    def imu_times_ns(self) -> Int[np.ndarray, "N"]:
+    def imu_times_ns(self) -> Int[np.ndarray, " N"]:
         """IMU sample times (ns since the first frame) covering the first to the last frame."""
         return np.arange(self.duration_ns // self.imu_period_ns + 1, dtype=np.int64) * self.imu_period_ns
 
-    def T_world_imu(self, t: Float[np.ndarray, "N"]) -> Float[np.ndarray, "N 4 4"]:
+    def T_world_imu(self, t: Float[np.ndarray, " N"]) -> Float[np.ndarray, "N 4 4"]:
         """IMU-to-world poses at ``t`` seconds."""
         return self.spline.poses(t)
 
-    def T_world_cam(self, t: Float[np.ndarray, "N"]) -> Float[np.ndarray, "N 4 4"]:
+    def T_world_cam(self, t: Float[np.ndarray, " N"]) -> Float[np.ndarray, "N 4 4"]:
         """Camera-to-world poses at ``t`` seconds."""
         return self.spline.poses(t) @ self.T_imu_cam
 
-    def poses(self, tau: Float[np.ndarray, "N"]) -> Float[np.ndarray, "N 4 4"]:
+    def poses(self, tau: Float[np.ndarray, " N"]) -> Float[np.ndarray, "N 4 4"]:
         """``T_world_cam (N, 4, 4)`` at frame times ``tau`` (the interface of ``CameraPath.poses``)."""
         t = np.asarray(tau, np.float64) * (self.camera_period_ns * 1e-9)
         return self.T_world_cam(np.clip(t, 0.0, self.spline.t_end))

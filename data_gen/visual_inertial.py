@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 from jaxtyping import Float, Int
+
 from kltnet_jax.geometry import make_pose
 
 from .config import DatasetConfig, ImuConfig, SequenceConfig, config_from_dict
@@ -24,7 +25,7 @@ class VISequence:
 
     sequence: Sequence
     """Frames, depth, K and ``T_world_cam`` at ``cam_t_ns``."""
-    cam_t_ns: Int[np.ndarray, "T"]
+    cam_t_ns: Int[np.ndarray, " T"]
     """Frame timestamps."""
     imu: ImuData
     """IMU samples (measurements and true biases) at ``imu.t_ns``."""
@@ -47,7 +48,10 @@ def imu_noise_seed(seed: "int | np.random.SeedSequence", noise_seed: int) -> np.
 
 
 def _imu_along(
-    traj: RigTrajectory, imu_cfg: ImuConfig, seed: "int | np.random.SeedSequence", noise_seed: int | None,
+    traj: RigTrajectory,
+    imu_cfg: ImuConfig,
+    seed: "int | np.random.SeedSequence",
+    noise_seed: int | None,
 ) -> ImuData:
     rng = np.random.default_rng(imu_noise_seed(seed, imu_cfg.noise_seed if noise_seed is None else noise_seed))
     imu = simulate_imu(traj.spline, traj.imu_times_ns(), imu_cfg, rng)
@@ -69,8 +73,10 @@ def resimulate_imu(sequence_dir: "str | Path", noise_seed: int) -> ImuData:
     man = _read_manifest(d.parent)
     rec = _sequence_record(d)
     if rec.get("trajectory"):
-        raise DatasetError(f"{d / 'sequence.json'}: a semi-real sequence (real IMU along {rec['trajectory']}): "
-                           "its IMU cannot be resimulated")
+        raise DatasetError(
+            f"{d / 'sequence.json'}: a semi-real sequence (real IMU along {rec['trajectory']}): "
+            "its IMU cannot be resimulated"
+        )
     cfg = config_from_dict(DatasetConfig, man["config"]).sequence
     if cfg.imu is None:
         raise DatasetError(f"{d.parent / 'manifest.json'}: the dataset was made without an IMU config")
@@ -97,7 +103,12 @@ def generate_vi_sequence(
     state = traj.spline.evaluate(t_rel * 1e-9)
     start = int(imu_cfg.start_time_ns)
     return VISequence(
-        sequence=seq, cam_t_ns=traj.camera_times_ns() + start, imu=imu,
-        T_world_imu=make_pose(state.R_world_body, state.p_world), v_world=state.v_world,
-        T_imu_cam=traj.T_imu_cam, imu_config=imu_cfg, trajectory=traj,
+        sequence=seq,
+        cam_t_ns=traj.camera_times_ns() + start,
+        imu=imu,
+        T_world_imu=make_pose(state.R_world_body, state.p_world),
+        v_world=state.v_world,
+        T_imu_cam=traj.T_imu_cam,
+        imu_config=imu_cfg,
+        trajectory=traj,
     )

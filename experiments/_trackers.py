@@ -6,8 +6,9 @@ import json
 from pathlib import Path
 
 
-def make_tracker(refiner: str = "refiner", flow_weights: Path | None = None, coarse_lk: bool = True,
-                 lk_readout: bool = True):
+def make_tracker(
+    refiner: str = "refiner", flow_weights: Path | None = None, coarse_lk: bool = True, lk_readout: bool = True
+):
     """A shipped refiner name or a ``.msgpack`` export (with the shipped LK readout fields when
     ``lk_readout``), on the shipped or the given CoarseFlowNet, ``TrackerConfig.coarse_lk`` as given."""
     from kltnet_jax.pretrained import pretrained_refiner
@@ -17,7 +18,9 @@ def make_tracker(refiner: str = "refiner", flow_weights: Path | None = None, coa
         path, overrides = refiner, (pretrained_refiner("refiner")[1] if lk_readout else None)
     else:
         path, overrides = pretrained_refiner(refiner)
-    return Tracker.from_files(flow_weights, path, TrackerConfig(coarse_lk=coarse_lk), refiner_overrides=overrides or None)
+    return Tracker.from_files(
+        flow_weights, path, TrackerConfig(coarse_lk=coarse_lk), refiner_overrides=overrides or None
+    )
 
 
 def write_results(out: Path, res: dict, table: str) -> None:

@@ -24,8 +24,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, required=True)
     ap.add_argument("--workdir", type=Path, required=True, help="flow cache folder (reused across runs)")
-    ap.add_argument("--refiner", default="refiner",
-                    help="shipped refiner name (kltnet_jax.pretrained.PRETRAINED_REFINERS) or an exported .msgpack file")
+    ap.add_argument(
+        "--refiner",
+        default="refiner",
+        help="shipped refiner name (kltnet_jax.pretrained.PRETRAINED_REFINERS) or an exported .msgpack file",
+    )
     ap.add_argument("--sequences", type=int, default=24)
     ap.add_argument("--tracks", type=int, default=64, help="tracks per sequence")
     ap.add_argument("--out", type=Path, default=None)
@@ -35,7 +38,15 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"python -m experiments.calibrate_lk_weights: {args.data} is not a data_gen dataset")
 
     from kltnet_jax.io import update_params_metadata
-    from kltnet_jax.pretrained import HESSIAN_GAIN_KEY, LK_READOUT, SHIPPED, FlowPredictor, load_refiner, pretrained_refiner, read_weights
+    from kltnet_jax.pretrained import (
+        HESSIAN_GAIN_KEY,
+        LK_READOUT,
+        SHIPPED,
+        FlowPredictor,
+        load_refiner,
+        pretrained_refiner,
+        read_weights,
+    )
     from kltnet_jax.train.refiner import RefinerTrainConfig, SequenceSource, calibrate_lk_weight_gain
 
     if args.refiner.endswith(".msgpack"):
@@ -54,17 +65,31 @@ def main(argv: list[str] | None = None) -> int:
     source = SequenceSource(cfg, FlowPredictor.load(flow_path).pair_flow, flow_sha[:16])
     gain, med = calibrate_lk_weight_gain(model, params, source, meta["median_scale"], args.sequences)
     out = {
-        "refiner": args.refiner, "weights": path.name, "median_scale": meta["median_scale"],
-        "median_trace_at_gain_1": med, "lk_weight_gain": gain, "sequences": args.sequences,
-        "tracks_per_sequence": args.tracks, "data": str(args.data), "readout": dataclasses.asdict(model.config),
+        "refiner": args.refiner,
+        "weights": path.name,
+        "median_scale": meta["median_scale"],
+        "median_trace_at_gain_1": med,
+        "lk_weight_gain": gain,
+        "sequences": args.sequences,
+        "tracks_per_sequence": args.tracks,
+        "data": str(args.data),
+        "readout": dataclasses.asdict(model.config),
     }
     print(json.dumps({k: out[k] for k in ("refiner", "median_scale", "median_trace_at_gain_1", "lk_weight_gain")}))
     if args.write:
-        record = {"gain": float(f"{gain:.4g}"), "median_trace_at_gain_1": med, "target_median_scale": meta["median_scale"],
-                  "data": str(args.data), "sequences": args.sequences, "tracks_per_sequence": args.tracks,
-                  "readout": {k: overrides[k] for k in ("lk_iterations", "lk_template")},
-                  "command": "python -m experiments.calibrate_lk_weights " + " ".join(argv if argv is not None else sys.argv[1:])}
-        print(f"wrote {HESSIAN_GAIN_KEY} = {record['gain']} into {update_params_metadata(path, {HESSIAN_GAIN_KEY: record})}")
+        record = {
+            "gain": float(f"{gain:.4g}"),
+            "median_trace_at_gain_1": med,
+            "target_median_scale": meta["median_scale"],
+            "data": str(args.data),
+            "sequences": args.sequences,
+            "tracks_per_sequence": args.tracks,
+            "readout": {k: overrides[k] for k in ("lk_iterations", "lk_template")},
+            "command": "python -m experiments.calibrate_lk_weights "
+            + " ".join(argv if argv is not None else sys.argv[1:]),
+        }
+        written = update_params_metadata(path, {HESSIAN_GAIN_KEY: record})
+        print(f"wrote {HESSIAN_GAIN_KEY} = {record['gain']} into {written}")
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(out, indent=2) + "\n")

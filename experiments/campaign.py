@@ -20,7 +20,7 @@ import hashlib
 import json
 import os
 import shutil
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 MANIFEST = "MANIFEST.json"
@@ -68,7 +68,7 @@ def snapshot(workdir: Path, dest: Path, /) -> int:
     manifest = {
         "step": step,
         "source": str(workdir),
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "files": {str(rel): _sha256(tmp / rel) for rel in _files_under(tmp)},
     }
     (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
@@ -90,8 +90,10 @@ def read_manifest(snap: Path) -> dict:
     manifest = json.loads(path.read_text())
     present = {str(rel) for rel in _files_under(snap)} - {MANIFEST}
     if present != set(manifest["files"]):
-        raise ValueError(f"{snap}: files differ from the manifest (extra {sorted(present - set(manifest['files']))}, "
-                         f"missing {sorted(set(manifest['files']) - present)})")
+        raise ValueError(
+            f"{snap}: files differ from the manifest (extra {sorted(present - set(manifest['files']))}, "
+            f"missing {sorted(set(manifest['files']) - present)})"
+        )
     for rel, digest in manifest["files"].items():
         if _sha256(snap / rel) != digest:
             raise ValueError(f"{snap / rel}: SHA-256 differs from {MANIFEST}; the snapshot is damaged")
@@ -116,8 +118,10 @@ def restore(snap: Path, workdir: Path, /) -> int:
         ours = json.loads((workdir / "config.json").read_text())
         theirs = json.loads((snap / "config.json").read_text())
         if run_identity(ours) != run_identity(theirs):
-            raise ValueError(f"{workdir / 'config.json'} records another experiment than {snap / 'config.json'}; "
-                             "restore into an empty run directory")
+            raise ValueError(
+                f"{workdir / 'config.json'} records another experiment than {snap / 'config.json'}; "
+                "restore into an empty run directory"
+            )
     workdir.mkdir(parents=True, exist_ok=True)
     for name in _RUN_FILES:
         tmp = workdir / (name + ".tmp")

@@ -161,32 +161,48 @@ def make_rows(base: RefinerTrainConfig) -> dict[str, Row]:
         kl("S-gn5", "5 Gauss-Newton updates, as R6", tri_iterations=5),
         kl("S-damp0.01", "damping 0.01, as R6", damping=0.01),
         kl("S-damp1", "damping 1, as R6", damping=1.0),
-        *[dataclasses.replace(kl(f"N{n}", f"R6, first {n} tracks", strategy="tri_aniso"), max_tracks=n) for n in (150, 100, 50, 25)],
-        *[dataclasses.replace(kl(name, label, strategy=strategy), readout=tuple(LK.items()) + (("lk_template", template),))
-          for name, label, strategy, template in (
-              ("R6-lk", "R6 + LK readout (X_{j-1} and X0 jointly)", "tri_aniso", "joint"),
-              ("R6-lk-prev", "R6 + LK readout against X_{j-1}", "tri_aniso", "previous"),
-              ("R6-lk-ref", "R6 + LK readout against X0", "tri_aniso", "reference"),
-              ("R6-lk-seq", "R6 + LK readout, X_{j-1} then X0", "tri_aniso", "previous+reference"),
-              ("R2-lk", "R2 + LK readout (X_{j-1} and X0 jointly)", "fixed", "joint"),
-          )],
+        *[
+            dataclasses.replace(kl(f"N{n}", f"R6, first {n} tracks", strategy="tri_aniso"), max_tracks=n)
+            for n in (150, 100, 50, 25)
+        ],
+        *[
+            dataclasses.replace(
+                kl(name, label, strategy=strategy), readout=tuple(LK.items()) + (("lk_template", template),)
+            )
+            for name, label, strategy, template in (
+                ("R6-lk", "R6 + LK readout (X_{j-1} and X0 jointly)", "tri_aniso", "joint"),
+                ("R6-lk-prev", "R6 + LK readout against X_{j-1}", "tri_aniso", "previous"),
+                ("R6-lk-ref", "R6 + LK readout against X0", "tri_aniso", "reference"),
+                ("R6-lk-seq", "R6 + LK readout, X_{j-1} then X0", "tri_aniso", "previous+reference"),
+                ("R2-lk", "R2 + LK readout (X_{j-1} and X0 jointly)", "fixed", "joint"),
+            )
+        ],
         # W from the LK estimate's own information (RefinerConfig.lk_weights="hessian"), with the
         # gain calibrated for the row's weights, read from their sidecar by the runner
         # (kltnet_jax.pretrained.hessian_gain; python -m experiments.calibrate_lk_weights --write).
-        *[dataclasses.replace(kl(name, label, strategy=strategy),
-                              readout=tuple(LK.items()) + (("lk_template", "joint"), ("lk_weights", "hessian")))
-          for name, label, strategy in (
-              ("R6-lkH", "R6 + LK readout, W from the LK Hessian", "tri_aniso"),
-              ("R2-lkH", "R2 + LK readout, W from the LK Hessian", "fixed"),
-          )],
+        *[
+            dataclasses.replace(
+                kl(name, label, strategy=strategy),
+                readout=tuple(LK.items()) + (("lk_template", "joint"), ("lk_weights", "hessian")),
+            )
+            for name, label, strategy in (
+                ("R6-lkH", "R6 + LK readout, W from the LK Hessian", "tri_aniso"),
+                ("R2-lkH", "R2 + LK readout, W from the LK Hessian", "fixed"),
+            )
+        ],
         # The same W with the learned scale for the drop test (lk_scale="learned"): the tracks of
         # R6-lk / R2-lk exactly, so these rows differ from those only in W.
-        *[dataclasses.replace(kl(name, label, strategy=strategy),
-                              readout=tuple(LK.items()) + (("lk_template", "joint"), ("lk_weights", "hessian"), ("lk_scale", "learned")))
-          for name, label, strategy in (
-              ("R6-lkW", "R6 + LK readout, W from the LK Hessian, R6-lk's tracks", "tri_aniso"),
-              ("R2-lkW", "R2 + LK readout, W from the LK Hessian, R2-lk's tracks", "fixed"),
-          )],
+        *[
+            dataclasses.replace(
+                kl(name, label, strategy=strategy),
+                readout=tuple(LK.items())
+                + (("lk_template", "joint"), ("lk_weights", "hessian"), ("lk_scale", "learned")),
+            )
+            for name, label, strategy in (
+                ("R6-lkW", "R6 + LK readout, W from the LK Hessian, R6-lk's tracks", "tri_aniso"),
+                ("R2-lkW", "R2 + LK readout, W from the LK Hessian, R2-lk's tracks", "fixed"),
+            )
+        ],
         Row("KLT", "OpenCV KLT (VINS-Mono settings)", "klt"),
         Row("KLT-FB", "OpenCV KLT + forward-backward check", "klt_fb"),
         Row("DIS", "OpenCV DIS dense flow at the features", "dis"),
@@ -212,19 +228,27 @@ TABLES: dict[str, tuple[str, ...]] = {
 def _base(preset: Preset) -> RefinerTrainConfig:
     if preset == "smoke":
         return RefinerTrainConfig(
-            seq_len=8, tracks_per_sequence=8, sequences_per_step=1, min_parallax_deg=0.2, median_sequences=2,
+            seq_len=8,
+            tracks_per_sequence=8,
+            sequences_per_step=1,
+            min_parallax_deg=0.2,
+            median_sequences=2,
             optim=OptimConfig(total_steps=2, lr=1e-4, warmup_steps=0),
             loop=LoopConfig(checkpoint_every=2, log_every=1, progress=False),
         )
     if preset == "cpu":
         return RefinerTrainConfig(
-            seq_len=24, tracks_per_sequence=32, sequences_per_step=2,
+            seq_len=24,
+            tracks_per_sequence=32,
+            sequences_per_step=2,
             optim=OptimConfig(total_steps=400, lr=5e-4, warmup_steps=40),
             loop=LoopConfig(checkpoint_every=50, log_every=10, progress=False),
         )
     if preset == "paper":
         return RefinerTrainConfig(
-            seq_len=24, tracks_per_sequence=64, sequences_per_step=8,
+            seq_len=24,
+            tracks_per_sequence=64,
+            sequences_per_step=8,
             optim=OptimConfig(total_steps=20000, lr=5e-4, warmup_steps=500),
             loop=LoopConfig(checkpoint_every=500, log_every=50, progress=False),
         )
@@ -244,7 +268,9 @@ def make_experiment(
     out = Path(out).absolute()
     if preset == "smoke":
         if (train_data is None) != (eval_data is None):
-            raise ValueError("preset 'smoke' takes both --train-data and --eval-data, or neither (then it renders both)")
+            raise ValueError(
+                "preset 'smoke' takes both --train-data and --eval-data, or neither (then it renders both)"
+            )
         return ExperimentConfig(
             preset="smoke",
             train_data=Path(train_data).absolute() if train_data else out / "data" / "train",
@@ -254,7 +280,11 @@ def make_experiment(
             generate=None if (train_data or eval_data) else GenerateConfig(),
             rows=("R1", "R2", "R3", "R4", "R5", "R6", "KLT"),
         )
-    missing = [n for n, v in (("--train-data", train_data), ("--eval-data", eval_data), ("--flow-weights", flow_weights)) if v is None]
+    missing = [
+        n
+        for n, v in (("--train-data", train_data), ("--eval-data", eval_data), ("--flow-weights", flow_weights))
+        if v is None
+    ]
     if missing:
         raise ValueError(f"preset {preset!r} needs {', '.join(missing)}")
     return ExperimentConfig(

@@ -23,11 +23,10 @@ import numpy as np
 
 from kltnet_jax import TrackResult
 from kltnet_jax.eval import baselines, metrics, proxy
-from kltnet_jax.io import cached_array
-from kltnet_jax.io import jsonable
+from kltnet_jax.io import cached_array, jsonable
 from kltnet_jax.models import RefinerConfig, TriPatchRefiner, refine_sequence
-from kltnet_jax.pretrained import FlowPredictor
 from kltnet_jax.ops import to_gray
+from kltnet_jax.pretrained import FlowPredictor
 from kltnet_jax.tracker import TrackerConfig, observation_valid
 
 from .configs import EvalConfig, Row
@@ -69,10 +68,16 @@ def load_eval_sequences(root: Path, cfg: EvalConfig) -> list[EvalSequence]:
         if not keep.any():
             continue
         seq = ds.sequence(i)
-        out.append(EvalSequence(
-            ds.names[i], seq.frames[:T], tr.tracks[:T, keep].astype(np.float32),
-            np.asarray(tr.points_world)[keep], seq.K, seq.T_world_cam[:T],
-        ))
+        out.append(
+            EvalSequence(
+                ds.names[i],
+                seq.frames[:T],
+                tr.tracks[:T, keep].astype(np.float32),
+                np.asarray(tr.points_world)[keep],
+                seq.K,
+                seq.T_world_cam[:T],
+            )
+        )
     if not out:
         raise ValueError(f"no sequence of {root} has a track visible in all of its first {T} frames")
     return out
@@ -95,7 +100,7 @@ class EvalFlows:
         return cached_array(self.dir / f"{seq.name}_{len(seq.frames)}.npy", compute)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _refine_fn(config: RefinerConfig):
     # One compile per refiner architecture, shared by every row that has it.
     model = TriPatchRefiner(config)
@@ -107,8 +112,13 @@ def _refine_fn(config: RefinerConfig):
 
 
 def kltnet_track(
-    model: TriPatchRefiner, params, median_scale: float, frames: np.ndarray, flows: np.ndarray,
-    points0: np.ndarray, tracker: TrackerConfig = TrackerConfig(),
+    model: TriPatchRefiner,
+    params,
+    median_scale: float,
+    frames: np.ndarray,
+    flows: np.ndarray,
+    points0: np.ndarray,
+    tracker: TrackerConfig = TrackerConfig(),
 ) -> TrackResult:
     """``Tracker.track`` on precomputed flows: same recurrence (``models.refine_step``), validity
     (``tracker.observation_valid``, lost for good) and weights divided by the median scale."""
@@ -126,7 +136,9 @@ def kltnet_track(
     return TrackResult(tracks=tracks, valid=valid, weights=weights)
 
 
-def track_sequence(row: Row, seq: EvalSequence, *, flow: FlowPredictor, flows: EvalFlows, refiner=None, tracker=TrackerConfig()) -> TrackResult:
+def track_sequence(
+    row: Row, seq: EvalSequence, *, flow: FlowPredictor, flows: EvalFlows, refiner=None, tracker=TrackerConfig()
+) -> TrackResult:
     """Tracks of ``seq``'s evaluated features by ``row``'s method (``refiner``: ``(model, params,
     median_scale)`` of a kltnet row)."""
     p0 = seq.gt[0]
@@ -144,7 +156,9 @@ def track_sequence(row: Row, seq: EvalSequence, *, flow: FlowPredictor, flows: E
     raise ValueError(f"unknown method {row.method!r}")
 
 
-def evaluate(row: Row, seqs: list[EvalSequence], results: list[TrackResult], cfg: EvalConfig) -> tuple[dict, np.ndarray]:
+def evaluate(
+    row: Row, seqs: list[EvalSequence], results: list[TrackResult], cfg: EvalConfig
+) -> tuple[dict, np.ndarray]:
     """The metrics of one row over all sequences, and its ``(T-1, P_total)`` error matrix.
 
     Returns ``(metrics, errors)``; ``metrics`` holds ``"tracking"`` (``metrics.summarize`` keys
@@ -172,7 +186,11 @@ def evaluate(row: Row, seqs: list[EvalSequence], results: list[TrackResult], cfg
     tracking["survival"] = metrics.survival(pred_valid, vis).tolist()
     out = {
         "tracking": tracking,
-        "triangulation": proxy.summarize_errors(proxy.concat_errors(tri), [f"{v}/{q}" for v in proxy.VARIANTS for q in ("err", "rel_err")]),
-        "pnp": proxy.summarize_errors(proxy.concat_errors(pnp), [f"{v}/{q}" for v in proxy.VARIANTS for q in ("rot_deg", "trans")]),
+        "triangulation": proxy.summarize_errors(
+            proxy.concat_errors(tri), [f"{v}/{q}" for v in proxy.VARIANTS for q in ("err", "rel_err")]
+        ),
+        "pnp": proxy.summarize_errors(
+            proxy.concat_errors(pnp), [f"{v}/{q}" for v in proxy.VARIANTS for q in ("rot_deg", "trans")]
+        ),
     }
     return out, E

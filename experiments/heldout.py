@@ -40,8 +40,11 @@ def run(args: Args) -> dict:
     from kltnet_jax.eval import baselines, metrics
 
     tracker = make_tracker(args.refiner, args.flow_weights, args.coarse_lk)
-    out: dict = {"refiner": args.refiner, "flow_weights": None if args.flow_weights is None else str(args.flow_weights),
-                 "sets": {}}
+    out: dict = {
+        "refiner": args.refiner,
+        "flow_weights": None if args.flow_weights is None else str(args.flow_weights),
+        "sets": {},
+    }
     for d in args.data:
         rows: dict[str, list[dict]] = {"kltnet": [], **({"klt": []} if args.klt else {})}
         for s in sorted(Path(d).glob("seq_*")):
@@ -55,18 +58,23 @@ def run(args: Args) -> dict:
                 rows["klt"].append(metrics.summarize(k.tracks, k.valid, gt.tracks, gt.visible))
         out["sets"][Path(d).name] = {
             name: {key: float(np.nanmean([x[key] for x in rs])) for key in KEYS} | {"sequences": len(rs)}
-            for name, rs in rows.items()}
+            for name, rs in rows.items()
+        }
         print(Path(d).name, {n: round(v["prec@1px"], 4) for n, v in out["sets"][Path(d).name].items()}, flush=True)
     return out
 
 
 def table(res: dict) -> str:
-    lines = ["| set | tracker | sequences | within 1 px | within 3 px | last-interval median px | survival |",
-             "|---|---|---:|---:|---:|---:|---:|"]
+    lines = [
+        "| set | tracker | sequences | within 1 px | within 3 px | last-interval median px | survival |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
     for name, rows in res["sets"].items():
         for t, v in rows.items():
-            lines.append(f"| {name} | {t} | {v['sequences']} | {v['prec@1px']:.3f} | {v['prec@3px']:.3f} | "
-                         f"{v['median_last']:.2f} | {v['survival_final']:.3f} |")
+            lines.append(
+                f"| {name} | {t} | {v['sequences']} | {v['prec@1px']:.3f} | {v['prec@3px']:.3f} | "
+                f"{v['median_last']:.2f} | {v['survival_final']:.3f} |"
+            )
     return "\n".join(lines) + "\n"
 
 

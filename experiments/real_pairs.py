@@ -124,11 +124,14 @@ def _score(tracks1, valid1, gt, known, near) -> dict:
     err = np.linalg.norm(tracks1 - gt, axis=1)
     hit1 = valid1 & (err <= 1.0)
     hit3 = valid1 & (err <= 3.0)
-    out = {"corners": int(known.sum()), "within_1px": float(hit1[known].mean()), "within_3px": float(hit3[known].mean()),
-           "lost": float((~valid1)[known].mean())}
+    out = {
+        "corners": int(known.sum()),
+        "within_1px": float(hit1[known].mean()),
+        "within_3px": float(hit3[known].mean()),
+        "lost": float((~valid1)[known].mean()),
+    }
     sel = known & near
-    out.update(border_corners=int(sel.sum()),
-               border_within_1px=float(hit1[sel].mean()) if sel.any() else None)
+    out.update(border_corners=int(sel.sum()), border_within_1px=float(hit1[sel].mean()) if sel.any() else None)
     return out
 
 
@@ -151,21 +154,31 @@ def run(args: Args) -> dict:
         frames = np.stack([f0, f1])
         net = tracker.track(frames, p)
         klt = klt_track(frames, p)
-        rows[name] = {"kltnet": _score(net.tracks[1], net.valid[1], gt, known, near),
-                      "klt": _score(klt.tracks[1], klt.valid[1], gt, known, near)}
+        rows[name] = {
+            "kltnet": _score(net.tracks[1], net.valid[1], gt, known, near),
+            "klt": _score(klt.tracks[1], klt.valid[1], gt, known, near),
+        }
         print(name, {k: round(v["within_1px"], 3) for k, v in rows[name].items()}, flush=True)
-    return {"refiner": args.refiner, "flow_weights": None if args.flow_weights is None else str(args.flow_weights),
-            "rows": rows}
+    return {
+        "refiner": args.refiner,
+        "flow_weights": None if args.flow_weights is None else str(args.flow_weights),
+        "rows": rows,
+    }
 
 
 def table(res: dict) -> str:
-    lines = ["| set | corners (near border) | KLTNet 1 px | KLT 1 px | KLTNet 3 px | KLT 3 px | KLTNet / KLT 1 px, near border |",
-             "|---|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        "| set | corners (near border) | KLTNet 1 px | KLT 1 px | KLTNet 3 px | KLT 3 px | KLTNet / KLT 1 px, "
+        "near border |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
     for name, r in res["rows"].items():
         n, k = r["kltnet"], r["klt"]
         b = "n/a" if n["border_within_1px"] is None else f"{n['border_within_1px']:.2f} / {k['border_within_1px']:.2f}"
-        lines.append(f"| {name} | {n['corners']} ({n['border_corners']}) | {n['within_1px']:.3f} | {k['within_1px']:.3f} | "
-                     f"{n['within_3px']:.3f} | {k['within_3px']:.3f} | {b} |")
+        lines.append(
+            f"| {name} | {n['corners']} ({n['border_corners']}) | {n['within_1px']:.3f} | {k['within_1px']:.3f} | "
+            f"{n['within_3px']:.3f} | {k['within_3px']:.3f} | {b} |"
+        )
     return "\n".join(lines) + "\n"
 
 

@@ -92,7 +92,11 @@ def write_figures(out: Path, results: dict[str, dict], errors: dict[str, np.ndar
     curve_rows = [n for n in ("KLT", "KLT-FB", "DIS", "R1", "R2", "R3", "R4", "R5", "R6", "P-two") if n in results]
     if curve_rows:
         curves = {n: results[n]["tracking"]["precision_curve"] for n in curve_rows}
-        paths.append(save_figure(precision_curve_figure(curves, title="Tracking precision (held-out)"), fig_dir / "precision_curve.png"))
+        paths.append(
+            save_figure(
+                precision_curve_figure(curves, title="Tracking precision (held-out)"), fig_dir / "precision_curve.png"
+            )
+        )
     box_rows = [n for n in ("KLT", "R1", "R2", "R6", "P-two") if n in errors]
     if box_rows:
         fig = temporal_boxplot_figure({n: errors[n] for n in box_rows}, title="Tracking error per interval")
@@ -111,5 +115,10 @@ def write_figures(out: Path, results: dict[str, dict], errors: dict[str, np.ndar
     rows = [n for n in TABLES["tracks"] if n in results]
     if rows:
         bars = {n: _value(results[n], "pnp", "weighted_rej/rot_deg_median") for n in rows}
-        paths.append(save_figure(ablation_bars_figure(bars, "median PnP rotation error [deg]", title="Number of tracks"), fig_dir / "proxy_tracks.png"))
+        paths.append(
+            save_figure(
+                ablation_bars_figure(bars, "median PnP rotation error [deg]", title="Number of tracks"),
+                fig_dir / "proxy_tracks.png",
+            )
+        )
     return paths

@@ -31,7 +31,7 @@ import numpy as np
 from kltnet_jax.io import NO_DEFAULT, config_differences, field_defaults
 from kltnet_jax.train import ConfigMismatchError
 
-from .configs import ROW_NAMES, ExperimentConfig, Preset, Row, config_hash, make_experiment, make_rows, to_json
+from .configs import ExperimentConfig, Preset, Row, config_hash, make_experiment, make_rows, to_json
 
 
 class RowsFailedError(RuntimeError):
@@ -56,11 +56,17 @@ def _check_config(out: Path, cfg: ExperimentConfig) -> None:
         # The default row selection may grow between versions; everything else defines the run,
         # except a field added to the code since, while it keeps its default (the old behaviour).
         defaults = field_defaults(cfg)
-        diffs = [d for k in sorted(set(old) | set(record)) if k != "rows"
-                 for d in config_differences(old.get(k), record.get(k), defaults.get(k, NO_DEFAULT), k)]
+        diffs = [
+            d
+            for k in sorted(set(old) | set(record))
+            if k != "rows"
+            for d in config_differences(old.get(k), record.get(k), defaults.get(k, NO_DEFAULT), k)
+        ]
         if diffs:
-            raise ConfigMismatchError(f"{path} records a different {', '.join(sorted({d.split('.')[0].split(':')[0] for d in diffs}))}; "
-                                      f"use a new --out ({'; '.join(diffs)})")
+            raise ConfigMismatchError(
+                f"{path} records a different {', '.join(sorted({d.split('.')[0].split(':')[0] for d in diffs}))}; "
+                f"use a new --out ({'; '.join(diffs)})"
+            )
     _atomic_write(path, json.dumps(record, indent=2, sort_keys=True) + "\n")
 
 
@@ -72,7 +78,9 @@ def generate_data(cfg: ExperimentConfig) -> None:
     tracks = lambda c: dataclasses.replace(c.tracks, min_distance=g.min_distance, min_parallax=g.min_parallax_deg)  # noqa: E731
     train = dg.preset("debug", sequences=g.train_sequences, frames=g.train_frames, width=g.width, height=g.height)
     dg.write_dataset(cfg.train_data, dataclasses.replace(train, tracks=tracks(train)), "debug")
-    ev = dg.preset("eval", sequences=g.eval_sequences, frames=g.eval_frames, width=g.width, height=g.height, seed=g.eval_seed)
+    ev = dg.preset(
+        "eval", sequences=g.eval_sequences, frames=g.eval_frames, width=g.width, height=g.height, seed=g.eval_seed
+    )
     # The eval preset (held-out textures and seed salt) with a smooth, slow camera: at 160x120 its
     # rotation bursts leave no track visible through the sequence.
     cam = dataclasses.replace(ev.sequence.camera, motions=("smooth",), speed=g.eval_speed)
@@ -95,7 +103,15 @@ def load_flow(cfg: ExperimentConfig, out: Path):
         path = out / "flow" / "coarse_flow_random.msgpack"
         if not path.exists():
             model, params = init_coarse_flow(jax.random.key(0), CoarseFlowConfig(), (64, 64))
-            save_params(path, params, {"kind": "coarse_flow", "model_config": dataclasses.asdict(model.config), "note": "random init (smoke)"})
+            save_params(
+                path,
+                params,
+                {
+                    "kind": "coarse_flow",
+                    "model_config": dataclasses.asdict(model.config),
+                    "note": "random init (smoke)",
+                },
+            )
     return FlowPredictor.load(path), read_params_metadata(path)["sha256"]
 
 
@@ -164,10 +180,18 @@ def run_row(row: Row, cfg: ExperimentConfig, out: Path, seqs, flow, flow_sha: st
     if row.method == "kltnet":
         model, params, med, meta = train_row(row, cfg, out, flow, flow_sha)
         if row.readout:
-            model = type(model)(dataclasses.replace(model.config, **readout_fields(
-                row, meta, training_dir(out, row, cfg.train_data) / "refiner.msgpack")))
+            model = type(model)(
+                dataclasses.replace(
+                    model.config,
+                    **readout_fields(row, meta, training_dir(out, row, cfg.train_data) / "refiner.msgpack"),
+                )
+            )
         refiner = (model, params, med)
-        train_info = {"median_scale": med, "train_wall_time_s": meta.get("train_wall_time_s"), "steps": meta.get("steps")}
+        train_info = {
+            "median_scale": med,
+            "train_wall_time_s": meta.get("train_wall_time_s"),
+            "steps": meta.get("steps"),
+        }
     t1 = time.time()
     results = [track_sequence(row, s, flow=flow, flows=flows, refiner=refiner, tracker=cfg.eval.tracker) for s in seqs]
     t2 = time.time()
@@ -247,12 +271,17 @@ def run_experiment(cfg: ExperimentConfig, out: Path, only: tuple[str, ...] | Non
                 continue
             err_path.unlink(missing_ok=True)
             tr = r["tracking"]
-            _log(f"{n}: prec@1px {tr['prec@1px']:.3f}, median long {tr.get('median_last', float('nan')):.3f} px, {time.time() - t:.0f} s")
+            _log(
+                f"{n}: prec@1px {tr['prec@1px']:.3f}, median long {tr.get('median_last', float('nan')):.3f} "
+                f"px, {time.time() - t:.0f} s"
+            )
     results, errors = load_results(out, rows)
     write_tables(out, results)
     write_figures(out, results, errors)
     if failed:
-        raise RowsFailedError(f"rows {failed} failed (tracebacks in {out / 'rows'}/<row>.error.txt); the others are reported")
+        raise RowsFailedError(
+            f"rows {failed} failed (tracebacks in {out / 'rows'}/<row>.error.txt); the others are reported"
+        )
     return results
 
 
@@ -283,7 +312,9 @@ def main(argv: list[str] | None = None) -> int:
     import tyro
 
     args = tyro.cli(Args, args=argv)
-    cfg = make_experiment(args.preset, args.out, train_data=args.train_data, eval_data=args.eval_data, flow_weights=args.flow_weights)
+    cfg = make_experiment(
+        args.preset, args.out, train_data=args.train_data, eval_data=args.eval_data, flow_weights=args.flow_weights
+    )
     if args.eval_sequences is not None:
         cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, sequences=args.eval_sequences))
     only = tuple(s.strip() for s in args.only.split(",") if s.strip()) if args.only else None

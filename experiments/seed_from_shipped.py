@@ -43,8 +43,9 @@ class Args:
 def seed(args: Args) -> list[Path]:
     from kltnet_jax.pretrained import SHIPPED
 
-    cfg = configs.make_experiment("cpu", args.out, train_data=args.train_data, eval_data=Path("unused"),
-                                  flow_weights=SHIPPED["coarse_flow"])
+    cfg = configs.make_experiment(
+        "cpu", args.out, train_data=args.train_data, eval_data=Path("unused"), flow_weights=SHIPPED["coarse_flow"]
+    )
     rows = configs.make_rows(cfg.base)
     made = []
     for row, key, given in (("R6", "refiner", args.r6), ("R2", "refiner_fixed", args.r2)):
@@ -60,8 +61,12 @@ def seed(args: Args) -> list[Path]:
             record.unlink(missing_ok=True)  # the shipped files were made by this very row
         else:
             meta = read_params_metadata(src)
-            record.write_text(json.dumps({"source": str(src.absolute()), "sha256": meta.get("sha256"),
-                                          "steps": meta.get("steps")}, indent=2) + "\n")
+            record.write_text(
+                json.dumps(
+                    {"source": str(src.absolute()), "sha256": meta.get("sha256"), "steps": meta.get("steps")}, indent=2
+                )
+                + "\n"
+            )
         made.append(wd)
         print(f"{row}: {wd}")
     return made

@@ -81,8 +81,9 @@ def runner_rows(runner_out: Path, train_data: Path) -> dict[str, dict]:
     from kltnet_jax.io import read_params_metadata
     from kltnet_jax.pretrained import SHIPPED
 
-    cfg = configs.make_experiment("cpu", runner_out, train_data=train_data, eval_data=Path("unused"),
-                                  flow_weights=SHIPPED["coarse_flow"])
+    cfg = configs.make_experiment(
+        "cpu", runner_out, train_data=train_data, eval_data=Path("unused"), flow_weights=SHIPPED["coarse_flow"]
+    )
     rows = configs.make_rows(cfg.base)
     out = {}
     for name in RUNNER_ROWS:
@@ -108,12 +109,16 @@ def runner_weight_files(folder: Path) -> dict[str, dict]:
     return out
 
 
-_METRICS = (("keyframes/ate_se3_rmse_m", "ATE SE(3) cm"), ("keyframes/ate_4dof_rmse_m", "ATE 4-DoF cm"),
-            ("keyframes/rpe_trans_rmse_m", "RPE 1 s cm"))
+_METRICS = (
+    ("keyframes/ate_se3_rmse_m", "ATE SE(3) cm"),
+    ("keyframes/ate_4dof_rmse_m", "ATE 4-DoF cm"),
+    ("keyframes/rpe_trans_rmse_m", "RPE 1 s cm"),
+)
 
 
-def run_row(seq: Path, row: str, seeds: tuple[int, ...], out: Path, vio: VioConfig = VioConfig(),
-            overrides: dict | None = None) -> dict:
+def run_row(
+    seq: Path, row: str, seeds: tuple[int, ...], out: Path, vio: VioConfig = VioConfig(), overrides: dict | None = None
+) -> dict:
     """``kltnet vio`` for one row on one sequence over ``seeds``, or its stored summary when that
     was made with the same seeds and back-end settings (fields added to ``VioConfig`` since then
     count as the same while they keep their defaults)."""
@@ -127,10 +132,15 @@ def run_row(seq: Path, row: str, seeds: tuple[int, ...], out: Path, vio: VioConf
         stored = m.get("args", {}).get("vio", {})
         if "stats" not in m and not seeds:
             m = _one_run_summary(m)
-        if m.get("imu_noise_seeds") == list(seeds) and not config_differences(stored, jsonable(vio), field_defaults(vio)):
+        if m.get("imu_noise_seeds") == list(seeds) and not config_differences(
+            stored, jsonable(vio), field_defaults(vio)
+        ):
             return m
-    m = run_vio_command(VioArgs(sequence=seq, out=out, imu_noise_seeds=seeds, vio=vio,
-                                **(ROWS[row] if overrides is None else overrides)))
+    m = run_vio_command(
+        VioArgs(
+            sequence=seq, out=out, imu_noise_seeds=seeds, vio=vio, **(ROWS[row] if overrides is None else overrides)
+        )
+    )
     return m if seeds else _one_run_summary(m)
 
 
@@ -147,12 +157,37 @@ def _one_run_summary(m: dict) -> dict:
     """A single run's metrics in the shape of a seeds summary (the recorded IMU; spread 0)."""
     from kltnet_jax.vio_cmd import _SUMMARISED
 
-    stats = {f"{part}/{key}": {"mean": m[part][key], "std": 0.0, "min": m[part][key], "max": m[part][key],
-                               "values": [m[part][key]]} for part, key in _SUMMARISED}
-    return {**{k: m[k] for k in ("sequence", "tracker", "frames", "duration_s", "frontend_ms_per_frame",
-                                 "backend_ms_per_frame", "realtime_factor", "realtime_factor_serial", "pipelined",
-                                 "args")},
-            "imu_noise_seeds": [], "stats": stats, "failures": len(m["failures"]), "warnings": m.get("warnings", [])}
+    stats = {
+        f"{part}/{key}": {
+            "mean": m[part][key],
+            "std": 0.0,
+            "min": m[part][key],
+            "max": m[part][key],
+            "values": [m[part][key]],
+        }
+        for part, key in _SUMMARISED
+    }
+    return {
+        **{
+            k: m[k]
+            for k in (
+                "sequence",
+                "tracker",
+                "frames",
+                "duration_s",
+                "frontend_ms_per_frame",
+                "backend_ms_per_frame",
+                "realtime_factor",
+                "realtime_factor_serial",
+                "pipelined",
+                "args",
+            )
+        },
+        "imu_noise_seeds": [],
+        "stats": stats,
+        "failures": len(m["failures"]),
+        "warnings": m.get("warnings", []),
+    }
 
 
 def sequence_labels(seqs: list[Path]) -> list[str]:
@@ -161,8 +196,10 @@ def sequence_labels(seqs: list[Path]) -> list[str]:
     ``DATASET_NNNNN`` otherwise; any other folder is its own name.  Raises on a repeated label."""
     seqs = [Path(s) for s in seqs]
     parents = [s.parent.name if s.name.startswith("seq_") else None for s in seqs]
-    labels = [s.name if p is None else p if parents.count(p) == 1 else f"{p}_{s.name[len('seq_'):]}"
-              for s, p in zip(seqs, parents)]
+    labels = [
+        s.name if p is None else p if parents.count(p) == 1 else f"{p}_{s.name[len('seq_') :]}"
+        for s, p in zip(seqs, parents)
+    ]
     if len(set(labels)) != len(labels):
         dup = sorted({x for x in labels if labels.count(x) > 1})
         raise ValueError(f"sequences with the same label {dup}: give each sequence once")
@@ -171,29 +208,49 @@ def sequence_labels(seqs: list[Path]) -> list[str]:
 
 def table(results: dict[str, dict[str, dict]]) -> str:
     """Markdown: one line per (sequence, row), mean +- sample std over the seeds, in cm."""
-    head = "| sequence | row | " + " | ".join(n for _, n in _METRICS) + " | front / back ms per frame | back-end retries |\n"
+    head = (
+        "| sequence | row | "
+        + " | ".join(n for _, n in _METRICS)
+        + " | front / back ms per frame | back-end retries |\n"
+    )
     head += "|---|---|" + "---:|" * len(_METRICS) + "---|---:|\n"
     lines = []
     for seq, rows in results.items():
         for row, m in rows.items():
             cells = [f"{100 * m['stats'][k]['mean']:.2f} ± {100 * m['stats'][k]['std']:.2f}" for k, _ in _METRICS]
-            lines.append(f"| {seq} | {row} | " + " | ".join(cells)
-                         + f" | {m['frontend_ms_per_frame']:.1f} / {m['backend_ms_per_frame']:.1f} | {m['failures']} |\n")
+            lines.append(
+                f"| {seq} | {row} | "
+                + " | ".join(cells)
+                + f" | {m['frontend_ms_per_frame']:.1f} / {m['backend_ms_per_frame']:.1f} | {m['failures']} |\n"
+            )
     return head + "".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.vio_ablation", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--data", type=Path, nargs="+", required=True, help="EuRoC-layout sequence folders (data_gen --format euroc)")
+    ap.add_argument(
+        "--data", type=Path, nargs="+", required=True, help="EuRoC-layout sequence folders (data_gen --format euroc)"
+    )
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="IMU noise seeds (0 = the IMU on disk)")
     ap.add_argument("--only", default=",".join(ROWS), help=f"comma-separated rows of {list(ROWS)}")
-    ap.add_argument("--lambda-initial", type=float, default=VioConfig().lambda_initial,
-                    help="the back end's initial Levenberg-Marquardt damping (VioConfig.lambda_initial)")
-    ap.add_argument("--runner-out", type=Path, help=f"run directory of experiments.run --preset cpu with rows {list(RUNNER_ROWS)}")
-    ap.add_argument("--runner-train-data", type=Path, default=Path("data/train"), help="the --train-data that run was given")
-    ap.add_argument("--runner-weights", type=Path,
-                    help=f"instead of --runner-out: a folder of exported refiners <row>.msgpack for {list(RUNNER_ROWS)}")
+    ap.add_argument(
+        "--lambda-initial",
+        type=float,
+        default=VioConfig().lambda_initial,
+        help="the back end's initial Levenberg-Marquardt damping (VioConfig.lambda_initial)",
+    )
+    ap.add_argument(
+        "--runner-out", type=Path, help=f"run directory of experiments.run --preset cpu with rows {list(RUNNER_ROWS)}"
+    )
+    ap.add_argument(
+        "--runner-train-data", type=Path, default=Path("data/train"), help="the --train-data that run was given"
+    )
+    ap.add_argument(
+        "--runner-weights",
+        type=Path,
+        help=f"instead of --runner-out: a folder of exported refiners <row>.msgpack for {list(RUNNER_ROWS)}",
+    )
     a = ap.parse_args(argv)
     rows = [r.strip() for r in a.only.split(",") if r.strip()]
     known = {**ROWS, **{r: None for r in RUNNER_ROWS}}
@@ -202,11 +259,16 @@ def main(argv: list[str] | None = None) -> int:
     table_rows = dict(ROWS)
     if wanted := [r for r in rows if r in RUNNER_ROWS]:
         if (a.runner_out is None) == (a.runner_weights is None):
-            raise SystemExit(f"python -m experiments.vio_ablation: rows {wanted} need --runner-out or --runner-weights, "
-                             "one of the two (they have no shipped weights)")
+            raise SystemExit(
+                f"python -m experiments.vio_ablation: rows {wanted} need --runner-out or --runner-weights, "
+                "one of the two (they have no shipped weights)"
+            )
         try:
-            table_rows.update(runner_weight_files(a.runner_weights) if a.runner_weights else
-                              runner_rows(a.runner_out, a.runner_train_data))
+            table_rows.update(
+                runner_weight_files(a.runner_weights)
+                if a.runner_weights
+                else runner_rows(a.runner_out, a.runner_train_data)
+            )
         except FileNotFoundError as e:
             raise SystemExit(f"python -m experiments.vio_ablation: {e}") from None
     seeds = tuple(dict.fromkeys(a.seeds))
@@ -219,8 +281,11 @@ def main(argv: list[str] | None = None) -> int:
             m = run_row(seq, row, seeds, a.out / name / row, vio, table_rows[row])
             results.setdefault(name, {})[row] = m
             used = m.get("imu_noise_seeds") or "the recorded IMU"
-            print(f"{name} {row}: ATE SE(3) {100 * m['stats']['keyframes/ate_se3_rmse_m']['mean']:.2f} cm "
-                  f"(IMU noise seeds {used})", flush=True)
+            print(
+                f"{name} {row}: ATE SE(3) {100 * m['stats']['keyframes/ate_se3_rmse_m']['mean']:.2f} cm "
+                f"(IMU noise seeds {used})",
+                flush=True,
+            )
             a.out.mkdir(parents=True, exist_ok=True)
             (a.out / "vio_ablation.json").write_text(json.dumps(results, indent=2) + "\n")
             (a.out / "vio_ablation.md").write_text(table(results))
@@ -236,17 +301,30 @@ def summary(results: dict[str, dict[str, dict]], rows: list[str]) -> dict[str, d
     key = "keyframes/ate_se3_rmse_m"
     ate = {row: np.array([results[s][row]["stats"][key]["mean"] for s in results]) for row in rows}
     best = np.argmin(np.stack([ate[r] for r in rows]), axis=0)
-    return {row: {"mean": float(v.mean()), "median": float(np.median(v)), "max": float(v.max()),
-                  "lowest_on": int(np.sum(best == i)), "sequences": len(v)} for i, (row, v) in enumerate(ate.items())}
+    return {
+        row: {
+            "mean": float(v.mean()),
+            "median": float(np.median(v)),
+            "max": float(v.max()),
+            "lowest_on": int(np.sum(best == i)),
+            "sequences": len(v),
+        }
+        for i, (row, v) in enumerate(ate.items())
+    }
 
 
 def summary_table(summ: dict[str, dict[str, float]]) -> str:
     """Markdown of ``summary``, in cm."""
     n = next(iter(summ.values()))["sequences"] if summ else 0
-    head = (f"| row | mean ATE SE(3) over {n} sequences cm | median cm | worst cm | lowest on |\n"
-            "|---|---:|---:|---:|---:|\n")
-    return head + "".join(f"| {r} | {100 * v['mean']:.2f} | {100 * v['median']:.2f} | {100 * v['max']:.2f} | "
-                          f"{v['lowest_on']} of {v['sequences']} |\n" for r, v in summ.items())
+    head = (
+        f"| row | mean ATE SE(3) over {n} sequences cm | median cm | worst cm | lowest on |\n"
+        "|---|---:|---:|---:|---:|\n"
+    )
+    return head + "".join(
+        f"| {r} | {100 * v['mean']:.2f} | {100 * v['median']:.2f} | {100 * v['max']:.2f} | "
+        f"{v['lowest_on']} of {v['sequences']} |\n"
+        for r, v in summ.items()
+    )
 
 
 if __name__ == "__main__":

@@ -45,7 +45,9 @@ class NoisyGroundTruth:
     def _out(self, j):
         P = self.tracks.shape[1]
         pos = (self.tracks[j] + self.noise[j]).astype(np.float32)
-        return TrackerOutput(np.arange(P, dtype=np.int32), pos, self.W.copy(), self.visible[j].copy(), np.zeros(P, bool))
+        return TrackerOutput(
+            np.arange(P, dtype=np.int32), pos, self.W.copy(), self.visible[j].copy(), np.zeros(P, bool)
+        )
 
     def init(self, frame):
         return 0, self._out(0)
@@ -72,13 +74,22 @@ def main(argv=None) -> int:
         for name, weighted in (("W = Sigma^-1", True), ("W = I (same trace)", False)):
             fe = NoisyGroundTruth(seq, s, a.major, a.minor, weighted)
             # sigma_px = 1: W is already the pixel information.
-            m = run_vio_command(VioArgs(sequence=seq, out=a.out / f"{'w' if weighted else 'i'}_{s}", sigma_px=1.0), frontend=fe)
+            m = run_vio_command(
+                VioArgs(sequence=seq, out=a.out / f"{'w' if weighted else 'i'}_{s}", sigma_px=1.0), frontend=fe
+            )
             rows[name].append(m["keyframes"]["ate_se3_rmse_m"])
-    result = {"args": {k: str(v) for k, v in vars(a).items()}, "ate_se3_rmse_m": rows,
-              "mean": {k: float(np.mean(v)) for k, v in rows.items()}}
+    result = {
+        "args": {k: str(v) for k, v in vars(a).items()},
+        "ate_se3_rmse_m": rows,
+        "mean": {k: float(np.mean(v)) for k, v in rows.items()},
+    }
     (a.out / "vio_weights.json").write_text(json.dumps(result, indent=2) + "\n")
-    md = [f"GT tracks + anisotropic noise (sigma {a.major} / {a.minor} px), vio preset {a.width}x{a.height}, "
-          f"{a.frames} frames, {a.seeds} noise seeds\n", "| W | mean ATE SE(3) (m) | per seed |", "|---|---:|---|"]
+    md = [
+        f"GT tracks + anisotropic noise (sigma {a.major} / {a.minor} px), vio preset {a.width}x{a.height}, "
+        f"{a.frames} frames, {a.seeds} noise seeds\n",
+        "| W | mean ATE SE(3) (m) | per seed |",
+        "|---|---:|---|",
+    ]
     md += [f"| {k} | {np.mean(v):.4f} | {', '.join(f'{x:.4f}' for x in v)} |" for k, v in rows.items()]
     (a.out / "vio_weights.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))

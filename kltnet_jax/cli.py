@@ -80,8 +80,16 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "train-flow": ("kltnet_jax.cli", "_train_flow_main", "stage 1: train CoarseFlowNet"),
     "train-refiner": ("kltnet_jax.cli", "_train_refiner_main", "stage 2: train TriPatchRefiner"),
     "eval-flow": ("kltnet_jax.cli", "_eval_flow_main", "stage 1: flow EPE vs OpenCV DIS/Farneback"),
-    "probe-refiner": ("kltnet_jax.cli", "_probe_main", "precision probes of refiner weights (identical, shifted, one step from GT)"),
-    "vio": ("kltnet_jax.cli", "_vio_main", "visual-inertial odometry (GTSAM) on a EuRoC-layout sequence; ATE/RPE (evo)"),
+    "probe-refiner": (
+        "kltnet_jax.cli",
+        "_probe_main",
+        "precision probes of refiner weights (identical, shifted, one step from GT)",
+    ),
+    "vio": (
+        "kltnet_jax.cli",
+        "_vio_main",
+        "visual-inertial odometry (GTSAM) on a EuRoC-layout sequence; ATE/RPE (evo)",
+    ),
 }
 
 

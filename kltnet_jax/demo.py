@@ -36,12 +36,12 @@ class DemoConfig:
     """Write ``demo.rrd`` (rerun) beside the figures."""
     refiner: str = "refiner"
     """Shipped refiner (``kltnet_jax.pretrained.PRETRAINED_REFINERS``): ``refiner`` (R6 weights, LK
-    readout), ``refiner_paper`` (R6, the paper's readout), ``refiner_fixed``, ``refiner_fixed_paper``, ``refiner[_fixed]_hessian``."""
+    readout), ``refiner_paper`` (R6, the paper's readout), ``refiner_fixed``, ``refiner_fixed_paper``,
+    ``refiner[_fixed]_hessian``."""
 
 
 def run_demo(cfg: DemoConfig) -> dict:
     import data_gen as dg
-
     from kltnet_jax._compile_cache import compile_counts
     from kltnet_jax.eval import baselines, metrics
     from kltnet_jax.tracker import Tracker
@@ -83,26 +83,53 @@ def run_demo(cfg: DemoConfig) -> dict:
         errs[name] = e
         curves[name] = metrics.precision_curve(e)
 
-    save_figure(precision_curve_figure(curves, title="Tracking precision (held-out synthetic)"), out / "precision_curve.png")
+    save_figure(
+        precision_curve_figure(curves, title="Tracking precision (held-out synthetic)"), out / "precision_curve.png"
+    )
     save_figure(temporal_boxplot_figure(errs), out / "temporal_error.png")
     if cfg.recording:
-        write_recording(out / "demo.rrd", seq.frames, res_net, gt=gt.tracks, gt_visible=gt.visible, K=seq.K,
-                        T_world_cam=seq.T_world_cam, points_world=gt.points_world)
-    meta = {"config": {k: str(v) for k, v in dataclasses.asdict(cfg).items()}, "generation_s": t_gen,
-            "compile_s": t_compile, "compilation": counts, "n_frames": len(seq), "results": results}
+        write_recording(
+            out / "demo.rrd",
+            seq.frames,
+            res_net,
+            gt=gt.tracks,
+            gt_visible=gt.visible,
+            K=seq.K,
+            T_world_cam=seq.T_world_cam,
+            points_world=gt.points_world,
+        )
+    meta = {
+        "config": {k: str(v) for k, v in dataclasses.asdict(cfg).items()},
+        "generation_s": t_gen,
+        "compile_s": t_compile,
+        "compilation": counts,
+        "n_frames": len(seq),
+        "results": results,
+    }
     (out / "metrics.json").write_text(json.dumps(meta, indent=2))
     print(format_table(results))
-    print(f"\n{len(seq)} frames {cfg.width}x{cfg.height}, {results['KLTNet']['n_tracks']} evaluated tracks; "
-          f"generation {t_gen:.1f} s, first call {t_compile:.1f} s ({counts['compiled']} programs compiled, "
-          f"{counts['cache_hits']} loaded from the compilation cache)")
-    print(f"wrote {out}/precision_curve.png, temporal_error.png, metrics.json" + (", demo.rrd" if cfg.recording else ""))
+    print(
+        f"\n{len(seq)} frames {cfg.width}x{cfg.height}, {results['KLTNet']['n_tracks']} evaluated tracks; "
+        f"generation {t_gen:.1f} s, first call {t_compile:.1f} s ({counts['compiled']} programs compiled, "
+        f"{counts['cache_hits']} loaded from the compilation cache)"
+    )
+    print(
+        f"wrote {out}/precision_curve.png, temporal_error.png, metrics.json" + (", demo.rrd" if cfg.recording else "")
+    )
     return meta
 
 
 def format_table(results: dict[str, dict]) -> str:
-    cols = [("prec@1px", "<1px"), ("prec@2px", "<2px"), ("prec@3px", "<3px"), ("prec@5px", "<5px"),
-            ("median_first", "median first"), ("median_last", "median last"), ("survival_final", "survival"),
-            ("ms_per_frame", "ms/frame")]
+    cols = [
+        ("prec@1px", "<1px"),
+        ("prec@2px", "<2px"),
+        ("prec@3px", "<3px"),
+        ("prec@5px", "<5px"),
+        ("median_first", "median first"),
+        ("median_last", "median last"),
+        ("survival_final", "survival"),
+        ("ms_per_frame", "ms/frame"),
+    ]
     head = "| method | " + " | ".join(c[1] for c in cols) + " |"
     lines = [head, "|" + "---|" * (len(cols) + 1)]
     for name, r in results.items():

@@ -22,9 +22,7 @@ def _masked_mean(x: Float[Array, "*s"], mask: Bool[Array, "*s"]) -> Float[Array,
     return x.sum() / jnp.maximum(mask.sum(), 1).astype(x.dtype)
 
 
-def flow_mask(
-    flow_gt: Float[Array, "*s 2"], valid: Bool[Array, "*s"] | None, max_flow: float
-) -> Bool[Array, "*s"]:
+def flow_mask(flow_gt: Float[Array, "*s 2"], valid: Bool[Array, "*s"] | None, max_flow: float) -> Bool[Array, "*s"]:
     """Pixels a flow loss uses: ``valid``, finite ground truth, and ``|flow_gt| < max_flow``."""
     finite = jnp.all(jnp.isfinite(flow_gt), axis=-1)
     safe = jnp.where(finite[..., None], flow_gt, 0.0)
@@ -123,9 +121,7 @@ def epe(
 # ``kltnet_jax.geometry.triangulation_loss``.
 
 
-def offset_l1(
-    offset: Float[Array, "*s 2"], target: Float[Array, "*s 2"], mask: Bool[Array, "*s"]
-) -> Float[Array, ""]:
+def offset_l1(offset: Float[Array, "*s 2"], target: Float[Array, "*s 2"], mask: Bool[Array, "*s"]) -> Float[Array, ""]:
     """The paper's L_offset: mean over masked observations of ``|target - offset|_1`` with
     ``target = p_gt - p_coarse`` (full-resolution pixels; the L1 norm sums x and y)."""
     target = jnp.where(mask[..., None], target, 0.0)  # masked GT may be NaN (behind the camera)

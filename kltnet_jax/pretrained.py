@@ -28,8 +28,20 @@ SHIPPED = {
 }
 
 
-READOUT_FIELDS = frozenset({"lk_iterations", "lk_template", "lk_window", "lk_sigma", "lk_min_eig", "lk_weights",
-                            "lk_weight_gain", "lk_cost_floor", "lk_scale", "conv_grad"})
+READOUT_FIELDS = frozenset(
+    {
+        "lk_iterations",
+        "lk_template",
+        "lk_window",
+        "lk_sigma",
+        "lk_min_eig",
+        "lk_weights",
+        "lk_weight_gain",
+        "lk_cost_floor",
+        "lk_scale",
+        "conv_grad",
+    }
+)
 """RefinerConfig fields that own no parameters: any trained export runs with any value of them."""
 
 LK_READOUT: dict[str, Any] = {"lk_iterations": 5, "lk_template": "joint"}
@@ -56,6 +68,7 @@ def hessian_gain(meta: dict[str, Any], path: str | Path) -> float:
         )
     return float(rec["gain"])
 
+
 PRETRAINED_REFINERS: dict[str, tuple[str, dict[str, Any]]] = {
     "refiner": ("refiner", LK_READOUT),
     "refiner_paper": ("refiner", {}),
@@ -79,9 +92,11 @@ the paper's R6 weights (anisotropic W, triangulation loss) with the LK readout, 
 the same weights with the paper's single-shot readout; ``refiner_fixed[_paper]`` likewise for R2
 (W = I); ``refiner_mix[_paper]`` the R6 campaign's weights (the same configuration, 8,000 steps of
 128 tracks on the ``train_mix`` data instead of 400 of 64 on ``train``;
-``experiments/campaigns/r6_mix``); ``refiner[_fixed|_mix]_hessian`` the LK readout with W from the LK estimate's information
+``experiments/campaigns/r6_mix``); ``refiner[_fixed|_mix]_hessian`` the LK readout with W from the LK estimate's
+information
 (``lk_weights="hessian"``) instead of the learned one, ``refiner[_fixed|_mix]_hessian_w`` the same W with
-the learned scale for the tracker's drop test (the tracks of ``refiner[_fixed|_mix]``, another W).  The readout owns no parameters, so one
+the learned scale for the tracker's drop test (the tracks of ``refiner[_fixed|_mix]``, another W).  The readout
+owns no parameters, so one
 weights file serves all of them."""
 
 
@@ -140,7 +155,6 @@ def load_refiner(
     return TriPatchRefiner(config), params, meta
 
 
-
 def pad_to_multiple(image: jax.Array, m: int) -> jax.Array:
     """Pad ``(..., H, W)`` at the bottom/right by edge replication to multiples of ``m``: pixel
     coordinates of the original image are unchanged."""
@@ -195,10 +209,14 @@ class FlowPredictor:
 
     def encode(self, gray: jax.Array) -> jax.Array:
         """FEN features of one padded frame (for reuse across the two pairs it belongs to)."""
-        return self.model.apply(self.params, pad_to_multiple(gray, self.model.config.stride)[None], method=CoarseFlowNet.encode)
+        return self.model.apply(
+            self.params, pad_to_multiple(gray, self.model.config.stride)[None], method=CoarseFlowNet.encode
+        )
 
     def context(self, gray: jax.Array):
-        return self.model.apply(self.params, pad_to_multiple(gray, self.model.config.stride)[None], method=CoarseFlowNet.context)
+        return self.model.apply(
+            self.params, pad_to_multiple(gray, self.model.config.stride)[None], method=CoarseFlowNet.context
+        )
 
     def decode(self, feat1, feat2, hidden, ctx) -> jax.Array:
         out = self.model.apply(self.params, feat1, feat2, hidden, ctx, upsample="last", method=CoarseFlowNet.decode)

@@ -57,7 +57,9 @@ def _refiner(name: str) -> tuple[Path, dict[str, Any]]:
         return pretrained_refiner(name)
     path = Path(name)
     if not path.exists():
-        raise FileNotFoundError(f"--refiner {name}: neither a shipped refiner ({sorted(PRETRAINED_REFINERS)}) nor a file")
+        raise FileNotFoundError(
+            f"--refiner {name}: neither a shipped refiner ({sorted(PRETRAINED_REFINERS)}) nor a file"
+        )
     return path, {}
 
 
@@ -105,7 +107,9 @@ def run_probes(cfg: ProbeConfig) -> dict[str, Any]:
     from kltnet_jax.tracker import Tracker
 
     path, overrides = _refiner(cfg.refiner)
-    overrides.update({k: v for k, v in (("lk_iterations", cfg.lk_iterations), ("lk_template", cfg.lk_template)) if v is not None})
+    overrides.update(
+        {k: v for k, v in (("lk_iterations", cfg.lk_iterations), ("lk_template", cfg.lk_template)) if v is not None}
+    )
     t0 = time.perf_counter()
     tracker = Tracker.from_files(cfg.flow_weights, path, refiner_overrides=overrides or None)
     model, params = tracker.refiner, tracker.refiner_params
@@ -127,8 +131,11 @@ def run_probes(cfg: ProbeConfig) -> dict[str, Any]:
         shift_parts.append((grays[0], p))
         flows = np.stack([np.asarray(tracker.flow.pair_flow(grays[j], grays[j + 1])) for j in range(len(grays) - 1)])
         u8 = np.stack([to_gray(f, "uint8") for f in frames])
-        steps.append(probes.one_step_from_gt(refine, grays, u8, flows, gt, vis,
-                                             flow_scale=tracker.flow.model.config.downsample, patch_size=r))
+        steps.append(
+            probes.one_step_from_gt(
+                refine, grays, u8, flows, gt, vis, flow_scale=tracker.flow.model.config.downsample, patch_size=r
+            )
+        )
 
     if not patches:
         raise ValueError("no probe sequence has a GT track of frame 0 inside the image")
@@ -140,7 +147,9 @@ def run_probes(cfg: ProbeConfig) -> dict[str, Any]:
     if not steps:
         raise ValueError("no probe sequence has a GT track visible in consecutive frames")
     n = np.array([s["n"] for s in steps])
-    report["one_step"] = {k: float(np.sum([s[k] * s["n"] for s in steps]) / max(n.sum(), 1)) for k in steps[0] if k != "n"}
+    report["one_step"] = {
+        k: float(np.sum([s[k] * s["n"] for s in steps]) / max(n.sum(), 1)) for k in steps[0] if k != "n"
+    }
     report["one_step"]["n"] = float(n.sum())
     report["one_step"]["note"] = "sequence-weighted mean of per-sequence medians"
 
@@ -152,9 +161,12 @@ def run_probes(cfg: ProbeConfig) -> dict[str, Any]:
 
     report["shifted_image"] = {name: probes.shifted_image(track, _photo(name), cfg.image_shifts) for name in cfg.images}
     report["meta"] = {
-        "refiner": str(cfg.refiner), "refiner_config": dataclasses.asdict(model.config),
-        "flow_weights": str(cfg.flow_weights or "shipped"), "data": str(cfg.data or f"generated eval x{cfg.sequences}, seed {cfg.seed}"),
-        "wall_s": time.perf_counter() - t0, "backend": jax.default_backend(),
+        "refiner": str(cfg.refiner),
+        "refiner_config": dataclasses.asdict(model.config),
+        "flow_weights": str(cfg.flow_weights or "shipped"),
+        "data": str(cfg.data or f"generated eval x{cfg.sequences}, seed {cfg.seed}"),
+        "wall_s": time.perf_counter() - t0,
+        "backend": jax.default_backend(),
     }
     return report
 
@@ -163,22 +175,30 @@ def format_report(rep: dict[str, Any]) -> str:
     """Markdown tables of :func:`run_probes`' report."""
     i, o = rep["identical"], rep["one_step"]
     lines = [
-        "| probe | value | goal |", "|---|---:|---|",
+        "| probe | value | goal |",
+        "|---|---:|---|",
         f"| identical triplets: median offset | {i['median']:.3f} px | <= 0.05 |",
         f"| zero-shift scatter x / y | {i['std_x']:.3f} / {i['std_y']:.3f} px | <= 0.1 |",
-        f"| one step from GT: coarse / refined / OpenCV LK | {o['coarse']:.3f} / {o['refined']:.3f} / {o['klt']:.3f} px | refined <= coarse, <= 0.15 |",
+        f"| one step from GT: coarse / refined / OpenCV LK | {o['coarse']:.3f} / {o['refined']:.3f} / "
+        f"{o['klt']:.3f} px | refined <= coarse, <= 0.15 |",
     ]
     sh = rep["shift"]
     shifts = sorted({float(k.split("@")[1].split("/")[0]) for k in sh})
-    lines += ["", "| injected shift (px) | " + " | ".join(f"{s:g}" for s in shifts) + " |",
-              "|---|" + "---:|" * len(shifts)]
+    lines += [
+        "",
+        "| injected shift (px) | " + " | ".join(f"{s:g}" for s in shifts) + " |",
+        "|---|" + "---:|" * len(shifts),
+    ]
     for a in ("x", "y"):
         lines.append(f"| gain {a} | " + " | ".join(f"{sh[f'{a}@{s:g}/gain']:.2f}" for s in shifts) + " |")
         lines.append(f"| residual {a} (px) | " + " | ".join(f"{sh[f'{a}@{s:g}/residual']:.3f}" for s in shifts) + " |")
     for name, d in rep["shifted_image"].items():
         ss = sorted({float(k.split("@")[1].split("/")[0]) for k in d if "@" in k})
-        lines += ["", f"| {name} ({int(d['n'])} corners), exact shift (px) | " + " | ".join(f"{s:g}" for s in ss) + " |",
-                  "|---|" + "---:|" * len(ss)]
+        lines += [
+            "",
+            f"| {name} ({int(d['n'])} corners), exact shift (px) | " + " | ".join(f"{s:g}" for s in ss) + " |",
+            "|---|" + "---:|" * len(ss),
+        ]
         for m in ("kltnet", "klt"):
             lines.append(f"| {m} median error (px) | " + " | ".join(f"{d[f'{m}@{s:g}']:.3f}" for s in ss) + " |")
     return "\n".join(lines)

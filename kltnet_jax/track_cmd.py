@@ -18,8 +18,8 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import cv2
 import numpy as np
@@ -68,7 +68,10 @@ def iter_frames(path: Path, max_frames: int | None = None) -> Iterator[tuple[np.
             if size is None:
                 size = img.shape[:2]
             elif img.shape[:2] != size:
-                raise ValueError(f"image {f} is {img.shape[1]}x{img.shape[0]}, the first was {size[1]}x{size[0]}: all frames must have one size")
+                raise ValueError(
+                    f"image {f} is {img.shape[1]}x{img.shape[0]}, the first was {size[1]}x{size[0]}: all "
+                    f"frames must have one size"
+                )
             yield img, (f.stem if f.stem.isdigit() else "")
             n += 1
             if max_frames is not None and n >= max_frames:
@@ -112,14 +115,34 @@ def run_track(cfg: TrackArgs, tracker=None) -> Path:
             live = np.flatnonzero(o.valid)
             for s in live:
                 W = o.weights[s]
-                w.writerow([j, ts, int(o.ids[s]), f"{o.positions[s, 0]:.4f}", f"{o.positions[s, 1]:.4f}",
-                            f"{W[0, 0]:.6g}", f"{W[0, 1]:.6g}", f"{W[1, 1]:.6g}", 1])
-            fj.write(json.dumps({
-                "frame": j, "timestamp": ts, "track_id": o.ids[live].tolist(),
-                "u": o.positions[live, 0].round(4).tolist(), "v": o.positions[live, 1].round(4).tolist(),
-                "w_xx": o.weights[live, 0, 0].tolist(), "w_xy": o.weights[live, 0, 1].tolist(),
-                "w_yy": o.weights[live, 1, 1].tolist(),
-            }) + "\n")
+                w.writerow(
+                    [
+                        j,
+                        ts,
+                        int(o.ids[s]),
+                        f"{o.positions[s, 0]:.4f}",
+                        f"{o.positions[s, 1]:.4f}",
+                        f"{W[0, 0]:.6g}",
+                        f"{W[0, 1]:.6g}",
+                        f"{W[1, 1]:.6g}",
+                        1,
+                    ]
+                )
+            fj.write(
+                json.dumps(
+                    {
+                        "frame": j,
+                        "timestamp": ts,
+                        "track_id": o.ids[live].tolist(),
+                        "u": o.positions[live, 0].round(4).tolist(),
+                        "v": o.positions[live, 1].round(4).tolist(),
+                        "w_xx": o.weights[live, 0, 0].tolist(),
+                        "w_xy": o.weights[live, 0, 1].tolist(),
+                        "w_yy": o.weights[live, 1, 1].tolist(),
+                    }
+                )
+                + "\n"
+            )
             if cfg.recording:
                 frames_kept.append(rgb)
                 outs.append(o)

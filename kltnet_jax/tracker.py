@@ -8,7 +8,8 @@ residuals in normalised image coordinates, as learned through triangulation) div
 median scale measured on the training set, so ``trace(W) ~ 1`` for a typical observation of the
 anisotropic model.  A track is dropped when it comes within 1 px of the image edge (VINS-Mono's
 ``inBorder``; patches that reach past the edge read the replicated border, and the LK readout
-compares real pixels only) or its normalised scale falls below ``TrackerConfig.min_scale``; the online tracker refills free slots with new GFTT
+compares real pixels only) or its normalised scale falls below ``TrackerConfig.min_scale``; the online tracker
+refills free slots with new GFTT
 features away from existing tracks (a min-distance mask, as VINS-Mono does).
 """
 
@@ -29,7 +30,14 @@ from kltnet_jax._track_result import TrackResult
 from kltnet_jax.io import scale_to_uint8
 from kltnet_jax.models import CoarseOnlyRefiner, TriPatchRefiner, Unrolled, refine_step
 from kltnet_jax.ops import extract_patches, patch_mask, to_gray
-from kltnet_jax.pretrained import SHIPPED, FlowPredictor, load_coarse_flow, load_refiner, pad_to_multiple, pretrained_refiner
+from kltnet_jax.pretrained import (
+    SHIPPED,
+    FlowPredictor,
+    load_coarse_flow,
+    load_refiner,
+    pad_to_multiple,
+    pretrained_refiner,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,13 +78,19 @@ sequences whose feature counts differ a little)."""
 def observation_valid(u: Unrolled, median_scale: float, min_scale: float) -> jax.Array:
     """Whether each observation of a step (or of a whole unrolled sequence) is kept: the previous,
     coarse and refined positions at least 1 px inside their images (VINS-Mono's ``inBorder``:
-    ``kltnet_jax.ops.in_border``), and the normalised scale ``s / median_scale`` at least ``min_scale``.  A track that fails once is lost
+    ``kltnet_jax.ops.in_border``), and the normalised scale ``s / median_scale`` at least ``min_scale``.  A track
+    that fails once is lost
     for good (the tracker ANDs this into its ``alive`` mask)."""
     return u.patch_valid & u.refined_inside & (u.scale / median_scale >= min_scale)
 
 
 def detect_features(
-    gray_u8: np.ndarray, existing: np.ndarray, n: int, *, min_distance: int = 30, quality_level: float = 0.01,
+    gray_u8: np.ndarray,
+    existing: np.ndarray,
+    n: int,
+    *,
+    min_distance: int = 30,
+    quality_level: float = 0.01,
     margin: int = 0,
 ) -> np.ndarray:
     """Up to ``n`` GFTT features ``(M, 2)`` at least ``min_distance`` px from the ``existing``
@@ -192,7 +206,11 @@ class Tracker:
 
     @classmethod
     def from_files(
-        cls, flow_path, refiner_path, config: TrackerConfig = TrackerConfig(), refiner_overrides: dict | None = None,
+        cls,
+        flow_path,
+        refiner_path,
+        config: TrackerConfig = TrackerConfig(),
+        refiner_overrides: dict | None = None,
     ) -> "Tracker":
         """Exported weights (None = the shipped file).  Warns when the refiner's metadata names
         other coarse-flow weights than ``flow_path``: a refiner learns the error distribution of
@@ -246,9 +264,17 @@ class Tracker:
             out = fmodel.apply(fp, state.feat, f1, state.hidden, state.ctx, upsample="last", method=type(fmodel).decode)
             H, W = gray.shape
             u = refine_step(
-                lambda *a: model.apply(rp, *a), state.x0[None], state.positions[None], state.prev_positions[None],
-                state.gray[None], gray[None], out.flows[-1], patch_size=r, flow_scale=downsample,
-                x0_mask=patch_mask(state.origin, H, W, r)[None], coarse_lk=self.config.coarse_lk,
+                lambda *a: model.apply(rp, *a),
+                state.x0[None],
+                state.positions[None],
+                state.prev_positions[None],
+                state.gray[None],
+                gray[None],
+                out.flows[-1],
+                patch_size=r,
+                flow_scale=downsample,
+                x0_mask=patch_mask(state.origin, H, W, r)[None],
+                coarse_lk=self.config.coarse_lk,
             )
             u = jax.tree.map(lambda a: a[0], u)
             med, min_scale = scales[0], scales[1]
@@ -279,10 +305,18 @@ class Tracker:
         feat, hidden, ctx = self._encode(self._fparams, gray)
         C, r = capacity, self.patch_size
         return TrackerState(
-            gray, feat, hidden, ctx,
-            jnp.zeros((C, 2), jnp.float32), jnp.zeros((C, 2), jnp.float32),
-            jnp.zeros((C, r, r), jnp.float32), jnp.zeros((C, 2), jnp.float32), jnp.zeros((C,), bool),
-            jnp.full((C,), -1, jnp.int32), 0, 0,
+            gray,
+            feat,
+            hidden,
+            ctx,
+            jnp.zeros((C, 2), jnp.float32),
+            jnp.zeros((C, 2), jnp.float32),
+            jnp.zeros((C, r, r), jnp.float32),
+            jnp.zeros((C, 2), jnp.float32),
+            jnp.zeros((C,), bool),
+            jnp.full((C,), -1, jnp.int32),
+            0,
+            0,
         )
 
     # -----------------------------------------------------------------------------------------
@@ -299,7 +333,12 @@ class Tracker:
         if points0.ndim != 2 or points0.shape[1] != 2:
             raise ValueError(f"points0 must be (P, 2), got {points0.shape}")
         T, H, W = frames.shape[:3]
-        if not np.all(np.isfinite(points0)) or np.any(points0 < 0) or np.any(points0[:, 0] > W - 1) or np.any(points0[:, 1] > H - 1):
+        if (
+            not np.all(np.isfinite(points0))
+            or np.any(points0 < 0)
+            or np.any(points0[:, 0] > W - 1)
+            or np.any(points0[:, 1] > H - 1)
+        ):
             raise ValueError(f"points0 must be finite and inside the {W}x{H} image")
         P = len(points0)
         tracks = np.zeros((T, P, 2), np.float32)
@@ -312,8 +351,15 @@ class Tracker:
             pos0 = np.full((C, 2), [(W - 1) / 2, (H - 1) / 2], np.float32)  # padding slots: never alive
             pos0[:P] = points0
             mask = np.arange(C) < P
-            x0, origin, pos, prev, alive = self._spawn(state.gray, state.x0, state.origin, state.positions,
-                                                       state.prev_positions, state.alive, *jax.device_put((pos0, mask)))
+            x0, origin, pos, prev, alive = self._spawn(
+                state.gray,
+                state.x0,
+                state.origin,
+                state.positions,
+                state.prev_positions,
+                state.alive,
+                *jax.device_put((pos0, mask)),
+            )
             arrays = state._replace(x0=x0, origin=origin, positions=pos, prev_positions=prev, alive=alive).device_arrays
             outs = []
             for frame in frames[1:]:  # dispatched asynchronously: one fetch at the end
@@ -328,10 +374,18 @@ class Tracker:
     # online
 
     def _detect(self, gray_u8: np.ndarray, positions: np.ndarray, alive: np.ndarray, n: int) -> np.ndarray:
-        return detect_features(gray_u8, positions[alive], n, min_distance=self.config.min_distance,
-                               quality_level=self.config.quality_level, margin=self.detect_border)
+        return detect_features(
+            gray_u8,
+            positions[alive],
+            n,
+            min_distance=self.config.min_distance,
+            quality_level=self.config.quality_level,
+            margin=self.detect_border,
+        )
 
-    def _fill(self, state: TrackerState, host: dict[str, np.ndarray], frame_u8: np.ndarray) -> tuple[TrackerState, dict[str, np.ndarray], np.ndarray]:
+    def _fill(
+        self, state: TrackerState, host: dict[str, np.ndarray], frame_u8: np.ndarray
+    ) -> tuple[TrackerState, dict[str, np.ndarray], np.ndarray]:
         """Detect features in the free slots (GFTT on the host) and start them on the device.
 
         ``host`` holds this frame's ``alive``, ``positions`` and ``ids`` already fetched; updated
@@ -351,10 +405,25 @@ class Tracker:
         if len(slots) == 0:  # nothing to start: the device state stays as it is (saves a call per frame)
             return state, {"alive": alive, "positions": positions, "ids": ids}, new_mask
         new_pos_d, new_mask_d, ids_d = jax.device_put((new_pos, new_mask, ids))
-        x0, origin, pos, prev, alive_j = self._spawn(state.gray, state.x0, state.origin, state.positions,
-                                                     state.prev_positions, state.alive, new_pos_d, new_mask_d)
-        state = state._replace(x0=x0, origin=origin, positions=pos, prev_positions=prev, alive=alive_j, ids=ids_d,
-                               next_id=state.next_id + len(slots))
+        x0, origin, pos, prev, alive_j = self._spawn(
+            state.gray,
+            state.x0,
+            state.origin,
+            state.positions,
+            state.prev_positions,
+            state.alive,
+            new_pos_d,
+            new_mask_d,
+        )
+        state = state._replace(
+            x0=x0,
+            origin=origin,
+            positions=pos,
+            prev_positions=prev,
+            alive=alive_j,
+            ids=ids_d,
+            next_id=state.next_id + len(slots),
+        )
         return state, {"alive": alive, "positions": positions, "ids": ids}, new_mask
 
     @staticmethod
@@ -385,7 +454,9 @@ class Tracker:
         frame = self._check_online_frame(state, frame)
         # The only transfers of a frame: the image in, one fetch of the per-slot outputs (which
         # redetection needs on the host anyway), and the new detections back in.
-        arrays, W = self._step(self._fparams, self.refiner_params, state.device_arrays, jax.device_put(frame), self._scales)
+        arrays, W = self._step(
+            self._fparams, self.refiner_params, state.device_arrays, jax.device_put(frame), self._scales
+        )
         state = TrackerState(*arrays, next_id=state.next_id, frame_index=state.frame_index + 1)
         alive, positions, ids, W = jax.device_get((state.alive, state.positions, state.ids, W))
         host = {"alive": alive, "positions": positions, "ids": ids}

@@ -18,8 +18,9 @@ import json
 import queue
 import sys
 import time
+from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Iterable, Iterator, Literal
+from typing import Literal
 
 import numpy as np
 
@@ -108,7 +109,9 @@ def run_vio_command(args: VioArgs, frontend=None) -> dict:
         raise ValueError(f"--max-features must be >= 1 and --sigma-px > 0, got {args.max_features}, {args.sigma_px}")
     seq = read_euroc(args.sequence, args.groundtruth)
     if len(seq.gt_t_ns) == 0:
-        raise ValueError(f"{args.sequence}: no ground truth (mav0/state_groundtruth_estimate0) to start from and score against")
+        raise ValueError(
+            f"{args.sequence}: no ground truth (mav0/state_groundtruth_estimate0) to start from and score against"
+        )
     period_ns = int(np.median(np.diff(seq.cam_t_ns))) if len(seq.cam_t_ns) > 1 else 1
     first, gt_row = _first_frame_with_gt(seq.cam_t_ns, seq.gt_t_ns, max(period_ns // 4, 1))
     frames = list(range(first, len(seq.cam_t_ns)))
@@ -154,8 +157,9 @@ def _run(args: VioArgs, seq, frames: list[int], gt_row: int, t0_ns: int, fronten
     front_s: list[float] = []
     track = _track_frames(args, seq, frames, t0_ns, frontend, rec)
     if args.pipeline:
-        result, back_s, wall_s = _pipelined(_backend_inputs(args, seq, frames, gt_row, t0_ns, imus[0][1]), len(frames),
-                                            track, observations, front_s)
+        result, back_s, wall_s = _pipelined(
+            _backend_inputs(args, seq, frames, gt_row, t0_ns, imus[0][1]), len(frames), track, observations, front_s
+        )
     else:
         for o, dt in track:
             observations.append(o)
@@ -172,9 +176,24 @@ def _run(args: VioArgs, seq, frames: list[int], gt_row: int, t0_ns: int, fronten
         if i > 0:
             result, back_s = _backend(args, seq, frames, gt_row, t0_ns, imu, observations)
         out = Path(args.out) if k is None else Path(args.out) / f"imu_seed_{k}"
-        runs.append(_score(args, seq, frames, t0_ns, result, observations, front_ms, back_s, tracker, out,
-                           noise_seed=k, trajectories=trajectories,
-                           pipelined_wall_s=pipelined_wall if i == 0 else None, warm_frames=len(warm)))
+        runs.append(
+            _score(
+                args,
+                seq,
+                frames,
+                t0_ns,
+                result,
+                observations,
+                front_ms,
+                back_s,
+                tracker,
+                out,
+                noise_seed=k,
+                trajectories=trajectories,
+                pipelined_wall_s=pipelined_wall if i == 0 else None,
+                warm_frames=len(warm),
+            )
+        )
     _log_trajectories(rec, seq, trajectories)
     if not args.imu_noise_seeds:
         return runs[0]
@@ -228,8 +247,9 @@ def _message(messages, process, block: bool):
                 try:  # it may have written its last message just before exiting
                     msg = messages.get(timeout=1.0)
                 except queue.Empty:
-                    raise RuntimeError(f"the VIO back-end process exited (code {process.exitcode}) "
-                                       "without a result") from None
+                    raise RuntimeError(
+                        f"the VIO back-end process exited (code {process.exitcode}) without a result"
+                    ) from None
             elif not block:
                 return None
             else:
@@ -250,8 +270,12 @@ def _pipelined(inputs: tuple, n_frames: int, track: Iterator, observations: list
 
     ctx = multiprocessing.get_context("spawn")
     frames_in, messages = ctx.Queue(), ctx.Queue()
-    process = ctx.Process(target=_backend_worker, name="kltnet-vio-backend", daemon=True,
-                          args=(inputs, frames_in, messages, jax.config.jax_compilation_cache_dir))
+    process = ctx.Process(
+        target=_backend_worker,
+        name="kltnet-vio-backend",
+        daemon=True,
+        args=(inputs, frames_in, messages, jax.config.jax_compilation_cache_dir),
+    )
     process.start()
     finished = False
     try:
@@ -346,9 +370,12 @@ def _backend_inputs(args: VioArgs, seq, frames: list[int], gt_row: int, t0_ns: i
     v0 = seq.gt_v_world[gt_row]
     if not seq.has_full_state:
         v0 = differenced_velocity(seq.gt_t_ns, seq.gt_T_world_imu[:, :3, 3], gt_row)
-        config = dataclasses.replace(config, prior_velocity_sigma_mps=config.prior_unknown_velocity_sigma_mps,
-                                     prior_gyro_bias_sigma=config.prior_unknown_gyro_bias_sigma,
-                                     prior_accel_bias_sigma=config.prior_unknown_accel_bias_sigma)
+        config = dataclasses.replace(
+            config,
+            prior_velocity_sigma_mps=config.prior_unknown_velocity_sigma_mps,
+            prior_gyro_bias_sigma=config.prior_unknown_gyro_bias_sigma,
+            prior_accel_bias_sigma=config.prior_unknown_accel_bias_sigma,
+        )
     init = vio.VioState(0.0, seq.gt_T_world_imu[gt_row], v0, bg0, ba0)
     return imu_data, vio.Calibration(c.K, seq.T_imu_cam), noise, init, config
 
@@ -359,13 +386,14 @@ velocity of a pose-only ground truth (mocap positions carry ~1 mm of noise: a di
 200 Hz samples would be ~0.3 m/s off)."""
 
 
-def differenced_velocity(t_ns: np.ndarray, positions: np.ndarray, row: int,
-                         half_window_s: float = VELOCITY_WINDOW_S) -> np.ndarray:
+def differenced_velocity(
+    t_ns: np.ndarray, positions: np.ndarray, row: int, half_window_s: float = VELOCITY_WINDOW_S
+) -> np.ndarray:
     """World velocity ``(3,)`` at ground-truth sample ``row``: the slope of a least-squares line
     through the positions ``(M, 3)`` within ``half_window_s`` of it (at least its two neighbours)."""
     dt = (np.asarray(t_ns, np.int64) - int(t_ns[row])) * 1e-9
     near = np.abs(dt) <= half_window_s
-    near[max(row - 1, 0): row + 2] = True
+    near[max(row - 1, 0) : row + 2] = True
     if near.sum() < 2:
         raise ValueError("differenced_velocity: need at least two ground-truth poses")
     x = dt[near] - dt[near].mean()
@@ -376,9 +404,11 @@ def differenced_velocity(t_ns: np.ndarray, positions: np.ndarray, row: int,
 def _initialisation(seq) -> str:
     if seq.has_full_state:
         return "ground-truth state at the first frame (pose, velocity, biases)"
-    return (f"ground-truth pose at the first frame; velocity from a line through the ground-truth positions within "
-            f"{VELOCITY_WINDOW_S:g} s; biases zero (pose-only ground truth), with the wider priors "
-            "VioConfig.prior_unknown_*")
+    return (
+        f"ground-truth pose at the first frame; velocity from a line through the ground-truth positions within "
+        f"{VELOCITY_WINDOW_S:g} s; biases zero (pose-only ground truth), with the wider priors "
+        "VioConfig.prior_unknown_*"
+    )
 
 
 def _seconds(t_ns, t0_ns: int):
@@ -386,9 +416,20 @@ def _seconds(t_ns, t0_ns: int):
 
 
 def _score(
-    args: VioArgs, seq, frames: list[int], t0_ns: int, result, observations: list, front_ms: float, back_s: float,
-    tracker: str, out: Path, noise_seed: int | None = None, trajectories: dict | None = None,
-    pipelined_wall_s: float | None = None, warm_frames: int = 0,
+    args: VioArgs,
+    seq,
+    frames: list[int],
+    t0_ns: int,
+    result,
+    observations: list,
+    front_ms: float,
+    back_s: float,
+    tracker: str,
+    out: Path,
+    noise_seed: int | None = None,
+    trajectories: dict | None = None,
+    pipelined_wall_s: float | None = None,
+    warm_frames: int = 0,
 ) -> dict:
     """Scores a back-end ``result``, writes ``out``, returns the metrics.  ``trajectories`` (for
     the recording) receives the 4-DoF aligned keyframe estimate under the run's label, and the
@@ -452,13 +493,21 @@ def _score(
         trajectories["imu_on_disk" if noise_seed is None else f"imu_seed_{noise_seed}"] = est
         trajectories.setdefault("_groundtruth", gt_T)
         trajectories.setdefault("_frame_poses", np.einsum("ij,njk->nik", aligned, result.frame_T_world_imu))
-    vio.plot_top_view(out / "top_view.png", (gt_t, gt_T), {tracker: (result.t_s, est)},
-                      title=f"{Path(args.sequence).name}: 4-DoF aligned")
+    vio.plot_top_view(
+        out / "top_view.png",
+        (gt_t, gt_T),
+        {tracker: (result.t_s, est)},
+        title=f"{Path(args.sequence).name}: 4-DoF aligned",
+    )
     return metrics
 
 
-_SUMMARISED = (("keyframes", "ate_se3_rmse_m"), ("keyframes", "ate_4dof_rmse_m"), ("frames_causal", "ate_4dof_rmse_m"),
-               ("keyframes", "rpe_trans_rmse_m"))
+_SUMMARISED = (
+    ("keyframes", "ate_se3_rmse_m"),
+    ("keyframes", "ate_4dof_rmse_m"),
+    ("frames_causal", "ate_4dof_rmse_m"),
+    ("keyframes", "rpe_trans_rmse_m"),
+)
 
 
 def _summarise(runs: list[dict], args: VioArgs) -> dict:
@@ -466,16 +515,25 @@ def _summarise(runs: list[dict], args: VioArgs) -> dict:
     stats = {}
     for part, key in _SUMMARISED:
         v = np.array([r[part][key] for r in runs], float)
-        stats[f"{part}/{key}"] = {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0,
-                                  "min": float(v.min()), "max": float(v.max()), "values": v.tolist()}
+        stats[f"{part}/{key}"] = {
+            "mean": float(v.mean()),
+            "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0,
+            "min": float(v.min()),
+            "max": float(v.max()),
+            "values": v.tolist(),
+        }
     first = runs[0]
     return {
-        "sequence": first["sequence"], "tracker": first["tracker"], "frames": first["frames"],
-        "duration_s": first["duration_s"], "imu_noise_seeds": [r["imu_noise_seed"] for r in runs],
+        "sequence": first["sequence"],
+        "tracker": first["tracker"],
+        "frames": first["frames"],
+        "duration_s": first["duration_s"],
+        "imu_noise_seeds": [r["imu_noise_seed"] for r in runs],
         "stats": stats,
         "frontend_ms_per_frame": first["frontend_ms_per_frame"],
         "backend_ms_per_frame": float(np.mean([r["backend_ms_per_frame"] for r in runs])),
-        "realtime_factor": first["realtime_factor"], "realtime_factor_serial": first["realtime_factor_serial"],
+        "realtime_factor": first["realtime_factor"],
+        "realtime_factor_serial": first["realtime_factor_serial"],
         "pipelined": first["pipelined"],
         "failures": int(sum(len(r["failures"]) for r in runs)),
         "warnings": sorted({w for r in runs for w in r["warnings"]}),
@@ -484,14 +542,21 @@ def _summarise(runs: list[dict], args: VioArgs) -> dict:
 
 
 def _summary_table(m: dict) -> str:
-    names = {"keyframes/ate_se3_rmse_m": "ATE SE(3) RMSE, keyframes (m)", "keyframes/ate_4dof_rmse_m": "ATE 4-DoF RMSE, keyframes (m)",
-             "frames_causal/ate_4dof_rmse_m": "ATE 4-DoF RMSE, every frame, causal (m)",
-             "keyframes/rpe_trans_rmse_m": "RPE translation RMSE over 1 s (m)"}
-    head = (f"# VIO: {m['tracker']} on {m['sequence']} ({m['frames']} frames, {m['duration_s']:.1f} s), "
-            f"IMU noise seeds {m['imu_noise_seeds']}\n\n| metric | mean | std | min | max |\n|---|---:|---:|---:|---:|\n")
+    names = {
+        "keyframes/ate_se3_rmse_m": "ATE SE(3) RMSE, keyframes (m)",
+        "keyframes/ate_4dof_rmse_m": "ATE 4-DoF RMSE, keyframes (m)",
+        "frames_causal/ate_4dof_rmse_m": "ATE 4-DoF RMSE, every frame, causal (m)",
+        "keyframes/rpe_trans_rmse_m": "RPE translation RMSE over 1 s (m)",
+    }
+    head = (
+        f"# VIO: {m['tracker']} on {m['sequence']} ({m['frames']} frames, {m['duration_s']:.1f} s), "
+        f"IMU noise seeds {m['imu_noise_seeds']}\n\n| metric | mean | std | min | max |\n|---|---:|---:|---:|---:|\n"
+    )
     head += "".join(f"\n**Warning: {w}.**\n" for w in m["warnings"])
-    return head + "".join(f"| {names[k]} | {v['mean']:.4f} | {v['std']:.4f} | {v['min']:.4f} | {v['max']:.4f} |\n"
-                          for k, v in m["stats"].items())
+    return head + "".join(
+        f"| {names[k]} | {v['mean']:.4f} | {v['std']:.4f} | {v['min']:.4f} | {v['max']:.4f} |\n"
+        for k, v in m["stats"].items()
+    )
 
 
 def _table(m: dict) -> str:
@@ -503,13 +568,19 @@ def _table(m: dict) -> str:
         ("RPE translation RMSE over 1 s (m)", f"{k['rpe_trans_rmse_m']:.4f}"),
         ("path length (m)", f"{k['path_length_m']:.2f}"),
         ("front end / back end (ms per frame)", f"{m['frontend_ms_per_frame']:.1f} / {m['backend_ms_per_frame']:.1f}"),
-        ("real-time factor" + (" (front and back end together)" if m["pipelined"] else ""),
-         "n/a" if m["realtime_factor"] is None else f"{m['realtime_factor']:.2f}x"),
-        ("real-time factor, one end after the other",
-         "n/a" if m["realtime_factor_serial"] is None else f"{m['realtime_factor_serial']:.2f}x"),
+        (
+            "real-time factor" + (" (front and back end together)" if m["pipelined"] else ""),
+            "n/a" if m["realtime_factor"] is None else f"{m['realtime_factor']:.2f}x",
+        ),
+        (
+            "real-time factor, one end after the other",
+            "n/a" if m["realtime_factor_serial"] is None else f"{m['realtime_factor_serial']:.2f}x",
+        ),
         ("observations per frame", f"{m['mean_observations_per_frame']:.0f}"),
-        ("landmarks (of them below the parallax gate) / projection factors",
-         f"{m['landmarks']} ({m['low_parallax_landmarks']}) / {m['projection_factors']}"),
+        (
+            "landmarks (of them below the parallax gate) / projection factors",
+            f"{m['landmarks']} ({m['low_parallax_landmarks']}) / {m['projection_factors']}",
+        ),
         ("back-end failures recovered", str(len(m["failures"]))),
     ]
     head = f"# VIO: {m['tracker']} on {m['sequence']} ({m['frames']} frames, {m['duration_s']:.1f} s)\n\n"

@@ -68,9 +68,13 @@ F = 300.0  # pixels per normalised unit
 
 def make_scene(rng, n_tracks=300, n_views=6, baseline=0.5, depth=(3.0, 6.0)):
     # Same cameras for every track, broadcast so each track is an independent problem.
-    P = np.column_stack([
-        rng.uniform(-1.0, 1.0, n_tracks), rng.uniform(-0.7, 0.7, n_tracks), rng.uniform(*depth, n_tracks),
-    ])
+    P = np.column_stack(
+        [
+            rng.uniform(-1.0, 1.0, n_tracks),
+            rng.uniform(-0.7, 0.7, n_tracks),
+            rng.uniform(*depth, n_tracks),
+        ]
+    )
     centres = np.zeros((n_views, 3))
     centres[:, 0] = np.linspace(-baseline / 2, baseline / 2, n_views)
     R_world_cam = geo.rotation_from_axis_angle(rng.normal(0.0, np.deg2rad(2.0), (n_views, 3)))
@@ -100,9 +104,9 @@ N, V = x_clean.shape[:2]
 Sigma_px = random_covariances(rng, (N, V))
 x_noisy = add_noise(rng, x_clean, Sigma_px)
 
-W_info = F**2 * np.linalg.inv(Sigma_px)          # inverse covariance in normalised units
+W_info = F**2 * np.linalg.inv(Sigma_px)  # inverse covariance in normalised units
 scale = np.trace(W_info, axis1=-2, axis2=-1) / 2  # s of W = s R diag(beta, 1 - beta) R^T
-W_unit = W_info / np.median(scale)               # KLTNet-like: median scale 1
+W_unit = W_info / np.median(scale)  # KLTNet-like: median scale 1
 W_iso = np.mean(scale) * np.broadcast_to(np.eye(2), (N, V, 2, 2))  # isotropic, same scale
 
 
@@ -134,8 +138,10 @@ print(f"{N} tracks x {V} views; median weight scale of Sigma^-1: {np.median(scal
 iterations = [1, 2, 3, 5]  # each count compiles the solver once (~1-2 s); 0 is point_dlt
 INFO, UNIT, ISO = "W = Sigma^-1 (scale ~2e5)", "W = Sigma^-1 / median (scale 1)", "W = isotropic (scale ~2e5)"
 weightings = {INFO: W_info, UNIT: W_unit, ISO: W_iso}
-runs = {name: [geo.triangulate_result(x_noisy, R, t, W, iterations=k, damping=0.1) for k in iterations]
-        for name, W in weightings.items()}
+runs = {
+    name: [geo.triangulate_result(x_noisy, R, t, W, iterations=k, damping=0.1) for k in iterations]
+    for name, W in weightings.items()
+}
 converged_cost = {
     INFO: np.asarray(runs[INFO][-1].cost),
     UNIT: np.asarray(runs[INFO][-1].cost) / np.median(scale),  # same minimiser, cost scales with W
@@ -157,8 +163,10 @@ for ax in (ax0, ax1):
 plt.show()
 print("mean 3D error [m] after k updates")
 for name, rs in runs.items():
-    print(f"{name:34s} 0: {mean_error(rs[0].point_dlt):.4f} ",
-          "  ".join(f"{k}: {mean_error(r.point):.4f}" for k, r in zip(iterations, rs)))
+    print(
+        f"{name:34s} 0: {mean_error(rs[0].point_dlt):.4f} ",
+        "  ".join(f"{k}: {mean_error(r.point):.4f}" for k, r in zip(iterations, rs)),
+    )
 
 # %% [markdown]
 # ## 2. Unrolled against implicit gradients
@@ -249,8 +257,14 @@ def loss_all(P):
 
 fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 3.8))
 ax0.semilogx(cs / 0.1, [mean_error(P) for P in sweep_c], marker="o", label="scale c swept, damping 0.1")
-ax0.semilogx(1 / lams, [mean_error(P) for P in sweep_lam], marker="x", linestyle="none", markersize=9,
-             label="damping swept, c = 1")
+ax0.semilogx(
+    1 / lams,
+    [mean_error(P) for P in sweep_lam],
+    marker="x",
+    linestyle="none",
+    markersize=9,
+    label="damping swept, c = 1",
+)
 ax1.semilogx(cs / 0.1, [loss_all(P) for P in sweep_c], marker="o")
 for ax, what in ((ax0, "mean 3D error [m]"), (ax1, "L_tri x F [px]")):
     ax.axvline(1 / 0.1, color="grey", linestyle=":", label="KLTNet-like weights (c = 1, damping 0.1)")

@@ -69,8 +69,10 @@ seq = dg.generate_sequence(cfg.sequence, seed=5)
 gt = dg.compute_tracks(seq, dataclasses.replace(cfg.tracks, min_distance=10.0, min_parallax=0.0))
 evaluated = metrics.evaluated_tracks(gt.visible)
 T, P = gt.visible.shape
-print(f"{T} frames {seq.frames.shape[2]}x{seq.frames.shape[1]}, {P} features in frame 0, "
-      f"{evaluated.sum()} visible in every frame (evaluated); rendered in {time.perf_counter() - t_start:.0f} s")
+print(
+    f"{T} frames {seq.frames.shape[2]}x{seq.frames.shape[1]}, {P} features in frame 0, "
+    f"{evaluated.sum()} visible in every frame (evaluated); rendered in {time.perf_counter() - t_start:.0f} s"
+)
 
 # %% [markdown]
 # ## Tracking
@@ -107,9 +109,16 @@ ms = {"KLTNet": ms_net, "OpenCV KLT": ms_klt}
 summary = {name: metrics.summarize(r.tracks, r.valid, gt.tracks, gt.visible) for name, r in methods.items()}
 errors = {name: metrics.tracking_errors(r.tracks, r.valid, gt.tracks, gt.visible) for name, r in methods.items()}
 
-cols = [("prec@1px", "< 1 px"), ("prec@2px", "< 2 px"), ("prec@3px", "< 3 px"), ("prec@5px", "< 5 px"),
-        ("ap_tapvid", "AP (TAP-Vid)"), ("median_first", "median first [px]"), ("median_last", "median last [px]"),
-        ("survival_final", "survival")]
+cols = [
+    ("prec@1px", "< 1 px"),
+    ("prec@2px", "< 2 px"),
+    ("prec@3px", "< 3 px"),
+    ("prec@5px", "< 5 px"),
+    ("ap_tapvid", "AP (TAP-Vid)"),
+    ("median_first", "median first [px]"),
+    ("median_last", "median last [px]"),
+    ("survival_final", "survival"),
+]
 share = {"prec@1px", "prec@2px", "prec@3px", "prec@5px", "survival_final"}  # printed as percentages
 table = markdown_table(
     ["method", *(c[1] for c in cols), "ms/frame"],
@@ -134,8 +143,12 @@ if finite.max() > 3 * zoom_top:
     display(zoom)
 temporal = {name: metrics.temporal_errors(e) for name, e in errors.items()}
 for name, te in temporal.items():
-    print(f"{name:11s} median per interval [px]:", "  ".join(f"{m:.2f}" for m in te["median"]),
-          "| lost:", "  ".join(f"{100 * s:.0f}%" for s in te["lost_share"]))
+    print(
+        f"{name:11s} median per interval [px]:",
+        "  ".join(f"{m:.2f}" for m in te["median"]),
+        "| lost:",
+        "  ".join(f"{100 * s:.0f}%" for s in te["lost_share"]),
+    )
 
 # %% [markdown]
 # ## Tracks and weights on the image
@@ -164,7 +177,9 @@ for k, p in enumerate(ids):
     if ok[t_show]:
         ax.plot(*ellipses[k].T, color=colors[k], linewidth=1.2)
         ax.scatter(*res.tracks[t_show, p], color=colors[k], s=12, zorder=3)
-ax.scatter(gt.tracks[t_show, ids, 0], gt.tracks[t_show, ids, 1], marker="x", color="white", s=20, linewidths=1, zorder=4)
+ax.scatter(
+    gt.tracks[t_show, ids, 0], gt.tracks[t_show, ids, 1], marker="x", color="white", s=20, linewidths=1, zorder=4
+)
 ax.set_title(f"frame {t_show}: KLTNet tracks, W ellipses (scale_px = {scale_px:g}), GT as white crosses")
 ax.set_axis_off()
 plt.show()
@@ -181,8 +196,8 @@ plt.show()
 # its component along the strong one; for an informative $W$ the first is the larger.
 
 # %%
-obs = alive[1:, evaluated]                       # live observations of the evaluated tracks, frames 1..
-W = res.weights[1:, evaluated][obs]              # (n, 2, 2)
+obs = alive[1:, evaluated]  # live observations of the evaluated tracks, frames 1..
+W = res.weights[1:, evaluated][obs]  # (n, 2, 2)
 e_vec = (res.tracks[1:, evaluated] - gt.tracks[1:, evaluated])[obs]
 err = np.linalg.norm(e_vec, axis=-1)
 s = np.trace(W, axis1=-2, axis2=-1)
@@ -202,21 +217,36 @@ for lo, hi in itertools.pairwise(edges):
     if m.any():
         centres.append(np.median(s[m])), medians.append(np.median(err[m]))
 ax0.plot(centres, np.maximum(medians, 1e-3), color="C3", marker="o", label="median per scale quintile")
-ax0.set(xscale="log", yscale="log", xlabel="normalised scale s = tr W", ylabel="tracking error [px]",
-        title=f"Spearman rho = {rho:+.2f} ({len(err)} observations)")
+ax0.set(
+    xscale="log",
+    yscale="log",
+    xlabel="normalised scale s = tr W",
+    ylabel="tracking error [px]",
+    title=f"Spearman rho = {rho:+.2f} ({len(err)} observations)",
+)
 ax0.legend(fontsize=8)
 lim = max(along_weak.max(), along_strong.max(), 1e-2) * 1.1
 ax1.scatter(np.maximum(along_strong, 1e-4), np.maximum(along_weak, 1e-4), c=np.log10(anisotropy), s=6, cmap="viridis")
 ax1.plot([1e-4, lim], [1e-4, lim], color="grey", linewidth=0.8)
-ax1.set(xscale="log", yscale="log", xlabel="|error| along W's strong axis [px]", ylabel="|error| along W's weak axis [px]",
-        title="colour: log10 anisotropy (eigenvalue ratio)")
+ax1.set(
+    xscale="log",
+    yscale="log",
+    xlabel="|error| along W's strong axis [px]",
+    ylabel="|error| along W's weak axis [px]",
+    title="colour: log10 anisotropy (eigenvalue ratio)",
+)
 for ax in (ax0, ax1):
     ax.grid(alpha=0.3)
 plt.show()
-print(f"median scale {np.median(s):.3g} (quartiles {np.quantile(s, 0.25):.3g}-{np.quantile(s, 0.75):.3g}); "
-      f"median eigenvalue ratio {np.median(anisotropy):.2f}")
-print(f"median |error| along weak axis {np.median(along_weak):.3f} px, along strong axis {np.median(along_strong):.3f} px; "
-      f"weak > strong for {np.mean(along_weak > along_strong):.0%} of the observations")
+print(
+    f"median scale {np.median(s):.3g} (quartiles {np.quantile(s, 0.25):.3g}-{np.quantile(s, 0.75):.3g}); "
+    f"median eigenvalue ratio {np.median(anisotropy):.2f}"
+)
+print(
+    f"median |error| along weak axis {np.median(along_weak):.3f} px, along strong axis "
+    f"{np.median(along_strong):.3f} px; "
+    f"weak > strong for {np.mean(along_weak > along_strong):.0%} of the observations"
+)
 
 # %%
 print(f"notebook ran in {time.perf_counter() - t_start:.1f} s")

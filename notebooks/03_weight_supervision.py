@@ -24,7 +24,8 @@
 # | R1 | I | CoarseFlowNet only (no refiner) |
 # | R2 | I | offset loss only (`fixed`) |
 # | R3 / R4 | $sI$ / $W(s, \alpha, \beta)$ | Gaussian NLL of the GT position, pixels (`nll_iso` / `nll_aniso`) |
-# | R5 / R6 | $sI$ / $W(s, \alpha, \beta)$ | differentiable triangulation, normalised coordinates (`tri_iso` / `tri_aniso`, KLTNet) |
+# | R5 / R6 | $sI$ / $W(s, \alpha, \beta)$ | differentiable triangulation, normalised coordinates (`tri_iso` /
+# `tri_aniso`, KLTNet) |
 # | KLT | I | OpenCV pyramidal LK (VINS-Mono settings) |
 #
 # This notebook reads an **experiment run directory** written by `python -m experiments.run`
@@ -114,10 +115,13 @@ ORDER = [n for n in ("R1", "R2", "R3", "R4", "R5", "R6", "KLT", "KLT-FB", "DIS")
 ORDER += [n for n in results if n not in ORDER]
 failed = sorted(p.name.split(".")[0] for p in (RUN_DIR / "rows").glob("*.error.txt"))
 any_row = results[ORDER[0]]
-print(f"preset {CONFIG['preset']!r}: {len(results)} rows ({', '.join(ORDER)})"
-      + (f"; FAILED: {failed}" if failed else ""))
-print(f"evaluated on {len(any_row['eval_sequences'])} held-out sequence(s) x {any_row['eval_frames']} frames, "
-      f"{any_row['tracking']['n_tracks']} tracks, {any_row['tracking']['n_obs']} scored observations per row")
+print(
+    f"preset {CONFIG['preset']!r}: {len(results)} rows ({', '.join(ORDER)})" + (f"; FAILED: {failed}" if failed else "")
+)
+print(
+    f"evaluated on {len(any_row['eval_sequences'])} held-out sequence(s) x {any_row['eval_frames']} frames, "
+    f"{any_row['tracking']['n_tracks']} tracks, {any_row['tracking']['n_obs']} scored observations per row"
+)
 
 
 # %% [markdown]
@@ -126,6 +130,7 @@ print(f"evaluated on {len(any_row['eval_sequences'])} held-out sequence(s) x {an
 # Tracking: the share of scored observations within 1/2/3/5 px, TAP-Vid's average precision, the
 # median error over the first (*short*) and last (*long*) fifth of the frames, and the share of
 # tracks alive at the end. Best value of each column in bold.
+
 
 # %%
 def value(r, section, key):
@@ -136,12 +141,18 @@ def table(names, columns, higher_better=()):
     # one row per run row, one column per (header, section, key, format) of COLUMNS; the best value
     # of each column (the lowest, or the highest for higher_better) in bold, counts never
     counts = ("tracks", "PnP frames")
-    return Markdown(markdown_table(
-        ["row", "label", *(c[0] for c in columns)],
-        [[n, results[n]["label"], *(value(results[n], s, k) for _, s, k, _ in columns)] for n in names],
-        formats=[None, None, *(c[3] for c in columns)],
-        best=[None, None, *(None if c[0] in counts else "max" if c[0] in higher_better else "min" for c in columns)],
-    ))
+    return Markdown(
+        markdown_table(
+            ["row", "label", *(c[0] for c in columns)],
+            [[n, results[n]["label"], *(value(results[n], s, k) for _, s, k, _ in columns)] for n in names],
+            formats=[None, None, *(c[3] for c in columns)],
+            best=[
+                None,
+                None,
+                *(None if c[0] in counts else "max" if c[0] in higher_better else "min" for c in columns),
+            ],
+        )
+    )
 
 
 TRACKING = [c for c in COLUMNS if c[1] == "tracking"]
@@ -164,8 +175,25 @@ others = {t: [n for n in names if n in results] for t, names in TABLES.items() i
 for t, names in others.items():
     if len(names) > 1 and any(n not in main_rows for n in names):  # tables with rows beyond the main one
         display(Markdown(f"**{t}**"))
-        display(table(names, [c for c in COLUMNS if c[0] in ("prec@1px", "prec@3px", "median short [px]", "median long [px]",
-                                                             "tri rel err, W", "PnP rot [deg], W")], HIGHER))
+        display(
+            table(
+                names,
+                [
+                    c
+                    for c in COLUMNS
+                    if c[0]
+                    in (
+                        "prec@1px",
+                        "prec@3px",
+                        "median short [px]",
+                        "median long [px]",
+                        "tri rel err, W",
+                        "PnP rot [deg], W",
+                    )
+                ],
+                HIGHER,
+            )
+        )
 
 # %% [markdown]
 # ## Precision curves and errors over time
@@ -174,7 +202,9 @@ for t, names in others.items():
 curves = {n: results[n]["tracking"]["precision_curve"] for n in main_rows}
 display(precision_curve_figure(curves, title="Tracking precision (held-out)", figsize=(6.5, 4.0)))
 box_rows = [n for n in ("KLT", "R1", "R2", "R4", "R6") if n in errors]
-display(temporal_boxplot_figure({n: errors[n] for n in box_rows}, title="Tracking error per interval", figsize=(8.0, 3.8)))
+display(
+    temporal_boxplot_figure({n: errors[n] for n in box_rows}, title="Tracking error per interval", figsize=(8.0, 3.8))
+)
 
 # %% [markdown]
 # ## Estimator proxy: predicted W against W = I
@@ -185,14 +215,19 @@ display(temporal_boxplot_figure({n: errors[n] for n in box_rows}, title="Trackin
 
 # %%
 variants = [("identity", "W = I"), ("weighted", "predicted W"), ("weighted_rej", "predicted W + rejection")]
-panels = [("triangulation", "rel_err_median", "median relative 3-D error"), ("pnp", "rot_deg_median", "median PnP rotation error [deg]")]
+panels = [
+    ("triangulation", "rel_err_median", "median relative 3-D error"),
+    ("pnp", "rot_deg_median", "median PnP rotation error [deg]"),
+]
 fig, axes = plt.subplots(1, 2, figsize=(12, 4), layout="constrained")
 x = np.arange(len(main_rows))
 for ax, (section, key, ylabel) in zip(axes, panels):
     for k, (variant, label) in enumerate(variants):
         v = [value(results[n], section, f"{variant}/{key}") for n in main_rows]
         ax.bar(x + (k - 1) * 0.27, v, width=0.27, label=label, color=f"C{k}")
-    ratio = [value(results[n], section, f"weighted/{key}") / value(results[n], section, f"identity/{key}") for n in main_rows]
+    ratio = [
+        value(results[n], section, f"weighted/{key}") / value(results[n], section, f"identity/{key}") for n in main_rows
+    ]
     ax.set_xticks(x, [f"{n}\n{r:.3f}" for n, r in zip(main_rows, ratio)])
     ax.set(ylabel=ylabel, title=f"{section} (tick: W / I ratio)")
     ax.grid(True, axis="y", alpha=0.3)
@@ -230,7 +265,10 @@ def refiner_dir(row):
     # the training run of a row: train/<strategy>-<hash>/ whose recorded config is the row's
     want = strip(row["row_config"]["train"])
     for cfg_path in sorted((RUN_DIR / "train").glob(f"{want['strategy']}-*/config.json")):
-        if strip(json.loads(cfg_path.read_text())["experiment"]) == want and (cfg_path.parent / "refiner.msgpack").exists():
+        if (
+            strip(json.loads(cfg_path.read_text())["experiment"]) == want
+            and (cfg_path.parent / "refiner.msgpack").exists()
+        ):
             return cfg_path.parent
     return None
 
@@ -253,7 +291,9 @@ weights = {}
 if missing:
     print("weights section skipped; missing:", ", ".join(missing))
 else:
-    seqs = load_eval_sequences(eval_root, EvalConfig(sequences=ev["sequences"], frames=ev["frames"], n_intervals=ev["n_intervals"]))
+    seqs = load_eval_sequences(
+        eval_root, EvalConfig(sequences=ev["sequences"], frames=ev["frames"], n_intervals=ev["n_intervals"])
+    )
 
     def flows(seq):
         # the run's cached CoarseFlowNet flows; anything missing is computed into a scratch cache,
@@ -277,8 +317,13 @@ else:
             s = tr if model.config.weights == "anisotropic" else tr / 2  # W = s R diag(b, 1-b) R^T, or s I
             s_all.append(s), beta_all.append(lam[:, 0] / np.maximum(tr, 1e-12))
             err_all.append(np.linalg.norm(res.tracks[1:] - seq.gt[1:], axis=-1)[live])
-        weights[n] = {"weights": model.config.weights, "median_scale": med, "s": np.concatenate(s_all),
-                      "beta": np.concatenate(beta_all), "err": np.concatenate(err_all)}
+        weights[n] = {
+            "weights": model.config.weights,
+            "median_scale": med,
+            "s": np.concatenate(s_all),
+            "beta": np.concatenate(beta_all),
+            "err": np.concatenate(err_all),
+        }
 
     def rho_text(w):
         if np.ptp(w["s"]) == 0:  # a rank correlation needs ranks: W = I (R2), or a constant scale
@@ -288,12 +333,34 @@ else:
     rows = []
     for n, w in weights.items():
         q = np.quantile(w["s"], [0.1, 0.5, 0.9])
-        rows.append([n, w["weights"], w["median_scale"], " / ".join(f"{v:.3g}" for v in q), np.median(w["beta"]),
-                     rho_text(w), len(w["s"])])
-    display(Markdown(markdown_table(
-        ["row", "W", "training median scale", "s: 10% / 50% / 90%", "beta_min median", "Spearman(s, error)", "observations"],
-        rows, formats=[None, None, "{:.3g}", None, "{:.3f}", None, None],
-    )))
+        rows.append(
+            [
+                n,
+                w["weights"],
+                w["median_scale"],
+                " / ".join(f"{v:.3g}" for v in q),
+                np.median(w["beta"]),
+                rho_text(w),
+                len(w["s"]),
+            ]
+        )
+    display(
+        Markdown(
+            markdown_table(
+                [
+                    "row",
+                    "W",
+                    "training median scale",
+                    "s: 10% / 50% / 90%",
+                    "beta_min median",
+                    "Spearman(s, error)",
+                    "observations",
+                ],
+                rows,
+                formats=[None, None, "{:.3g}", None, "{:.3f}", None, None],
+            )
+        )
+    )
 
 # %%
 if weights:
@@ -308,7 +375,13 @@ if weights:
     for k, n in enumerate(names):
         w = weights[n]
         ax2.scatter(np.maximum(w["s"], 1e-6), np.maximum(w["err"], 1e-3), s=6, alpha=0.5, color=f"C{k}", label=n)
-    ax2.set(xscale="log", yscale="log", xlabel="normalised scale s", ylabel="tracking error [px]", title="scale against error")
+    ax2.set(
+        xscale="log",
+        yscale="log",
+        xlabel="normalised scale s",
+        ylabel="tracking error [px]",
+        title="scale against error",
+    )
     ax2.legend(fontsize=8)
     for ax in (ax0, ax1, ax2):
         ax.grid(alpha=0.3)

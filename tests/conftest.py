@@ -23,9 +23,12 @@ if "KLTNET_TESTS_SESSION_CACHE" not in os.environ:
     atexit.register(shutil.rmtree, os.environ["KLTNET_TESTS_SESSION_CACHE"], ignore_errors=True)
 _CACHE = os.environ["KLTNET_TESTS_SESSION_CACHE"]
 if os.environ.get("KLTNET_TESTS_JAX_CACHE", "on") != "off":
-    for _k, _v in {"KLTNET_JAX_CACHE_DIR": _CACHE, "JAX_COMPILATION_CACHE_DIR": _CACHE,
-                   "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-                   "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}.items():
+    for _k, _v in {
+        "KLTNET_JAX_CACHE_DIR": _CACHE,
+        "JAX_COMPILATION_CACHE_DIR": _CACHE,
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+        "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
+    }.items():
         os.environ[_k] = _v
 else:
     os.environ["KLTNET_JAX_CACHE_DIR"] = "off"
@@ -41,15 +44,19 @@ else:
 # (tests/train/test_precision.py says how much).  What ships runs at XLA's defaults, and the
 # benchmarks (``kltnet bench``) measure that, never the tests.  KLTNET_TESTS_XLA_OPT=default runs
 # the whole suite at XLA's defaults.
-TEST_XLA_FLAGS = ([] if os.environ.get("KLTNET_TESTS_XLA_OPT") == "default" else
-                  ["--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"])
+TEST_XLA_FLAGS = (
+    []
+    if os.environ.get("KLTNET_TESTS_XLA_OPT") == "default"
+    else ["--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"]
+)
 for _flag in TEST_XLA_FLAGS:
     if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_flag}".strip()
 
-import jax
-import numpy as np
-import pytest
+# XLA reads XLA_FLAGS when jax is first imported, so the flags are set above.
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 
 @pytest.fixture
@@ -111,10 +118,12 @@ if _PROFILE_DIR:
     import json
     import time
 
-    _EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace_s",
-               "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
-               "/jax/core/compile/backend_compile_duration": "compile_or_load_s",
-               "/jax/compilation_cache/cache_retrieval_time_sec": "load_s"}
+    _EVENTS = {
+        "/jax/core/compile/jaxpr_trace_duration": "trace_s",
+        "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
+        "/jax/core/compile/backend_compile_duration": "compile_or_load_s",
+        "/jax/compilation_cache/cache_retrieval_time_sec": "load_s",
+    }
     _profile: dict[str, dict[str, float]] = {}
     _current = {"test": "(collection)"}
 

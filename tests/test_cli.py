@@ -26,17 +26,32 @@ def test_bench_unknown_section_exits(tmp_path):
 # Per section: the keys whose value must be positive, and (row, base row) pairs whose ratio must
 # be the quotient of their values.  One test per group, so the pytest-xdist workers share them.
 _BENCH_CHECKS = {
-    "tracker": ([("tracker", "kltnet_ms_per_frame_25"), ("tracker", "kltnet_ms_per_frame_50"),
-                 ("tracker", "opencv_klt_ms_per_frame_50"), ("tracker", "first_call_s_cold"), ("tracker", "peak_rss_mb"),
-                 ("tracker", "refiner_ms")],
-                [("kltnet_ms_per_frame_50", "opencv_klt_ms_per_frame_50")]),
+    "tracker": (
+        [
+            ("tracker", "kltnet_ms_per_frame_25"),
+            ("tracker", "kltnet_ms_per_frame_50"),
+            ("tracker", "opencv_klt_ms_per_frame_50"),
+            ("tracker", "first_call_s_cold"),
+            ("tracker", "peak_rss_mb"),
+            ("tracker", "refiner_ms"),
+        ],
+        [("kltnet_ms_per_frame_50", "opencv_klt_ms_per_frame_50")],
+    ),
     "flow": ([("flow", "tracker_pair_ms")], [("tracker_pair_ms", "pair_ms")]),
     "data_gen": ([("data_gen", "GT flow 320x240")], []),
-    "training": ([("training", "stage1_pairs_per_s_float32"), ("training", "stage2_tracks_per_s_float32"),
-                  ("training", "stage2_step_memory_MB_float32"), ("training", "stage2_fit_ms_per_step_prefetch2")],
-                 [("stage2_fit_ms_per_step_prefetch2", "stage2_fit_ms_per_step_prefetch0")]),
-    "profile": ([("profile", "tracker_device_step"), ("profile", "stage2_loss_forward_backward")],
-                [("tracker_device_step", "tracker_step_total")]),
+    "training": (
+        [
+            ("training", "stage1_pairs_per_s_float32"),
+            ("training", "stage2_tracks_per_s_float32"),
+            ("training", "stage2_step_memory_MB_float32"),
+            ("training", "stage2_fit_ms_per_step_prefetch2"),
+        ],
+        [("stage2_fit_ms_per_step_prefetch2", "stage2_fit_ms_per_step_prefetch0")],
+    ),
+    "profile": (
+        [("profile", "tracker_device_step"), ("profile", "stage2_loss_forward_backward")],
+        [("tracker_device_step", "tracker_step_total")],
+    ),
 }
 
 
@@ -67,15 +82,18 @@ def test_bench_other_sections_quick(sections, tmp_path, capsys):
         assert _BENCH_CHECKS[section][0][0][1] in text, section
 
 
-@pytest.mark.parametrize("argv, names", [
-    (["track", "{tmp}/no/such/dir", "--out", "{tmp}/o"], "does not exist"),
-    (["vio", "{tmp}/no/such/seq", "--out", "{tmp}/o"], "not a EuRoC sequence"),
-    (["probe-refiner", "--refiner", "{tmp}/missing.msgpack", "--out", "{tmp}/p.json"], "missing.msgpack"),
-    (["eval-flow", "--data", "{tmp}/no/data", "--out", "{tmp}/e.json"], "no/data"),
-    (["train-flow", "--data", "{tmp}/no/data", "--workdir", "{tmp}/w"], "no/data"),
-    (["train-refiner", "--data", "{tmp}/no/data", "--workdir", "{tmp}/w"], "no/data"),
-    (["demo", "--frames", "3", "--out", "{tmp}/d"], "--frames"),
-])
+@pytest.mark.parametrize(
+    "argv, names",
+    [
+        (["track", "{tmp}/no/such/dir", "--out", "{tmp}/o"], "does not exist"),
+        (["vio", "{tmp}/no/such/seq", "--out", "{tmp}/o"], "not a EuRoC sequence"),
+        (["probe-refiner", "--refiner", "{tmp}/missing.msgpack", "--out", "{tmp}/p.json"], "missing.msgpack"),
+        (["eval-flow", "--data", "{tmp}/no/data", "--out", "{tmp}/e.json"], "no/data"),
+        (["train-flow", "--data", "{tmp}/no/data", "--workdir", "{tmp}/w"], "no/data"),
+        (["train-refiner", "--data", "{tmp}/no/data", "--workdir", "{tmp}/w"], "no/data"),
+        (["demo", "--frames", "3", "--out", "{tmp}/d"], "--frames"),
+    ],
+)
 def test_commands_turn_bad_input_into_one_line(tmp_path, capsys, argv, names):
     """Each subcommand's anticipated errors end in one line naming the problem and exit code != 0
     (no traceback); the line starts with the command's name.  In this process: ``main`` raises
@@ -94,8 +112,12 @@ def test_bad_input_in_a_real_process_is_one_line_and_exit_code_1(tmp_path):
     import subprocess
     import sys
 
-    r = subprocess.run([sys.executable, "-m", "kltnet_jax.cli", "track", str(tmp_path / "no/such/dir"), "--out", str(tmp_path / "o")],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-m", "kltnet_jax.cli", "track", str(tmp_path / "no/such/dir"), "--out", str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 1
     assert "Traceback" not in r.stderr, r.stderr[-2000:]
     last = r.stderr.strip().splitlines()

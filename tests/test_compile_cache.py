@@ -14,8 +14,23 @@ from kltnet_jax import _compile_cache
 
 def _demo(out, cache) -> dict:
     env = {**os.environ, "KLTNET_JAX_CACHE_DIR": str(cache)}
-    cmd = [sys.executable, "-m", "kltnet_jax.cli", "demo", "--out", str(out), "--frames", "6", "--width", "160",
-           "--height", "128", "--max-features", "20", "--no-recording"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "kltnet_jax.cli",
+        "demo",
+        "--out",
+        str(out),
+        "--frames",
+        "6",
+        "--width",
+        "160",
+        "--height",
+        "128",
+        "--max-features",
+        "20",
+        "--no-recording",
+    ]
     subprocess.run(cmd, env=env, check=True, capture_output=True, timeout=600)
     return json.loads((out / "metrics.json").read_text())["compilation"]
 

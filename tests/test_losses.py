@@ -141,7 +141,9 @@ def test_gaussian_nll_matches_scipy(rng):
     raw = rng.normal(size=(20, 3))
     W = np.asarray(weight_matrix(jnp.asarray(raw, jnp.float32)), np.float64)
     r = rng.normal(size=(20, 2))
-    want = np.mean([-multivariate_normal(np.zeros(2), np.linalg.inv(Wi)).logpdf(ri) - np.log(2 * np.pi) for Wi, ri in zip(W, r)])
+    want = np.mean(
+        [-multivariate_normal(np.zeros(2), np.linalg.inv(Wi)).logpdf(ri) - np.log(2 * np.pi) for Wi, ri in zip(W, r)]
+    )
     got = gaussian_nll(jnp.asarray(r, jnp.float32), jnp.asarray(W, jnp.float32), jnp.ones(20, bool))
     assert float(got) == pytest.approx(want, rel=1e-4, abs=1e-4)
 
@@ -163,7 +165,12 @@ def _direct_match(f1, f2, flow, valid):
             x0, y0 = int(np.floor(tx)), int(np.floor(ty))
             ax, ay = tx - x0, ty - y0
             nll = 0.0
-            for dx, dy, wgt in ((0, 0, (1 - ax) * (1 - ay)), (1, 0, ax * (1 - ay)), (0, 1, (1 - ax) * ay), (1, 1, ax * ay)):
+            for dx, dy, wgt in (
+                (0, 0, (1 - ax) * (1 - ay)),
+                (1, 0, ax * (1 - ay)),
+                (0, 1, (1 - ax) * ay),
+                (1, 1, ax * ay),
+            ):
                 qx, qy = min(x0 + dx, w - 1), min(y0 + dy, h - 1)
                 nll -= wgt * logp[i, j, qy * w + qx]
             tot += nll

@@ -39,8 +39,9 @@ def _child(setting: str | None) -> tuple[list[int], int]:
     env = {k: v for k, v in os.environ.items() if k != _malloc.ENV_VAR}
     if setting is not None:
         env[_malloc.ENV_VAR] = setting
-    out = subprocess.run([sys.executable, "-c", _CHILD], env=env, check=True, capture_output=True, text=True,
-                         timeout=120).stdout.split("\n")
+    out = subprocess.run(
+        [sys.executable, "-c", _CHILD], env=env, check=True, capture_output=True, text=True, timeout=120
+    ).stdout.split("\n")
     return [int(x) for x in out[0].split()], int(out[1])
 
 

@@ -90,7 +90,8 @@ def test_notebook_stored_without_outputs(path):
     nb = nbformat.read(path, as_version=4)
     nbformat.validate(nb)
     dirty = [
-        i for i, c in enumerate(nb.cells)
+        i
+        for i, c in enumerate(nb.cells)
         if c.cell_type == "code" and (c.get("outputs") or c.get("execution_count") is not None)
     ]
     assert not dirty, f"{path.name}: cells {dirty} carry outputs; clear them before committing"
@@ -105,8 +106,12 @@ NEEDS_ABLATION_RUN = {"03_weight_supervision"}
 
 
 def _execution_params(paths):
-    return [pytest.param(p, id=p.name, marks=[pytest.mark.xdist_group("smoke_ablation")] if p.stem in NEEDS_ABLATION_RUN else [])
-            for p in paths]
+    return [
+        pytest.param(
+            p, id=p.name, marks=[pytest.mark.xdist_group("smoke_ablation")] if p.stem in NEEDS_ABLATION_RUN else []
+        )
+        for p in paths
+    ]
 
 
 @pytest.mark.parametrize("path", _execution_params(SOURCES))

@@ -7,7 +7,14 @@ import shutil
 
 import pytest
 
-from kltnet_jax.pretrained import HESSIAN_GAIN_KEY, LK_READOUT, PRETRAINED_REFINERS, SHIPPED, load_refiner, pretrained_refiner
+from kltnet_jax.pretrained import (
+    HESSIAN_GAIN_KEY,
+    LK_READOUT,
+    PRETRAINED_REFINERS,
+    SHIPPED,
+    load_refiner,
+    pretrained_refiner,
+)
 
 
 def test_shipped_names_map_to_weights_and_readouts():
@@ -25,7 +32,8 @@ def test_readout_overrides_change_only_the_readout():
     lk, params2, _ = load_refiner(SHIPPED["refiner"], {"lk_iterations": 3, "lk_template": "reference"})
     assert paper.config.lk_iterations == 0 and lk.config.lk_iterations == 3 and lk.config.lk_template == "reference"
     assert {f: getattr(paper.config, f) for f in ("hidden", "patches", "weights")} == {
-        f: getattr(lk.config, f) for f in ("hidden", "patches", "weights")}
+        f: getattr(lk.config, f) for f in ("hidden", "patches", "weights")
+    }
     with pytest.raises(ValueError, match="may only change"):
         load_refiner(SHIPPED["refiner"], {"hidden": 64})
 
@@ -33,8 +41,11 @@ def test_readout_overrides_change_only_the_readout():
 def test_hessian_refiners_are_the_lk_readout_with_calibrated_hessian_weights():
     """``refiner[_fixed|_mix]_hessian``: the shipped LK readout with W from the LK information and a
     positive gain (calibrated by ``experiments.calibrate_lk_weights``); each loads."""
-    for name, base in (("refiner_hessian", "refiner"), ("refiner_fixed_hessian", "refiner_fixed"),
-                       ("refiner_mix_hessian", "refiner_mix")):
+    for name, base in (
+        ("refiner_hessian", "refiner"),
+        ("refiner_fixed_hessian", "refiner_fixed"),
+        ("refiner_mix_hessian", "refiner_mix"),
+    ):
         path, ov = pretrained_refiner(name)
         assert path == pretrained_refiner(base)[0]
         assert {k: v for k, v in ov.items() if k in LK_READOUT} == LK_READOUT
@@ -61,7 +72,9 @@ def test_hessian_readout_needs_a_calibrated_gain(tmp_path):
     meta = read_params_metadata(SHIPPED["refiner"])
     del meta[HESSIAN_GAIN_KEY]
     path.with_suffix(".json").write_text(json.dumps(meta))
-    with pytest.raises(ValueError, match=r"r.msgpack: .*no calibrated Hessian-W gain.*calibrate_lk_weights --refiner .*r.msgpack"):
+    with pytest.raises(
+        ValueError, match=r"r.msgpack: .*no calibrated Hessian-W gain.*calibrate_lk_weights --refiner .*r.msgpack"
+    ):
         load_refiner(path, {"lk_weights": "hessian"})
     assert load_refiner(path, {"lk_weights": "hessian", "lk_weight_gain": 2.5})[0].config.lk_weight_gain == 2.5
     assert load_refiner(path, {"lk_weights": "learned"})[0].config.lk_weights == "learned"  # no gain needed

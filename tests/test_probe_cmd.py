@@ -13,8 +13,29 @@ from kltnet_jax.cli import main
 
 def test_probe_refiner_shipped_default_meets_the_precision_goals(tmp_path, capsys):
     out = tmp_path / "probe.json"
-    main(["probe-refiner", "--sequences", "2", "--frames", "6", "--max-points", "40", "--images", "camera",
-          "--image-shifts", "0", "0.5", "3.5", "--shifts", "-1", "0.5", "2", "--out", str(out)])
+    main(
+        [
+            "probe-refiner",
+            "--sequences",
+            "2",
+            "--frames",
+            "6",
+            "--max-points",
+            "40",
+            "--images",
+            "camera",
+            "--image-shifts",
+            "0",
+            "0.5",
+            "3.5",
+            "--shifts",
+            "-1",
+            "0.5",
+            "2",
+            "--out",
+            str(out),
+        ]
+    )
     rep = json.loads(out.read_text())
     assert out.with_suffix(".md").read_text().startswith("| probe |")
     assert "identical triplets" in capsys.readouterr().out
@@ -33,10 +54,10 @@ def test_probe_refiner_shipped_default_meets_the_precision_goals(tmp_path, capsy
 def test_paper_readout_has_no_exact_zero():
     """The same R6 weights read out by FlowDec alone move aligned patches by a few tenths of a
     pixel (the floor the LK readout removes)."""
-    import jax
-    import skimage.data
     import cv2
+    import jax
     import jax.numpy as jnp
+    import skimage.data
 
     from kltnet_jax.eval.probes import identical_triplets
     from kltnet_jax.ops import extract_patches

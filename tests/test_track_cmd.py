@@ -99,8 +99,9 @@ def test_real_image_folders_as_they_come(tmp_path):
         "g8.png": grey8,
         "g16.png": grey8.astype(np.uint16) * 257,
         "c8.png": np.repeat(grey8[..., None], 3, -1),
-        "c16a.png": np.concatenate([np.repeat(grey8[..., None], 3, -1).astype(np.uint16) * 257,
-                                    np.full((24, 32, 1), 65535, np.uint16)], -1),
+        "c16a.png": np.concatenate(
+            [np.repeat(grey8[..., None], 3, -1).astype(np.uint16) * 257, np.full((24, 32, 1), 65535, np.uint16)], -1
+        ),
     }
     for name, img in files.items():
         assert cv2.imwrite(str(tmp_path / name), img)

@@ -76,10 +76,13 @@ def test_online_without_redetection_equals_offline(long_sequence, coarse_lk, ato
     frames = long_sequence.frames
     # Random networks move little, so no patch leaves the image: set the median scale so that
     # the min-scale test drops tracks at various frames (trace W = s / median for anisotropic W).
-    probe = _random_tracker(coarse_lk=coarse_lk).track(frames, np.array([[40.0, 40.0], [80.0, 60.0], [100.0, 50.0]], np.float32))
+    probe = _random_tracker(coarse_lk=coarse_lk).track(
+        frames, np.array([[40.0, 40.0], [80.0, 60.0], [100.0, 50.0]], np.float32)
+    )
     s = np.trace(probe.weights[1:], axis1=-2, axis2=-1)
-    tracker = _random_tracker(median_scale=float(np.quantile(s, 0.02)) / TrackerConfig().min_scale, redetect=False,
-                              coarse_lk=coarse_lk)
+    tracker = _random_tracker(
+        median_scale=float(np.quantile(s, 0.02)) / TrackerConfig().min_scale, redetect=False, coarse_lk=coarse_lk
+    )
     state, out = tracker.init(frames[0])
     ids = out.ids[out.valid]
     assert len(ids) > 5
@@ -116,8 +119,13 @@ def test_min_scale_drops_observations(sequence):
     assert not dropped.valid[1:].any()
     assert tracker._step._cache_size() == 1
     other = _random_tracker(median_scale=1e9)
-    args = lambda tr: (tr._fparams, tr.refiner_params, tr._empty_state(frames[0], 32).device_arrays,  # noqa: E731
-                       jax.device_put(frames[1]), tr._scales)
+    args = lambda tr: (
+        tr._fparams,
+        tr.refiner_params,
+        tr._empty_state(frames[0], 32).device_arrays,  # noqa: E731
+        jax.device_put(frames[1]),
+        tr._scales,
+    )
     assert other._step.lower(*args(other)).as_text() == tracker._step.lower(*args(tracker)).as_text()
     # The weights are divided by the median scale.
     np.testing.assert_allclose(kept.weights[1] * 1e-6, dropped.weights[1] * 1e9, rtol=1e-4)
@@ -159,7 +167,7 @@ def test_offline_track_shapes_and_validity(tracker, sequence):
     # Lost tracks never come back.
     for p in range(4):
         v = res.valid[:, p]
-        assert np.all(v[np.argmin(v):] == False) or v.all()  # noqa: E712
+        assert np.all(v[np.argmin(v) :] == False) or v.all()  # noqa: E712
 
 
 def test_online_ids_stable_and_single_compile(tracker, sequence):
@@ -219,8 +227,13 @@ def test_online_step_has_no_hidden_transfers(tracker, sequence):
     # The guard is live: an implicit transfer in the same setting does raise.
     with pytest.raises(Exception, match="[Dd]isallowed"):
         with jax.transfer_guard("disallow"):
-            tracker._step(tracker._fparams, tracker.refiner_params, tuple(np.asarray(a) for a in state.device_arrays),
-                          jax.device_put(frames[1]), tracker._scales)
+            tracker._step(
+                tracker._fparams,
+                tracker.refiner_params,
+                tuple(np.asarray(a) for a in state.device_arrays),
+                jax.device_put(frames[1]),
+                tracker._scales,
+            )
 
 
 def test_from_files_warns_when_the_refiner_names_other_flow_weights(tmp_path):
@@ -258,7 +271,11 @@ def test_coarse_only_tracker_chains_the_coarse_flow(sequence):
     tr = Tracker(flow, CoarseOnlyRefiner(), {}, 1.0, TrackerConfig(capacity=24, min_distance=10, coarse_lk=False))
     frames = sequence.frames
     H, W = frames.shape[1:3]
-    pts = np.stack(np.meshgrid(np.linspace(30, W - 31, 4), np.linspace(30, H - 31, 3)), -1).reshape(-1, 2).astype(np.float32)
+    pts = (
+        np.stack(np.meshgrid(np.linspace(30, W - 31, 4), np.linspace(30, H - 31, 3)), -1)
+        .reshape(-1, 2)
+        .astype(np.float32)
+    )
     ours, ref = tr.track(frames, pts), coarse_track(flow, frames, pts)
     both = ours.valid & ref.valid
     assert both[1:].sum() >= 0.5 * both[1:].size

@@ -37,15 +37,20 @@ def test_ground_truth_tracks_give_a_near_exact_trajectory(sequence, tmp_path):
     # Perfect tracks and the generator's IMU noise (EuRoC densities) over 2 s: millimetres.
     assert m["keyframes"]["ate_se3_rmse_m"] < 0.005, m["keyframes"]
     assert m["keyframes"]["path_length_m"] > 0.3, "the camera must move, or a zero error proves nothing"
-    noisy = run_vio_command(VioArgs(sequence=sequence, out=tmp_path / "noisy"),
-                            frontend=_oracle(sequence, noise_px=3.0))
-    assert noisy["keyframes"]["ate_se3_rmse_m"] > m["keyframes"]["ate_se3_rmse_m"], "observations must reach the estimate"
+    noisy = run_vio_command(
+        VioArgs(sequence=sequence, out=tmp_path / "noisy"), frontend=_oracle(sequence, noise_px=3.0)
+    )
+    assert noisy["keyframes"]["ate_se3_rmse_m"] > m["keyframes"]["ate_se3_rmse_m"], (
+        "observations must reach the estimate"
+    )
 
 
 @pytest.mark.parametrize("tracker", ["klt", "kltnet"])
 def test_command_writes_every_output(sequence, tmp_path, tracker):
     out = tmp_path / tracker
-    main(["vio", str(sequence), "--out", str(out), "--tracker", tracker, "--max-features", "40", "--min-distance", "12"])
+    main(
+        ["vio", str(sequence), "--out", str(out), "--tracker", tracker, "--max-features", "40", "--min-distance", "12"]
+    )
     m = json.loads((out / "metrics.json").read_text())
     assert m["frames"] == 40 and m["mean_observations_per_frame"] > 10
     assert m["tracker"] == ("klt" if tracker == "klt" else "kltnet:refiner")
@@ -64,8 +69,9 @@ def test_pipelined_run_equals_one_end_after_the_other(sequence, tmp_path):
     """``pipeline``: the back end, in a process of its own, takes each frame while the front end makes the
     next; the estimate is the same as running the front end first (the default: same frames,
     same order), and the metrics say how the ends ran."""
-    a = run_vio_command(VioArgs(sequence=sequence, out=tmp_path / "pipe", pipeline=True),
-                        frontend=_oracle(sequence, noise_px=0.5))
+    a = run_vio_command(
+        VioArgs(sequence=sequence, out=tmp_path / "pipe", pipeline=True), frontend=_oracle(sequence, noise_px=0.5)
+    )
     b = run_vio_command(VioArgs(sequence=sequence, out=tmp_path / "serial"), frontend=_oracle(sequence, noise_px=0.5))
     for name in ("estimate.tum", "estimate_frames.tum"):
         assert (tmp_path / "pipe" / name).read_text() == (tmp_path / "serial" / name).read_text()
@@ -113,8 +119,10 @@ def test_imu_noise_seeds_rerun_the_back_end_on_the_same_tracks(tmp_path_factory,
     dg.write_euroc_dataset(root, dg.preset("vio", sequences=1, frames=24, width=160, height=128), preset="vio")
     seq = root / "seq_00000"
     disk = run_vio_command(VioArgs(sequence=seq, out=tmp_path / "disk"), frontend=_oracle(seq, noise_px=0.5))
-    s = run_vio_command(VioArgs(sequence=seq, out=tmp_path / "seeds", imu_noise_seeds=(0, 3), recording=True),
-                        frontend=_oracle(seq, noise_px=0.5))
+    s = run_vio_command(
+        VioArgs(sequence=seq, out=tmp_path / "seeds", imu_noise_seeds=(0, 3), recording=True),
+        frontend=_oracle(seq, noise_px=0.5),
+    )
     from kltnet_jax.viz import logged_entities
 
     ents = logged_entities(tmp_path / "seeds" / "vio.rrd")  # one estimate per seed in the recording
@@ -138,11 +146,32 @@ def test_recording_holds_frames_observations_and_trajectories(sequence, tmp_path
     from kltnet_jax.viz import logged_entities
 
     out = tmp_path / "rec"
-    main(["vio", str(sequence), "--out", str(out), "--tracker", "klt", "--max-features", "40", "--min-distance", "12",
-          "--max-frames", "30", "--recording"])
+    main(
+        [
+            "vio",
+            str(sequence),
+            "--out",
+            str(out),
+            "--tracker",
+            "klt",
+            "--max-features",
+            "40",
+            "--min-distance",
+            "12",
+            "--max-frames",
+            "30",
+            "--recording",
+        ]
+    )
     ents = logged_entities(out / "vio.rrd")
-    for e in ("/vio/camera/image", "/vio/camera/image/rgb", "/vio/camera/image/observations", "/vio/groundtruth",
-              "/vio/estimate/imu_on_disk", "/vio/camera"):
+    for e in (
+        "/vio/camera/image",
+        "/vio/camera/image/rgb",
+        "/vio/camera/image/observations",
+        "/vio/groundtruth",
+        "/vio/estimate/imu_on_disk",
+        "/vio/camera",
+    ):
         assert e in ents, (e, sorted(ents))
     assert any("Points2D:positions" in c for c in ents["/vio/camera/image/observations"])
     assert any("LineStrips3D:strips" in c for c in ents["/vio/estimate/imu_on_disk"])
@@ -155,8 +184,13 @@ def test_bench_vio_quick_compares_kltnet_with_klt(tmp_path, capsys):
     main(["bench", "vio", "--quick", "--out", str(out)])
     rows = {r["name"]: r for r in json.loads(out.read_text())["rows"] if r["section"] == "vio"}
     for tracker in ("klt", "kltnet"):
-        for q in ("frontend_ms_per_frame", "backend_ms_per_frame", "realtime_factor", "realtime_factor_serial",
-                  "backend_ms_per_frame_pipelined"):
+        for q in (
+            "frontend_ms_per_frame",
+            "backend_ms_per_frame",
+            "realtime_factor",
+            "realtime_factor_serial",
+            "backend_ms_per_frame_pipelined",
+        ):
             assert rows[f"{tracker}_{q}"]["value"] > 0, (tracker, q)
     r = rows["kltnet_realtime_factor"]
     assert r["ratio_to"] == "klt_realtime_factor"

@@ -28,10 +28,9 @@ def main() -> None:
 
     import kltnet_jax.models._unroll as unroll
     import kltnet_jax.tracker as tracker_mod
+    from experiments.ab.tracker_speed import time_online
     from kltnet_jax.bench.tracker import _frames
     from kltnet_jax.ops import extract_patches
-
-    from experiments.ab.tracker_speed import time_online
 
     frames = _frames(480, 640, args.frames + 2)
     trackers = {}
@@ -51,7 +50,7 @@ def main() -> None:
 
     ms = {k: [] for k in trackers}
     for r in range(args.rounds):
-        for k in (("taps", "auto") if r % 2 == 0 else ("auto", "taps")):
+        for k in ("taps", "auto") if r % 2 == 0 else ("auto", "taps"):
             ms[k].append(run(trackers[k])[0])
     _, a = run(trackers["taps"])
     _, b = run(trackers["auto"])

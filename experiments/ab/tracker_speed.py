@@ -57,8 +57,11 @@ def main() -> None:
     online(), offline()  # compile / load, warm up
     on = [online() for _ in range(3)]
     off = [offline() for _ in range(3)]
-    print(json.dumps({"kltnet_jax": kltnet_jax.__file__, "online_ms": float(np.median(on)),
-                      "offline_ms": float(np.median(off))}))
+    print(
+        json.dumps(
+            {"kltnet_jax": kltnet_jax.__file__, "online_ms": float(np.median(on)), "offline_ms": float(np.median(off))}
+        )
+    )
 
 
 if __name__ == "__main__":

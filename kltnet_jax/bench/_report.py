@@ -6,8 +6,9 @@ import dataclasses
 import json
 import platform
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import jax
 
@@ -108,8 +109,15 @@ def write_report(rows: list[Row], path: Path | None) -> str:
             "info": info,
             "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             # Each row names where it ran, so rows pasted elsewhere keep their context.
-            "rows": [{**dataclasses.asdict(r), "device": info["device"], "backend": info["backend"],
-                      "device_count": info["device_count"]} for r in rows],
+            "rows": [
+                {
+                    **dataclasses.asdict(r),
+                    "device": info["device"],
+                    "backend": info["backend"],
+                    "device_count": info["device_count"],
+                }
+                for r in rows
+            ],
         }
         tmp = path.with_suffix(path.suffix + ".tmp")
         tmp.write_text(json.dumps(payload, indent=2))

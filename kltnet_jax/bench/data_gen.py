@@ -20,8 +20,9 @@ def _setup(width: int, height: int, frames: int = 8):
     from data_gen.presets import preset
     from data_gen.scene import build_scene, enclosure
 
-    cfg = dataclasses.replace(preset("train").sequence, frames=frames,
-                              render=RenderConfig(width=width, height=height, supersample=2))
+    cfg = dataclasses.replace(
+        preset("train").sequence, frames=frames, render=RenderConfig(width=width, height=height, supersample=2)
+    )
     rng = np.random.default_rng(0)
     extent = enclosure(cfg.scene, "room", rng)
     m = cfg.camera.wall_margin
@@ -68,10 +69,27 @@ def run(quick: bool) -> list[Row]:
     t_flow = time_fn(lambda: sequence_flow(seq, 0), **timing)
     res = f"{width}x{height}"
     return [
-        Row(SECTION, f"render {res} 2x2 AA", 1.0 / t_render, "frames/s", notes="colour + exact depth, goal >= 5 at 640x480"),
-        Row(SECTION, f"render {res} 2x2 AA per CPU-second", 1.0 / cpu_render, "frames/CPU-s",
-            notes="contention-independent; = frames/s on one idle core"),
-        Row(SECTION, f"sequence {res} 2x2 AA", len(poses) / t_seq, "frames/s", notes="render + gain/gamma/noise, no blur"),
+        Row(
+            SECTION,
+            f"render {res} 2x2 AA",
+            1.0 / t_render,
+            "frames/s",
+            notes="colour + exact depth, goal >= 5 at 640x480",
+        ),
+        Row(
+            SECTION,
+            f"render {res} 2x2 AA per CPU-second",
+            1.0 / cpu_render,
+            "frames/CPU-s",
+            notes="contention-independent; = frames/s on one idle core",
+        ),
+        Row(
+            SECTION,
+            f"sequence {res} 2x2 AA",
+            len(poses) / t_seq,
+            "frames/s",
+            notes="render + gain/gamma/noise, no blur",
+        ),
         Row(SECTION, f"GT tracks {res}", 1e3 * t_tracks, "ms/sequence", notes=f"{len(poses)} frames"),
         Row(SECTION, f"GT flow {res}", 1e3 * t_flow, "ms/pair"),
     ]

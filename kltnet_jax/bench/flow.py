@@ -17,8 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from kltnet_jax.bench._report import QUICK_TIMING, Row, time_fn
-from kltnet_jax.models import CoarseFlowConfig, CoarseFlowNet, count_params
-from kltnet_jax.models import convex_upsample
+from kltnet_jax.models import CoarseFlowConfig, CoarseFlowNet, convex_upsample, count_params
 from kltnet_jax.ops import correlation_pyramid, lookup_pyramid
 
 SECTION = "flow"
@@ -96,17 +95,79 @@ def run(quick: bool = False) -> list[Row]:
     n = cfg.iterations
     m = lambda k: f"best single call {mins[k]:.2f} ms"
     return [
-        Row(SECTION, "pair_ms", ms_pair, "ms", notes=f"{size}; encode x2 + context + decode ({n} iterations); {m('pair')}"),
-        Row(SECTION, "tracker_pair_ms", ms_track, "ms", ratio_to="pair_ms", notes=f"new frame's encode + context, decode with reused first frame; {m('tracker')}"),
+        Row(
+            SECTION,
+            "pair_ms",
+            ms_pair,
+            "ms",
+            notes=f"{size}; encode x2 + context + decode ({n} iterations); {m('pair')}",
+        ),
+        Row(
+            SECTION,
+            "tracker_pair_ms",
+            ms_track,
+            "ms",
+            ratio_to="pair_ms",
+            notes=f"new frame's encode + context, decode with reused first frame; {m('tracker')}",
+        ),
         Row(SECTION, "pair_ms_min", mins["pair"], "ms", notes="best single call (least disturbed by other load)"),
         Row(SECTION, "tracker_pair_ms_min", mins["tracker"], "ms", ratio_to="pair_ms_min", notes="best single call"),
-        Row(SECTION, "stage_encode_ms", ms_enc, "ms", ratio_to="pair_ms", notes=f"FEN, one frame (gray, 1/4 area downscale); {m('encode')}"),
+        Row(
+            SECTION,
+            "stage_encode_ms",
+            ms_enc,
+            "ms",
+            ratio_to="pair_ms",
+            notes=f"FEN, one frame (gray, 1/4 area downscale); {m('encode')}",
+        ),
         Row(SECTION, "stage_context_ms", ms_ctx, "ms", ratio_to="pair_ms", notes=f"CEN, one frame; {m('context')}"),
-        Row(SECTION, "stage_correlation_ms", ms_corr, "ms", ratio_to="pair_ms", notes=f"{cfg.levels}-level all-pairs pyramid, {hh}x{ww} cells; {m('corr')}"),
-        Row(SECTION, "stage_lookup_ms", ms_look, "ms", ratio_to="pair_ms", notes=f"one lookup, {cfg.levels} x (2*{r}+1)^2 window; {m('lookup')}"),
-        Row(SECTION, "stage_update_ms", ms_upd, "ms", ratio_to="pair_ms", notes=f"one update step without mask head; {m('update')}"),
-        Row(SECTION, "stage_iterations_ms", n * (ms_look + ms_upd), "ms", ratio_to="pair_ms", notes=f"{n} x (lookup + update), from the two rows above"),
-        Row(SECTION, "stage_upsample_ms", ms_up, "ms", ratio_to="pair_ms", notes=f"convex upsampling 1/16 -> 1/4 (last iteration only); {m('upsample')}"),
-        Row(SECTION, "stage_decode_ms", ms_dec, "ms", ratio_to="pair_ms", notes=f"correlation + iterations + upsampling, fused; {m('decode')}"),
+        Row(
+            SECTION,
+            "stage_correlation_ms",
+            ms_corr,
+            "ms",
+            ratio_to="pair_ms",
+            notes=f"{cfg.levels}-level all-pairs pyramid, {hh}x{ww} cells; {m('corr')}",
+        ),
+        Row(
+            SECTION,
+            "stage_lookup_ms",
+            ms_look,
+            "ms",
+            ratio_to="pair_ms",
+            notes=f"one lookup, {cfg.levels} x (2*{r}+1)^2 window; {m('lookup')}",
+        ),
+        Row(
+            SECTION,
+            "stage_update_ms",
+            ms_upd,
+            "ms",
+            ratio_to="pair_ms",
+            notes=f"one update step without mask head; {m('update')}",
+        ),
+        Row(
+            SECTION,
+            "stage_iterations_ms",
+            n * (ms_look + ms_upd),
+            "ms",
+            ratio_to="pair_ms",
+            notes=f"{n} x (lookup + update), from the two rows above",
+        ),
+        Row(
+            SECTION,
+            "stage_upsample_ms",
+            ms_up,
+            "ms",
+            ratio_to="pair_ms",
+            notes=f"convex upsampling 1/16 -> 1/4 (last iteration only); {m('upsample')}",
+        ),
+        Row(
+            SECTION,
+            "stage_decode_ms",
+            ms_dec,
+            "ms",
+            ratio_to="pair_ms",
+            notes=f"correlation + iterations + upsampling, fused; {m('decode')}",
+        ),
         Row(SECTION, "params", float(n_params), "count", notes="CoarseFlowConfig() defaults"),
     ]

@@ -44,7 +44,13 @@ def _tracker_rows(quick: bool) -> list[Row]:
     tracker, which = _tracker(C, True)
     state, _ = tracker.init(frames[0])
     state, _ = tracker.step(state, frames[1])
-    fm, fp, rm, rp, r = tracker.flow.model, tracker._fparams, tracker.refiner, tracker.refiner_params, tracker.patch_size
+    fm, fp, rm, rp, r = (
+        tracker.flow.model,
+        tracker._fparams,
+        tracker.refiner,
+        tracker.refiner_params,
+        tracker.patch_size,
+    )
     frame = jax.device_put(frames[2])
     arrays = state.device_arrays
     cls = type(fm)
@@ -78,12 +84,23 @@ def _tracker_rows(quick: bool) -> list[Row]:
         "tracker_encode": lambda: jax.block_until_ready(enc(fp, frame)),
         "tracker_decode": lambda: jax.block_until_ready(dec(fp, state.feat, f1, state.hidden, state.ctx)),
         "tracker_sparse_refine": lambda: jax.block_until_ready(
-            sp(rp, flow_q, state.gray, gray, state.x0, state.positions, state.prev_positions)),
+            sp(rp, flow_q, state.gray, gray, state.x0, state.positions, state.prev_positions)
+        ),
         "tracker_fetch_outputs": lambda: jax.device_get((outs[0][7], outs[0][4], outs[0][8], outs[1])),
         "tracker_redetect_host": lambda: tracker._detect(gray_u8, pos_h, alive_h, max(n_free, 1)),
         # Starting new tracks: reference patches cut for every slot (masked), one jitted call.
-        "tracker_spawn": lambda: jax.block_until_ready(tracker._spawn(
-            state.gray, state.x0, state.origin, state.positions, state.prev_positions, state.alive, spawn_pos, spawn_mask)),
+        "tracker_spawn": lambda: jax.block_until_ready(
+            tracker._spawn(
+                state.gray,
+                state.x0,
+                state.origin,
+                state.positions,
+                state.prev_positions,
+                state.alive,
+                spawn_pos,
+                spawn_mask,
+            )
+        ),
     }
     frames_rest = frames[2:]
 
@@ -92,8 +109,15 @@ def _tracker_rows(quick: bool) -> list[Row]:
         for f in frames_rest:
             s, _ = tracker.step(s, f)
 
-    rows = [Row(SECTION, "tracker_step_total", 1e3 * time_fn(whole, repeats=3, min_time=0.0) / len(frames_rest), "ms",
-                notes=f"tracker.step incl. redetection, {W}x{H}, {C} tracks, {which}")]
+    rows = [
+        Row(
+            SECTION,
+            "tracker_step_total",
+            1e3 * time_fn(whole, repeats=3, min_time=0.0) / len(frames_rest),
+            "ms",
+            notes=f"tracker.step incl. redetection, {W}x{H}, {C} tracks, {which}",
+        )
+    ]
     for name, fn in stages.items():
         rows.append(Row(SECTION, name, _ms(fn, quick), "ms", ratio_to="tracker_step_total"))
     return rows
@@ -127,8 +151,11 @@ def _stage2_rows(quick: bool) -> list[Row]:
         loss_fn = make_loss_fn(model, cfg)
         key = jax.random.key(0)
 
-        fwd_recurrence = jax.jit(lambda p, b: jax.vmap(
-            lambda s: refine_sequence(lambda *a: model.apply(p, *a), s["frames"], s["flows"], s["gt"][0]).positions)(b))
+        fwd_recurrence = jax.jit(
+            lambda p, b: jax.vmap(
+                lambda s: refine_sequence(lambda *a: model.apply(p, *a), s["frames"], s["flows"], s["gt"][0]).positions
+            )(b)
+        )
         fwd_loss = jax.jit(lambda p, b: loss_fn(p, b, key)[0])
         grad_loss = jax.jit(jax.grad(lambda p, b: loss_fn(p, b, key)[0]))
 

@@ -1,7 +1,8 @@
 """`kltnet bench tracker`: the tracker the way users compare trackers.
 
 - Warm ms/frame and frames/s (the median of interleaved rounds, :data:`ROUNDS`) of the online
-  tracker (coarse flow + patch refinement + bookkeeping + GFTT redetection every frame) at 640x480 for 25/50/100/150 tracks (the paper's track-count
+  tracker (coarse flow + patch refinement + bookkeeping + GFTT redetection every frame) at 640x480 for
+  25/50/100/150 tracks (the paper's track-count
   figure), beside OpenCV KLT (VINS-Mono settings, with the same redetection) on the same frames in
   the same run; the online tracker without redetection and the offline ``track`` at 150.
 - First-call latency in a fresh process (``Tracker.pretrained()`` + ``init`` + one ``step``):
@@ -107,7 +108,8 @@ tracker = Tracker.pretrained(config=TrackerConfig(capacity=int(sys.argv[2])))
 state, _ = tracker.init(frames[0])
 state, out = tracker.step(state, frames[1])
 t = time.perf_counter() - t0
-print(json.dumps({**compile_counts(), "first_call_s": t, "import_s": t_import, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+print(json.dumps({**compile_counts(), "first_call_s": t, "import_s": t_import, "peak_rss_mb":
+resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """
 
 
@@ -117,8 +119,14 @@ def _first_call(frames: np.ndarray, capacity: int, cache_dir: str) -> dict:
         path = os.path.join(tmp, "frames.npy")
         np.save(path, frames[:2])
         env = {**os.environ, "KLTNET_JAX_CACHE_DIR": cache_dir}
-        res = subprocess.run([sys.executable, "-c", _FIRST_CALL, path, str(capacity)], env=env, check=True,
-                             capture_output=True, text=True, timeout=900)
+        res = subprocess.run(
+            [sys.executable, "-c", _FIRST_CALL, path, str(capacity)],
+            env=env,
+            check=True,
+            capture_output=True,
+            text=True,
+            timeout=900,
+        )
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
@@ -153,32 +161,72 @@ def run(quick: bool = False) -> list[Row]:
         for name, fn in variants if r % 2 == 0 else variants[::-1]:
             times[name].append(fn())
     med = {k: float(np.median(v)) for k, v in times.items()}
-    spread = {k: (f"median of {rounds} interleaved rounds ({min(v):.1f}-{max(v):.1f} ms)" if rounds > 1 else "1 round")
-              for k, v in times.items()}
+    spread = {
+        k: (f"median of {rounds} interleaved rounds ({min(v):.1f}-{max(v):.1f} ms)" if rounds > 1 else "1 round")
+        for k, v in times.items()
+    }
 
     rows = []
     for n in counts:
         klt, ms = med[f"klt_{n}"], med[f"kltnet_{n}"]
-        rows.append(Row(SECTION, f"opencv_klt_ms_per_frame_{n}", klt, "ms",
-                        notes=f"{size}, up to {n} GFTT features, 21x21, 3 levels, redetection; {spread[f'klt_{n}']}"))
-        rows.append(Row(SECTION, f"kltnet_ms_per_frame_{n}", ms, "ms", ratio_to=f"opencv_klt_ms_per_frame_{n}",
-                        notes=f"{size}, online, capacity {n}, redetection, {which}; {spread[f'kltnet_{n}']}"))
+        rows.append(
+            Row(
+                SECTION,
+                f"opencv_klt_ms_per_frame_{n}",
+                klt,
+                "ms",
+                notes=f"{size}, up to {n} GFTT features, 21x21, 3 levels, redetection; {spread[f'klt_{n}']}",
+            )
+        )
+        rows.append(
+            Row(
+                SECTION,
+                f"kltnet_ms_per_frame_{n}",
+                ms,
+                "ms",
+                ratio_to=f"opencv_klt_ms_per_frame_{n}",
+                notes=f"{size}, online, capacity {n}, redetection, {which}; {spread[f'kltnet_{n}']}",
+            )
+        )
         rows.append(Row(SECTION, f"kltnet_frames_per_s_{n}", 1e3 / ms, "frames/s", notes="online, with redetection"))
         rows.append(Row(SECTION, f"opencv_klt_frames_per_s_{n}", 1e3 / klt, "frames/s", notes="with redetection"))
-    rows.append(Row(SECTION, f"kltnet_ms_per_frame_{n}_no_redetect", med["no_redetect"], "ms",
-                    ratio_to=f"kltnet_ms_per_frame_{n}", notes=f"{size}, online, the device step alone; {spread['no_redetect']}"))
-    rows.append(Row(SECTION, f"kltnet_offline_ms_per_frame_{n}", med["offline"], "ms",
-                    ratio_to=f"kltnet_ms_per_frame_{n}", notes=f"{size}, Tracker.track, {T} frames; {spread['offline']}"))
+    rows.append(
+        Row(
+            SECTION,
+            f"kltnet_ms_per_frame_{n}_no_redetect",
+            med["no_redetect"],
+            "ms",
+            ratio_to=f"kltnet_ms_per_frame_{n}",
+            notes=f"{size}, online, the device step alone; {spread['no_redetect']}",
+        )
+    )
+    rows.append(
+        Row(
+            SECTION,
+            f"kltnet_offline_ms_per_frame_{n}",
+            med["offline"],
+            "ms",
+            ratio_to=f"kltnet_ms_per_frame_{n}",
+            notes=f"{size}, Tracker.track, {T} frames; {spread['offline']}",
+        )
+    )
 
     # First call in a fresh process: an empty compilation cache, then the one it filled.
     with tempfile.TemporaryDirectory() as cache:
         cold = _first_call(frames, n, cache)
         warm = _first_call(frames, n, cache)
     for name, r in (("cold", cold), ("warm", warm)):
-        rows.append(Row(SECTION, f"first_call_s_{name}", r["first_call_s"], "s",
-                        ratio_to=None if name == "cold" else "first_call_s_cold",
-                        notes=f"fresh process to the first step's output, capacity {n}: {r['compiled']} programs "
-                              f"compiled, {r['cache_hits']} loaded in {r['seconds']:.1f} s; imports {r['import_s']:.1f} s"))
+        rows.append(
+            Row(
+                SECTION,
+                f"first_call_s_{name}",
+                r["first_call_s"],
+                "s",
+                ratio_to=None if name == "cold" else "first_call_s_cold",
+                notes=f"fresh process to the first step's output, capacity {n}: {r['compiled']} programs "
+                f"compiled, {r['cache_hits']} loaded in {r['seconds']:.1f} s; imports {r['import_s']:.1f} s",
+            )
+        )
     rows.append(Row(SECTION, "first_call_compiled_warm", warm["compiled"], "programs", notes="with a filled cache"))
     rows.append(Row(SECTION, "peak_rss_mb", cold["peak_rss_mb"], "MB", notes="the cold first-call process"))
 
@@ -190,8 +238,19 @@ def run(quick: bool = False) -> list[Row]:
     paper = type(model)(dataclasses.replace(model.config, lk_iterations=0))
     for name, m in (("refiner_ms", model), ("refiner_paper_readout_ms", paper)):
         fn = jax.jit(lambda p, a, m=m: m.apply(p, a, a, a, f, f).offset)
-        ms = 1e3 * time_fn(lambda: jax.block_until_ready(fn(params, x)), **(QUICK_TIMING if quick else {"repeats": 7}))
+        ms = 1e3 * time_fn(
+            lambda fn=fn: jax.block_until_ready(fn(params, x)), **(QUICK_TIMING if quick else {"repeats": 7})
+        )
         lk = m.config.lk_iterations
-        rows.append(Row(SECTION, name, ms, "ms", ratio_to=None if name == "refiner_ms" else "refiner_ms",
-                        notes=f"{n} tracks, forward, " + (f"LK readout {lk} it. ({m.config.lk_template})" if lk else "FlowDec readout")))
+        rows.append(
+            Row(
+                SECTION,
+                name,
+                ms,
+                "ms",
+                ratio_to=None if name == "refiner_ms" else "refiner_ms",
+                notes=f"{n} tracks, forward, "
+                + (f"LK readout {lk} it. ({m.config.lk_template})" if lk else "FlowDec readout"),
+            )
+        )
     return rows

@@ -42,8 +42,9 @@ def _dataset(quick: bool) -> Path:
 
     root = Path(tempfile.mkdtemp(prefix="kltnet-bench-data-"))
     atexit.register(shutil.rmtree, root, ignore_errors=True)
-    cfg = dg.preset("train", sequences=2, frames=8 if quick else 24,
-                    width=320 if quick else 640, height=240 if quick else 480)
+    cfg = dg.preset(
+        "train", sequences=2, frames=8 if quick else 24, width=320 if quick else 640, height=240 if quick else 480
+    )
     dg.write_dataset(root, cfg, "train")
     return root
 
@@ -71,9 +72,11 @@ def _prepare_step(loss_fn, params, optim, batch_np) -> tuple[Callable[[], float]
     mesh = data_mesh()
     step, _ = compiled_train_step(loss_fn, optim, True, mesh)  # fit's own cached step (see the fit rows)
     params = jax.tree.map(jnp.array, params)  # a copy: the step donates its state
-    box = [replicate(
-        TrainState(jnp.asarray(0, jnp.int32), params, make_optimizer(optim).init(params), jax.random.key(0)), mesh
-    )]
+    box = [
+        replicate(
+            TrainState(jnp.asarray(0, jnp.int32), params, make_optimizer(optim).init(params), jax.random.key(0)), mesh
+        )
+    ]
     batch = shard_batch(batch_np, mesh)
     peak = _peak_bytes(step.lower(box[0], batch).compile())
 
@@ -145,7 +148,9 @@ def run(quick: bool = False) -> list[Row]:
         fcfg = FlowTrainConfig(data=data)
         if quick:
             fcfg = dataclasses.replace(
-                fcfg, batch_size=2, augment=dataclasses.replace(fcfg.augment, crop_size=(128, 160)),
+                fcfg,
+                batch_size=2,
+                augment=dataclasses.replace(fcfg.augment, crop_size=(128, 160)),
                 model=CoarseFlowConfig(iterations=2, dw_kernel=3),
             )
         batch = PairSource(fcfg).batch(0)
@@ -158,11 +163,26 @@ def run(quick: bool = False) -> list[Row]:
             t, peak = _time_step(flow_loss(model, cfg), params, cfg.optim, batch, repeats)
             name = f"stage1_step_ms_{dtype}"
             ms[dtype] = name
-            rows.append(Row(SECTION, name, 1e3 * t, "ms", ratio_to=None if dtype == "float32" else ms["float32"],
-                            notes=f"{B} pairs, {crop[1]}x{crop[0]} crops, {dev}"))
+            rows.append(
+                Row(
+                    SECTION,
+                    name,
+                    1e3 * t,
+                    "ms",
+                    ratio_to=None if dtype == "float32" else ms["float32"],
+                    notes=f"{B} pairs, {crop[1]}x{crop[0]} crops, {dev}",
+                )
+            )
             rows.append(Row(SECTION, f"stage1_pairs_per_s_{dtype}", B / t, "pairs/s"))
-            rows.append(Row(SECTION, f"stage1_step_memory_MB_{dtype}", _mb(peak), "MB",
-                            notes="XLA buffer assignment of the compiled step, per device"))
+            rows.append(
+                Row(
+                    SECTION,
+                    f"stage1_step_memory_MB_{dtype}",
+                    _mb(peak),
+                    "MB",
+                    notes="XLA buffer assignment of the compiled step, per device",
+                )
+            )
 
         # Stage 2 (the shipped CoarseFlowNet makes the coarse flows, as in training).
         rcfg = RefinerTrainConfig(data=data, workdir=tmp / "refiner", median_sequences=1)
@@ -195,7 +215,9 @@ def run(quick: bool = False) -> list[Row]:
         # them: two more compilations of the slowest programs.
         earlier = () if quick else (("xla_conv_grad", "xla", "batched"), ("original", "xla", "per_sequence"))
         for tag, conv_grad, unroll in earlier:
-            cfg = dataclasses.replace(rcfg, unroll=unroll, refiner=dataclasses.replace(rcfg.refiner, conv_grad=conv_grad))
+            cfg = dataclasses.replace(
+                rcfg, unroll=unroll, refiner=dataclasses.replace(rcfg.refiner, conv_grad=conv_grad)
+            )
             model, params = init_refiner(jax.random.key(0), cfg.model_config)
             runs[tag], _ = _prepare_step(refiner_loss(model, cfg), params, optim, batch)
             notes[tag] = f"{what}, conv_grad={conv_grad}, unroll={unroll}"
@@ -207,20 +229,57 @@ def run(quick: bool = False) -> list[Row]:
             t = sec[dtype]
             name = f"stage2_step_ms_{dtype}"
             ms[dtype] = name
-            rows.append(Row(SECTION, name, 1e3 * t, "ms", ratio_to=None if dtype == "float32" else ms["float32"],
-                            notes=notes[dtype] + ("" if quick else ", timed in rounds with the rows below")))
-            rows.append(Row(SECTION, f"stage2_tracks_per_s_{dtype}", n_tracks / t, "tracks/s",
-                            notes=f"{n_tracks * (rcfg.seq_len - 1) / t:.0f} observations/s"))
-            rows.append(Row(SECTION, f"stage2_step_memory_MB_{dtype}", _mb(peaks[dtype]), "MB",
-                            notes="XLA buffer assignment of the compiled step, per device"))
+            rows.append(
+                Row(
+                    SECTION,
+                    name,
+                    1e3 * t,
+                    "ms",
+                    ratio_to=None if dtype == "float32" else ms["float32"],
+                    notes=notes[dtype] + ("" if quick else ", timed in rounds with the rows below"),
+                )
+            )
+            rows.append(
+                Row(
+                    SECTION,
+                    f"stage2_tracks_per_s_{dtype}",
+                    n_tracks / t,
+                    "tracks/s",
+                    notes=f"{n_tracks * (rcfg.seq_len - 1) / t:.0f} observations/s",
+                )
+            )
+            rows.append(
+                Row(
+                    SECTION,
+                    f"stage2_step_memory_MB_{dtype}",
+                    _mb(peaks[dtype]),
+                    "MB",
+                    notes="XLA buffer assignment of the compiled step, per device",
+                )
+            )
         for tag, _, _ in earlier:
             t = sec[tag]
             per_round = np.asarray(times[tag]) / np.asarray(times["float32"])
             lo, hi = np.percentile(per_round, [10, 90])
-            rows.append(Row(SECTION, f"stage2_step_ms_float32_{tag}", 1e3 * t, "ms", ratio_to=ms["float32"],
-                            notes=f"{notes[tag]}; ratio per round {lo:.2f}-{hi:.2f} (10th-90th percentile of {len(per_round)})"))
-            rows.append(Row(SECTION, f"stage2_tracks_per_s_float32_{tag}", n_tracks / t, "tracks/s",
-                            notes=f"{n_tracks * (rcfg.seq_len - 1) / t:.0f} observations/s"))
+            rows.append(
+                Row(
+                    SECTION,
+                    f"stage2_step_ms_float32_{tag}",
+                    1e3 * t,
+                    "ms",
+                    ratio_to=ms["float32"],
+                    notes=f"{notes[tag]}; ratio per round {lo:.2f}-{hi:.2f} (10th-90th percentile of {len(per_round)})",
+                )
+            )
+            rows.append(
+                Row(
+                    SECTION,
+                    f"stage2_tracks_per_s_float32_{tag}",
+                    n_tracks / t,
+                    "tracks/s",
+                    notes=f"{n_tracks * (rcfg.seq_len - 1) / t:.0f} observations/s",
+                )
+            )
 
         # Stage 2 through fit: host batch building (frames, tracks, cached flows) included.
         # The float32 step above compiled fit's own cached step: the timed runs measure steps only.
@@ -234,8 +293,16 @@ def run(quick: bool = False) -> list[Row]:
             dt = (time.perf_counter() - t0) / res.steps_run
             assert res.num_compiles == 0
             name = f"stage2_fit_ms_per_step_prefetch{depth}"
-            rows.append(Row(SECTION, name, 1e3 * dt, "ms", ratio_to=base,
-                            notes=f"fit() incl. batch building from disk and one checkpoint, {steps} steps"))
+            rows.append(
+                Row(
+                    SECTION,
+                    name,
+                    1e3 * dt,
+                    "ms",
+                    ratio_to=base,
+                    notes=f"fit() incl. batch building from disk and one checkpoint, {steps} steps",
+                )
+            )
             base = base or name
         peak = _allocator_peak()
         if peak is not None:

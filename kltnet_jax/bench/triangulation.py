@@ -107,8 +107,13 @@ def run(quick: bool = False) -> list[Row]:
         )
         rows += measured
         rows += _measure(
-            f"forward_grad.optx[{sname}]", _loss_grad(fn), grad_args, tracks, repeats,
-            "forward_grad.hand_loop", size,
+            f"forward_grad.optx[{sname}]",
+            _loss_grad(fn),
+            grad_args,
+            tracks,
+            repeats,
+            "forward_grad.hand_loop",
+            size,
         )[0]
     if not quick:
         # The same derivative through optimistix's RecursiveCheckpointAdjoint (while loop with
@@ -119,14 +124,23 @@ def run(quick: bool = False) -> list[Row]:
         sx, sR, st, sW, sm = _problem(small, VIEWS)
         sargs = (sx, sW, sR, st, sm)
         ssize = f"{small}x{VIEWS} f32"
-        rows += _measure(f"forward_grad.hand_loop@{small}", _loss_grad(_ref_point), sargs, small, repeats, None, ssize)[0]
+        rows += _measure(f"forward_grad.hand_loop@{small}", _loss_grad(_ref_point), sargs, small, repeats, None, ssize)[
+            0
+        ]
         fn = _functions(SOLVERS["qr"](), adjoint="checkpointed")
         rows += _measure(
-            f"forward_grad.optx[qr,checkpointed]@{small}", _loss_grad(fn), sargs, small, repeats,
-            f"forward_grad.hand_loop@{small}", ssize,
+            f"forward_grad.optx[qr,checkpointed]@{small}",
+            _loss_grad(fn),
+            sargs,
+            small,
+            repeats,
+            f"forward_grad.hand_loop@{small}",
+            ssize,
         )[0]
     # Agreement of the two paths on this problem (float32), so a fast wrong answer cannot pass.
     diff = np.abs(np.asarray(compiled_fwd["qr"](*fwd_args) - ref_fwd(*fwd_args))).max(-1)
-    rows.append(Row(SECTION, "abs_diff_optx_vs_hand_loop.p50", float(np.median(diff)), "m", notes="float32, depth ~5 m"))
+    rows.append(
+        Row(SECTION, "abs_diff_optx_vs_hand_loop.p50", float(np.median(diff)), "m", notes="float32, depth ~5 m")
+    )
     rows.append(Row(SECTION, "abs_diff_optx_vs_hand_loop.max", float(diff.max()), "m", notes="float32, depth ~5 m"))
     return rows

@@ -6,7 +6,8 @@ One freshly generated ``vio``-preset sequence (EuRoC layout, 20 Hz camera; 640x4
 track slots (40 in quick): once one end after the other (``pipeline=False``), for each end's
 milliseconds per frame alone and ``realtime_factor_serial`` (the sequence's duration over the two
 added), and once with ``VioArgs.pipeline``, the back end in a process of its own taking
-each frame as it comes: ``realtime_factor`` is the duration over the wall time of both together.  Per-frame times are warm: the first two frames, where the step is
+each frame as it comes: ``realtime_factor`` is the duration over the wall time of both together.  Per-frame times
+are warm: the first two frames, where the step is
 compiled or loaded, are left out, and the back end's triangulation is compiled before the first
 frame (``VioStream.warm_up``), as in the command's own metrics.  KLTNet's rows carry their
 ratio to KLT's.  The back end's notes say how many observations it rejected and how many updates
@@ -40,32 +41,70 @@ def run(quick: bool = False) -> list[Row]:
         what = f"{width}x{height}, {frames} frames at 20 Hz, {slots} track slots"
         rows: list[Row] = []
         for tracker in ("klt", "kltnet"):
-            runs = {pipe: run_vio_command(VioArgs(sequence=seq, out=root / f"{tracker}_{pipe}", tracker=tracker,
-                                                  max_features=slots, min_distance=min_dist, pipeline=pipe))
-                    for pipe in (False, True)}
+            runs = {
+                pipe: run_vio_command(
+                    VioArgs(
+                        sequence=seq,
+                        out=root / f"{tracker}_{pipe}",
+                        tracker=tracker,
+                        max_features=slots,
+                        min_distance=min_dist,
+                        pipeline=pipe,
+                    )
+                )
+                for pipe in (False, True)
+            }
             m, p = runs[False], runs[True]
             base = tracker == "klt"
             ratio = (lambda name: None) if base else (lambda name: f"klt_{name}")  # noqa: E731
             rows += [
-                Row(SECTION, f"{tracker}_frontend_ms_per_frame", m["frontend_ms_per_frame"], "ms",
-                    ratio_to=ratio("frontend_ms_per_frame"), notes=f"{what}; front end alone"),
-                Row(SECTION, f"{tracker}_backend_ms_per_frame", m["backend_ms_per_frame"], "ms",
+                Row(
+                    SECTION,
+                    f"{tracker}_frontend_ms_per_frame",
+                    m["frontend_ms_per_frame"],
+                    "ms",
+                    ratio_to=ratio("frontend_ms_per_frame"),
+                    notes=f"{what}; front end alone",
+                ),
+                Row(
+                    SECTION,
+                    f"{tracker}_backend_ms_per_frame",
+                    m["backend_ms_per_frame"],
+                    "ms",
                     ratio_to=ratio("backend_ms_per_frame"),
-                    notes=f"back end alone, GTSAM fixed lag, {m['mean_observations_per_frame']:.0f} observations/frame, "
-                          f"{m['outliers']} of {m['projection_factors']} factors rejected, "
-                          f"{len(m['failures'])} updates re-solved by QR"),
-                Row(SECTION, f"{tracker}_realtime_factor_serial", m["realtime_factor_serial"], "x real time",
+                    notes=f"back end alone, GTSAM fixed lag, {m['mean_observations_per_frame']:.0f} "
+                    "observations/frame, "
+                    f"{m['outliers']} of {m['projection_factors']} factors rejected, "
+                    f"{len(m['failures'])} updates re-solved by QR",
+                ),
+                Row(
+                    SECTION,
+                    f"{tracker}_realtime_factor_serial",
+                    m["realtime_factor_serial"],
+                    "x real time",
                     ratio_to=ratio("realtime_factor_serial"),
                     notes=f"one end after the other; ATE SE(3) {100 * m['keyframes']['ate_se3_rmse_m']:.2f} cm "
-                          "(not a benchmark: one sequence, one IMU draw)"),
-                Row(SECTION, f"{tracker}_realtime_factor", p["realtime_factor"], "x real time",
+                    "(not a benchmark: one sequence, one IMU draw)",
+                ),
+                Row(
+                    SECTION,
+                    f"{tracker}_realtime_factor",
+                    p["realtime_factor"],
+                    "x real time",
                     ratio_to=ratio("realtime_factor"),
-                    notes=f"back end in its own process, on each frame as it comes: {p['wall_ms_per_frame']:.1f} ms/frame "
-                          f"wall (vs {m['frontend_ms_per_frame'] + m['backend_ms_per_frame']:.1f} one after the other)"),
-                Row(SECTION, f"{tracker}_backend_ms_per_frame_pipelined", p["backend_ms_per_frame"], "ms",
+                    notes="back end in its own process, on each frame as it comes: "
+                    f"{p['wall_ms_per_frame']:.1f} ms/frame "
+                    f"wall (vs {m['frontend_ms_per_frame'] + m['backend_ms_per_frame']:.1f} one after the other)",
+                ),
+                Row(
+                    SECTION,
+                    f"{tracker}_backend_ms_per_frame_pipelined",
+                    p["backend_ms_per_frame"],
+                    "ms",
                     ratio_to=f"{tracker}_backend_ms_per_frame",
                     notes=f"the back end's own time while the front end ran beside it (front end "
-                          f"{p['frontend_ms_per_frame']:.1f} ms/frame there)"),
+                    f"{p['frontend_ms_per_frame']:.1f} ms/frame there)",
+                ),
             ]
         return rows
     finally:

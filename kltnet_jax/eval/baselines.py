@@ -38,7 +38,12 @@ def _check(frames: np.ndarray, points0: np.ndarray) -> tuple[np.ndarray, np.ndar
     if points0.ndim != 2 or points0.shape[1] != 2:
         raise ValueError(f"points0 must be (P, 2), got {points0.shape}")
     H, W = frames.shape[1:3]
-    if np.any(~np.isfinite(points0)) or np.any(points0 < 0) or np.any(points0[:, 0] > W - 1) or np.any(points0[:, 1] > H - 1):
+    if (
+        np.any(~np.isfinite(points0))
+        or np.any(points0 < 0)
+        or np.any(points0[:, 0] > W - 1)
+        or np.any(points0[:, 1] > H - 1)
+    ):
         raise ValueError("points0 must be finite and inside the first frame")
     return frames, points0
 
@@ -112,8 +117,20 @@ def dense_flow_track(
         flow = dis.calc(prev, cur, None)
         p = tracks[j - 1]
         # remap samples at pixel centres = integer coordinates, like the rest of the library.
-        fx = cv2.remap(flow[..., 0], p[:, 0].reshape(1, -1), p[:, 1].reshape(1, -1), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        fy = cv2.remap(flow[..., 1], p[:, 0].reshape(1, -1), p[:, 1].reshape(1, -1), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        fx = cv2.remap(
+            flow[..., 0],
+            p[:, 0].reshape(1, -1),
+            p[:, 1].reshape(1, -1),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+        fy = cv2.remap(
+            flow[..., 1],
+            p[:, 0].reshape(1, -1),
+            p[:, 1].reshape(1, -1),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
         p1 = p + np.stack([fx.reshape(-1), fy.reshape(-1)], axis=1)
         ok = valid[j - 1] & _inside(p1, H, W, border)
         tracks[j] = np.where(ok[:, None], p1, p)
@@ -168,15 +185,26 @@ class KltFrontEnd:
     """
 
     def __init__(
-        self, capacity: int = 150, *, min_distance: int = 30, quality_level: float = 0.01, win_size: int = 21,
-        max_level: int = 3, forward_backward: bool = True, fb_threshold: float = 0.5, border: float = 1.0,
+        self,
+        capacity: int = 150,
+        *,
+        min_distance: int = 30,
+        quality_level: float = 0.01,
+        win_size: int = 21,
+        max_level: int = 3,
+        forward_backward: bool = True,
+        fb_threshold: float = 0.5,
+        border: float = 1.0,
     ):
         if capacity < 1 or min_distance < 1:
             raise ValueError(f"capacity and min_distance must be >= 1, got {capacity}, {min_distance}")
         self.capacity, self.min_distance, self.quality_level = capacity, min_distance, quality_level
         self.forward_backward, self.fb_threshold, self.border = forward_backward, fb_threshold, border
-        self._lk = dict(winSize=(win_size, win_size), maxLevel=max_level,
-                        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+        self._lk = dict(
+            winSize=(win_size, win_size),
+            maxLevel=max_level,
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01),
+        )
 
     def _output(self, positions, ids, new):
         from kltnet_jax.tracker import TrackerOutput
@@ -196,12 +224,22 @@ class KltFrontEnd:
     def _refill(self, gray, positions, ids, next_id):
         from kltnet_jax.tracker import detect_features
 
-        fresh = detect_features(gray, positions, self.capacity - len(positions), min_distance=self.min_distance,
-                                quality_level=self.quality_level, margin=int(np.ceil(self.border)))
+        fresh = detect_features(
+            gray,
+            positions,
+            self.capacity - len(positions),
+            min_distance=self.min_distance,
+            quality_level=self.quality_level,
+            margin=int(np.ceil(self.border)),
+        )
         new_ids = np.arange(next_id, next_id + len(fresh), dtype=np.int32)
         new = np.concatenate([np.zeros(len(positions), bool), np.ones(len(fresh), bool)])
-        return (np.concatenate([positions, fresh]).astype(np.float32), np.concatenate([ids, new_ids]),
-                new, next_id + len(fresh))
+        return (
+            np.concatenate([positions, fresh]).astype(np.float32),
+            np.concatenate([ids, new_ids]),
+            new,
+            next_id + len(fresh),
+        )
 
     def init(self, frame: np.ndarray):
         gray = _gray(np.asarray(frame))

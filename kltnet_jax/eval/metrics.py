@@ -20,9 +20,7 @@ def evaluated_tracks(gt_visible: np.ndarray) -> np.ndarray:
     return np.all(np.asarray(gt_visible, bool), axis=0)
 
 
-def tracking_errors(
-    pred: np.ndarray, pred_valid: np.ndarray, gt: np.ndarray, gt_visible: np.ndarray
-) -> np.ndarray:
+def tracking_errors(pred: np.ndarray, pred_valid: np.ndarray, gt: np.ndarray, gt_visible: np.ndarray) -> np.ndarray:
     """Per-observation pixel errors ``(T-1, P_eval)`` for frames 1..T-1 of evaluated tracks.
 
     ``pred, gt (T, P, 2)``; ``pred_valid, gt_visible (T, P)``.  Lost predictions are ``inf``.
@@ -91,9 +89,7 @@ def survival(pred_valid: np.ndarray, gt_visible: np.ndarray) -> np.ndarray:
     return alive.mean(axis=1)
 
 
-def summarize(
-    pred: np.ndarray, pred_valid: np.ndarray, gt: np.ndarray, gt_visible: np.ndarray
-) -> dict[str, float]:
+def summarize(pred: np.ndarray, pred_valid: np.ndarray, gt: np.ndarray, gt_visible: np.ndarray) -> dict[str, float]:
     """Headline numbers: precision at 1/2/3/5 px, TAP-Vid AP, first/last-interval median error,
     final survival, and how many tracks/observations were evaluated."""
     err = tracking_errors(pred, pred_valid, gt, gt_visible)

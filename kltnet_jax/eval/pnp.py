@@ -17,7 +17,11 @@ from kltnet_jax.geometry import rotation_from_axis_angle
 def _skew(v: np.ndarray) -> np.ndarray:
     z = np.zeros_like(v[..., 0])
     return np.stack(
-        [np.stack([z, -v[..., 2], v[..., 1]], -1), np.stack([v[..., 2], z, -v[..., 0]], -1), np.stack([-v[..., 1], v[..., 0], z], -1)],
+        [
+            np.stack([z, -v[..., 2], v[..., 1]], -1),
+            np.stack([v[..., 2], z, -v[..., 0]], -1),
+            np.stack([-v[..., 1], v[..., 0], z], -1),
+        ],
         -2,
     )
 
@@ -28,7 +32,14 @@ def pnp_init(X: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if not ok:
         raise RuntimeError("cv2.solvePnP failed")
     ok, rvec, tvec = cv2.solvePnP(
-        X.astype(np.float64), x.astype(np.float64), np.eye(3), None, rvec, tvec, useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE
+        X.astype(np.float64),
+        x.astype(np.float64),
+        np.eye(3),
+        None,
+        rvec,
+        tvec,
+        useExtrinsicGuess=True,
+        flags=cv2.SOLVEPNP_ITERATIVE,
     )
     return cv2.Rodrigues(rvec)[0], tvec.reshape(3)
 

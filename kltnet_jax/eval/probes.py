@@ -19,7 +19,7 @@ Coordinates: ``(x, y)`` pixels, pixel centres at integers (DESIGN.md).  Patches 
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import cv2
 import jax.numpy as jnp
@@ -54,14 +54,22 @@ def identical_triplets(refine: RefineFn, patches: np.ndarray) -> dict[str, float
     off = np.asarray(refine(x, x, x, z, z).offset)
     mag = np.linalg.norm(off, axis=-1)
     return {
-        "median": float(np.median(mag)), "p90": float(np.percentile(mag, 90)),
-        "mean_x": float(off[:, 0].mean()), "mean_y": float(off[:, 1].mean()),
-        "std_x": float(off[:, 0].std()), "std_y": float(off[:, 1].std()), "n": float(len(off)),
+        "median": float(np.median(mag)),
+        "p90": float(np.percentile(mag, 90)),
+        "mean_x": float(off[:, 0].mean()),
+        "mean_y": float(off[:, 1].mean()),
+        "std_x": float(off[:, 0].std()),
+        "std_y": float(off[:, 1].std()),
+        "n": float(len(off)),
     }
 
 
 def shift_response(
-    refine: RefineFn, image: np.ndarray, points: np.ndarray, shifts: Sequence[float], patch_size: int = 31,
+    refine: RefineFn,
+    image: np.ndarray,
+    points: np.ndarray,
+    shifts: Sequence[float],
+    patch_size: int = 31,
 ) -> dict[str, float]:
     """Offsets for X_j cut ``s`` px away along x, then y, from where X0 = X_{j-1} were cut.
 
@@ -132,15 +140,20 @@ def one_step_from_gt(
         e_coarse.append(np.linalg.norm(np.asarray(p_coarse)[ok] - target, axis=-1))
         e_ref.append(np.linalg.norm(np.asarray(p_coarse + res.offset)[ok] - target, axis=-1))
         p1, st, _ = cv2.calcOpticalFlowPyrLK(
-            frames_u8[j - 1], frames_u8[j], np.asarray(p_prev)[ok].reshape(-1, 1, 2), None, **KLT_PARAMS)
+            frames_u8[j - 1], frames_u8[j], np.asarray(p_prev)[ok].reshape(-1, 1, 2), None, **KLT_PARAMS
+        )
         e = np.linalg.norm(p1.reshape(-1, 2) - target, axis=-1)
         e_klt.append(np.where(st.reshape(-1).astype(bool), e, np.inf))
     ec, er, ek = (np.concatenate(a) if a else np.zeros(0) for a in (e_coarse, e_ref, e_klt))
     if not len(er):
         return {k: float("nan") for k in ("coarse", "refined", "klt", "refined_p90", "klt_p90")} | {"n": 0.0}
     return {
-        "coarse": float(np.median(ec)), "refined": float(np.median(er)), "klt": float(np.median(ek)),
-        "refined_p90": float(np.percentile(er, 90)), "klt_p90": float(np.percentile(ek, 90)), "n": float(len(er)),
+        "coarse": float(np.median(ec)),
+        "refined": float(np.median(er)),
+        "klt": float(np.median(ek)),
+        "refined_p90": float(np.percentile(er, 90)),
+        "klt_p90": float(np.percentile(ek, 90)),
+        "n": float(len(er)),
     }
 
 
@@ -168,7 +181,9 @@ def shifted_pair(image_hi: np.ndarray, shift: tuple[float, float], factor: int, 
 
 def klt_two_frames(frames: np.ndarray, points: np.ndarray) -> np.ndarray:
     """OpenCV LK (VINS-Mono settings) from frame 0 to 1; lost points are NaN."""
-    p1, st, _ = cv2.calcOpticalFlowPyrLK(frames[0], frames[1], points.reshape(-1, 1, 2).astype(np.float32), None, **KLT_PARAMS)
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(
+        frames[0], frames[1], points.reshape(-1, 1, 2).astype(np.float32), None, **KLT_PARAMS
+    )
     p1 = p1.reshape(-1, 2).astype(np.float64)
     p1[~st.reshape(-1).astype(bool)] = np.nan
     return p1
@@ -209,7 +224,12 @@ def shifted_image(
         frames = shifted_pair(hi, d, factor, (H, W))
         pts = cv2.goodFeaturesToTrack(frames[0], max_points, 0.01, 10)
         pts = np.zeros((0, 2), np.float32) if pts is None else pts.reshape(-1, 2)
-        inside = (pts[:, 0] >= border + d[0]) & (pts[:, 0] <= W - 1 - border) & (pts[:, 1] >= border + d[1]) & (pts[:, 1] <= H - 1 - border)
+        inside = (
+            (pts[:, 0] >= border + d[0])
+            & (pts[:, 0] <= W - 1 - border)
+            & (pts[:, 1] >= border + d[1])
+            & (pts[:, 1] <= H - 1 - border)
+        )
         pts = pts[inside]
         if not len(pts):
             raise ValueError(f"no corner far enough inside the {W}x{H} frames at shift {d}")
@@ -232,7 +252,6 @@ def load_probe_sequences(data, flow_fn, sequences: int = 2, frames: int = 24) ->
     """The first ``sequences`` sequences of a data_gen dataset, cut to ``frames``, with their
     coarse flows from ``flow_fn(gray0, gray1) -> (h4, w4, 2)``: the fixed batch a training run probes."""
     import data_gen
-
     from kltnet_jax.ops import to_gray
 
     ds = data_gen.Dataset(data)
@@ -281,8 +300,11 @@ def training_probe(model, sequences: list[ProbeSequence], *, flow_scale: int = 4
         n = np.array([s["n"] for s in steps])
         mean = lambda k: float(np.sum([s[k] * s["n"] for s in steps]) / max(n.sum(), 1))  # noqa: E731
         return {
-            "identical_median": ident["median"], "identical_std": 0.5 * (ident["std_x"] + ident["std_y"]),
-            "one_step_coarse": mean("coarse"), "one_step_refined": mean("refined"), "one_step_klt": mean("klt"),
+            "identical_median": ident["median"],
+            "identical_std": 0.5 * (ident["std_x"] + ident["std_y"]),
+            "one_step_coarse": mean("coarse"),
+            "one_step_refined": mean("refined"),
+            "one_step_klt": mean("klt"),
         }
 
     return eval_fn

@@ -156,8 +156,13 @@ def triangulation_errors(
                 points[name] = np.zeros((0, 3))
                 continue
             res = geometry.triangulate_result(
-                xs, Rs, ts, np.swapaxes(Wv, 0, 1), np.swapaxes(m, 0, 1),
-                iterations=TRI_ITERATIONS, damping=TRI_DAMPING,
+                xs,
+                Rs,
+                ts,
+                np.swapaxes(Wv, 0, 1),
+                np.swapaxes(m, 0, 1),
+                iterations=TRI_ITERATIONS,
+                damping=TRI_DAMPING,
             )
             points[name] = np.asarray(res.point, np.float64)
             ok &= np.asarray(res.valid) & (m.sum(axis=0) >= min_views) & np.all(np.isfinite(points[name]), axis=1)
@@ -234,9 +239,7 @@ def pnp_errors(
             ("identity_rej", keep[j], False),
             ("weighted_rej", keep[j], True),
         ):
-            R, t = weighted_pnp(
-                X_all[m], x_all[j, m], W[j, m] if weighted else None, R_gt, t_gt, iterations=iterations
-            )
+            R, t = weighted_pnp(X_all[m], x_all[j, m], W[j, m] if weighted else None, R_gt, t_gt, iterations=iterations)
             if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
                 break
             errs[name] = pose_error(R, t, R_gt, t_gt)

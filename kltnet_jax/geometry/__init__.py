@@ -15,11 +15,6 @@ from ._camera import project as project
 from ._camera import project_to_pixels as project_to_pixels
 from ._camera import rotation_from_axis_angle as rotation_from_axis_angle
 from ._camera import transform_points as transform_points
-from ._weights import isotropic_weight_matrix as isotropic_weight_matrix
-from ._weights import sqrtm_psd_2x2 as sqrtm_psd_2x2
-from ._weights import weight_matrix as weight_matrix
-from ._weights import weight_matrix_sqrt as weight_matrix_sqrt
-from ._weights import weight_scale as weight_scale
 from ._reference import triangulate_reference as triangulate_reference
 from ._triangulation import MIN_DEPTH as MIN_DEPTH
 from ._triangulation import FixedDampedGaussNewton as FixedDampedGaussNewton
@@ -30,3 +25,8 @@ from ._triangulation import triangulate as triangulate
 from ._triangulation import triangulate_result as triangulate_result
 from ._triangulation import triangulation_loss as triangulation_loss
 from ._triangulation import whitened_residuals as whitened_residuals
+from ._weights import isotropic_weight_matrix as isotropic_weight_matrix
+from ._weights import sqrtm_psd_2x2 as sqrtm_psd_2x2
+from ._weights import weight_matrix as weight_matrix
+from ._weights import weight_matrix_sqrt as weight_matrix_sqrt
+from ._weights import weight_scale as weight_scale

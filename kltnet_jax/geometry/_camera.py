@@ -25,9 +25,7 @@ def _xp(*arrays: Any):
     return jnp
 
 
-def pixel_to_normalized(
-    p: Float[ArrayLike, "... 2"], K: Float[ArrayLike, "3 3"]
-) -> Float[ArrayLike, "... 2"]:
+def pixel_to_normalized(p: Float[ArrayLike, "... 2"], K: Float[ArrayLike, "3 3"]) -> Float[ArrayLike, "... 2"]:
     """``x_n = K^-1 [u, v, 1]`` (first two entries) for pixels ``p = (u, v)``."""
     xp = _xp(p, K)
     fx, fy, cx, cy, skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
@@ -36,9 +34,7 @@ def pixel_to_normalized(
     return xp.stack([x, y], axis=-1)
 
 
-def normalized_to_pixel(
-    x: Float[ArrayLike, "... 2"], K: Float[ArrayLike, "3 3"]
-) -> Float[ArrayLike, "... 2"]:
+def normalized_to_pixel(x: Float[ArrayLike, "... 2"], K: Float[ArrayLike, "3 3"]) -> Float[ArrayLike, "... 2"]:
     """Inverse of :func:`pixel_to_normalized`: ``K [x, y, 1]`` (first two entries)."""
     xp = _xp(x, K)
     u = K[0, 0] * x[..., 0] + K[0, 1] * x[..., 1] + K[0, 2]
@@ -52,9 +48,7 @@ def normalized_jacobian_scale(K: Float[ArrayLike, "3 3"]) -> Float[ArrayLike, "2
     return xp.stack([K[0, 0], K[1, 1]])
 
 
-def transform_points(
-    T: Float[ArrayLike, "*pose 4 4"], P: Float[ArrayLike, "... 3"]
-) -> Float[ArrayLike, "... 3"]:
+def transform_points(T: Float[ArrayLike, "*pose 4 4"], P: Float[ArrayLike, "... 3"]) -> Float[ArrayLike, "... 3"]:
     """Apply a rigid transform ``T = [R t; 0 1]`` to points: ``R P + t``."""
     xp = _xp(T, P)
     R, t = T[..., :3, :3], T[..., :3, 3]
@@ -112,9 +106,7 @@ def make_pose(R: Float[ArrayLike, "... 3 3"], t: Float[ArrayLike, "... 3"]) -> F
     """Stack a rotation and a translation into a homogeneous ``4 x 4`` transform."""
     xp = _xp(R, t)
     top = xp.concatenate([R, t[..., :, None]], axis=-1)
-    bottom = xp.broadcast_to(
-        xp.asarray([0.0, 0.0, 0.0, 1.0], dtype=top.dtype), top.shape[:-2] + (1, 4)
-    )
+    bottom = xp.broadcast_to(xp.asarray([0.0, 0.0, 0.0, 1.0], dtype=top.dtype), top.shape[:-2] + (1, 4))
     return xp.concatenate([top, bottom], axis=-2)
 
 

@@ -7,7 +7,6 @@ solver beyond :func:`dlt`.  Per track: ``vmap`` it at the call site.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
@@ -47,7 +46,7 @@ def triangulate_reference(
     R: Float[ArrayLike, "n 3 3"],
     t: Float[ArrayLike, "n 3"],
     W: Float[ArrayLike, "n 2 2"] | None = None,
-    mask: Bool[ArrayLike, "n"] | None = None,
+    mask: Bool[ArrayLike, " n"] | None = None,
     *,
     iterations: int = 2,
     damping: float | Float[ArrayLike, ""] = 0.1,
@@ -67,5 +66,3 @@ def triangulate_reference(
     for _ in range(iterations):
         P = gauss_newton_step(P, x, R, t, W, damping)
     return P
-
-

@@ -39,7 +39,8 @@ so a point behind a camera never divides by a near-zero depth.
 
 from __future__ import annotations
 
-from typing import Any, Callable, Literal
+from collections.abc import Callable
+from typing import Any, Literal
 
 import equinox as eqx
 import jax
@@ -163,7 +164,7 @@ def dlt(
     x: Float[Array, "n 2"],
     R: Float[Array, "n 3 3"],
     t: Float[Array, "n 3"],
-    mask: Bool[Array, "n"],
+    mask: Bool[Array, " n"],
     *,
     differentiable: bool = False,
 ) -> tuple[Float[Array, "3"], Bool[Array, ""]]:
@@ -209,7 +210,7 @@ def _unrolled_while_loop(cond_fun, body_fun, init_val, *, max_steps: int):
     for _ in range(max_steps):
         keep_going = cond_fun(carry)
         new = body_fun(carry)
-        carry = jax.tree.map(lambda a, b: jnp.where(keep_going, a, b), new, carry)
+        carry = jax.tree.map(lambda a, b, keep_going=keep_going: jnp.where(keep_going, a, b), new, carry)
     return carry
 
 
@@ -252,7 +253,7 @@ def _solve_one(
     R: Float[Array, "n 3 3"],
     t: Float[Array, "n 3"],
     W: Float[Array, "n 2 2"],
-    mask: Bool[Array, "n"],
+    mask: Bool[Array, " n"],
     damping: Float[Array, ""],
     *,
     iterations: int,
@@ -360,17 +361,22 @@ def _validate(x, R, t, W, mask, iterations, damping, adjoint):
         if d.shape != () or not np.isfinite(d) or d <= 0:
             raise ValueError(f"triangulate: damping must be a finite positive scalar, got {damping!r}")
     if adjoint not in ("unrolled", "implicit", "checkpointed"):
-        raise ValueError(
-            f"triangulate: adjoint must be 'unrolled', 'implicit' or 'checkpointed', got {adjoint!r}"
-        )
+        raise ValueError(f"triangulate: adjoint must be 'unrolled', 'implicit' or 'checkpointed', got {adjoint!r}")
 
 
 @eqx.filter_jit
 def _batched(x, R, t, W, mask, damping, iterations, adjoint, dlt_gradient, linear_solver):
     def one(x_, R_, t_, W_, m_):
         return _solve_one(
-            x_, R_, t_, W_, m_, damping,
-            iterations=iterations, adjoint=adjoint, dlt_gradient=dlt_gradient,
+            x_,
+            R_,
+            t_,
+            W_,
+            m_,
+            damping,
+            iterations=iterations,
+            adjoint=adjoint,
+            dlt_gradient=dlt_gradient,
             linear_solver=linear_solver,
         )
 
@@ -425,8 +431,16 @@ def triangulate_result(
     b = int(np.prod(batch)) if batch else 1
     flat = lambda a, tail: a.reshape((b,) + tail)
     res = _batched(
-        flat(x, (n, 2)), flat(R, (n, 3, 3)), flat(t, (n, 3)), flat(W, (n, 2, 2)), flat(mask, (n,)),
-        damping, int(iterations), adjoint, bool(dlt_gradient), linear_solver,
+        flat(x, (n, 2)),
+        flat(R, (n, 3, 3)),
+        flat(t, (n, 3)),
+        flat(W, (n, 2, 2)),
+        flat(mask, (n,)),
+        damping,
+        int(iterations),
+        adjoint,
+        bool(dlt_gradient),
+        linear_solver,
     )
     return jax.tree.map(lambda a: a.reshape(batch + a.shape[1:]), res)
 
@@ -449,8 +463,16 @@ def triangulate(
     Under ``jit`` the unused diagnostics are dead code and cost nothing.
     """
     return triangulate_result(
-        x, R, t, W, mask, iterations=iterations, damping=damping, adjoint=adjoint,
-        dlt_gradient=dlt_gradient, linear_solver=linear_solver,
+        x,
+        R,
+        t,
+        W,
+        mask,
+        iterations=iterations,
+        damping=damping,
+        adjoint=adjoint,
+        dlt_gradient=dlt_gradient,
+        linear_solver=linear_solver,
     ).point
 
 

@@ -114,6 +114,7 @@ def dataclass_from_record(cls: type, record: dict) -> Any:
     from the annotations: dataclass fields recurse, ``Path`` (also ``Path | None``) and tuple
     fields get their types back.  The result written out again equals ``record`` on every key
     ``record`` has, or ``ValueError`` says where it does not (a type this rule does not know)."""
+
     def build(tp, value, path):
         if value is None:
             return None

@@ -73,7 +73,7 @@ def save_params(path: str | os.PathLike, params, metadata: Mapping[str, Any] | N
         "file": path.name,
         "sha256": hashlib.sha256(data).hexdigest(),
         "param_count": param_count(params),
-        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "machine": machine_info(),
         **dict(metadata or {}),
     }

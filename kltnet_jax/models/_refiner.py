@@ -212,9 +212,7 @@ def _displacement_index(n: int, radius: int) -> np.ndarray:
     return np.where(inside, flat, n * n).astype(np.int32)
 
 
-def cost_volume(
-    f_ref: Float[Array, "B n n C"], f_tgt: Float[Array, "B n n C"], radius: int
-) -> Float[Array, "B n n D"]:
+def cost_volume(f_ref: Float[Array, "B n n C"], f_tgt: Float[Array, "B n n C"], radius: int) -> Float[Array, "B n n D"]:
     """4D cost volume: for every reference cell u and displacement d in {-r..r}^2 the scaled dot
     product <f_ref(u), f_tgt(u + d)> / sqrt(C) (zero where u + d leaves the grid).
 
@@ -279,8 +277,9 @@ class _StridedConv(nn.Module):
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
         if self.grad == "xla":
-            y = jax.lax.conv_general_dilated(x, kernel, (self.stride, self.stride), "VALID",
-                                             dimension_numbers=("NHWC", "HWIO", "NHWC"))
+            y = jax.lax.conv_general_dilated(
+                x, kernel, (self.stride, self.stride), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
+            )
         elif self.grad == "canonical":
             y = conv2d_valid(x, kernel, self.stride)
         else:
@@ -343,12 +342,10 @@ class TriPatchRefiner(nn.Module):
                 f"{x0.shape}, {x_prev.shape}, {x_cur.shape}"
             )
         if f_coarse.shape != batch + (2,) or f_prev.shape != batch + (2,):
-            raise ValueError(
-                f"TriPatchRefiner: flows must be {batch + (2,)}, got {f_coarse.shape}, {f_prev.shape}"
-            )
+            raise ValueError(f"TriPatchRefiner: flows must be {batch + (2,)}, got {f_coarse.shape}, {f_prev.shape}")
         # One flat batch inside; per-example and batched calls share one code path.
         x0, x_prev, x_cur, f_coarse, f_prev = (
-            a.reshape((-1,) + a.shape[len(batch):]) for a in (x0, x_prev, x_cur, f_coarse, f_prev)
+            a.reshape((-1,) + a.shape[len(batch) :]) for a in (x0, x_prev, x_cur, f_coarse, f_prev)
         )
         if masks is not None:
             if len(masks) != 3 or any(m.shape != batch + (r, r) for m in masks):
@@ -366,8 +363,10 @@ class TriPatchRefiner(nn.Module):
         if given:
             f0 = f0_given.reshape((B,) + f0_given.shape[-3:])
             if f0.shape[1:] != feats[0].shape[1:]:
-                raise ValueError(f"TriPatchRefiner: reference features must be (*batch, "
-                                 f"{', '.join(map(str, feats[0].shape[1:]))}), got {f0_given.shape}")
+                raise ValueError(
+                    f"TriPatchRefiner: reference features must be (*batch, "
+                    f"{', '.join(map(str, feats[0].shape[1:]))}), got {f0_given.shape}"
+                )
             fp, fc = feats
         elif cfg.patches == "triplet":
             f0, fp, fc = feats
@@ -391,14 +390,12 @@ class TriPatchRefiner(nn.Module):
         xc = xs[-B:]  # normalise(X_j), already FeatEnc's last block
         c = _recomputed(_ConvStack, cfg)(cfg.cxt_channels, final_relu=True, conv_grad=cfg.conv_grad, name="CxtEnc")(xc)
         log_std = jnp.log(patch_contrast(x_cur, cfg.norm_eps))[:, None]
-        z_cxt = nn.relu(
-            nn.Dense(cfg.z_cxt, name="CxtEnc_out")(jnp.concatenate([c.reshape(B, -1), log_std], -1))
-        )
+        z_cxt = nn.relu(nn.Dense(cfg.z_cxt, name="CxtEnc_out")(jnp.concatenate([c.reshape(B, -1), log_std], -1)))
 
         prior = jnp.concatenate([f_coarse, f_prev], axis=-1) / cfg.prior_scale
-        z_prior = nn.relu(nn.Dense(cfg.z_prior, name="PriorEnc_out")(
-            nn.relu(nn.Dense(cfg.z_prior, name="PriorEnc_in")(prior))
-        ))
+        z_prior = nn.relu(
+            nn.Dense(cfg.z_prior, name="PriorEnc_out")(nn.relu(nn.Dense(cfg.z_prior, name="PriorEnc_in")(prior)))
+        )
 
         z = jnp.concatenate([z_corr, z_cxt, z_prior], axis=-1)
         hf = nn.relu(nn.Dense(cfg.hidden, name="FlowDec_hidden")(z))
@@ -446,16 +443,30 @@ def lk_readout(
     the result of the last alignment and its number of templates (its Hessian and cost feed
     ``lk_weights="hessian"``).  ``masks`` (X0, X_{j-1}, X_j; 1 for a real pixel, 0 for the
     replicated border) keep the alignment to real pixels near the image edge."""
+
     def align(t, x, o, tm, pm):
-        return lk_align_batch(t, x, o, window=cfg.lk_window, iterations=cfg.lk_iterations, sigma=cfg.lk_sigma,
-                              min_eig=cfg.lk_min_eig, eps=cfg.norm_eps, template_mask=tm, patch_mask=pm)
+        return lk_align_batch(
+            t,
+            x,
+            o,
+            window=cfg.lk_window,
+            iterations=cfg.lk_iterations,
+            sigma=cfg.lk_sigma,
+            min_eig=cfg.lk_min_eig,
+            eps=cfg.norm_eps,
+            template_mask=tm,
+            patch_mask=pm,
+        )
 
     m0, m_prev, m_cur = (None, None, None) if masks is None else masks
     pair = lambda a, b: None if a is None else jnp.stack([a, b], axis=1)  # noqa: E731
     one = lambda a: None if a is None else a[:, None]  # noqa: E731
-    templates = {"previous": ((x_prev[:, None], one(m_prev)),), "reference": ((x0[:, None], one(m0)),),
-                 "previous+reference": ((x_prev[:, None], one(m_prev)), (x0[:, None], one(m0))),
-                 "joint": ((jnp.stack([x_prev, x0], axis=1), pair(m_prev, m0)),)}
+    templates = {
+        "previous": ((x_prev[:, None], one(m_prev)),),
+        "reference": ((x0[:, None], one(m0)),),
+        "previous+reference": ((x_prev[:, None], one(m_prev)), (x0[:, None], one(m0))),
+        "joint": ((jnp.stack([x_prev, x0], axis=1), pair(m_prev, m0)),),
+    }
     if cfg.lk_template not in templates:
         raise ValueError(f"unknown lk_template {cfg.lk_template!r}; choose from {sorted(templates)}")
     for t, tm in templates[cfg.lk_template]:
@@ -489,9 +500,7 @@ def lk_information(lk: LKResult, templates: int, gain: float, cost_floor: float)
     return (gain / (lk.cost + cost_floor))[:, None, None] * Hd
 
 
-def init_refiner(
-    key: jax.Array, config: RefinerConfig = RefinerConfig()
-) -> tuple[TriPatchRefiner, dict]:
+def init_refiner(key: jax.Array, config: RefinerConfig = RefinerConfig()) -> tuple[TriPatchRefiner, dict]:
     """The module and its parameters (a deterministic function of ``key``), from one dummy track.
 
     The initial weights are drawn with XLA's RngBitGenerator (an ``unsafe_rbg`` key seeded from

@@ -15,7 +15,8 @@ share it.
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -67,12 +68,11 @@ def refine_sequence(
     if frames.ndim != 3:
         raise ValueError(f"refine_sequence: frames must be (N, H, W) grayscale, got {frames.shape}")
     if flows_quarter.shape[0] != frames.shape[0] - 1:
-        raise ValueError(
-            f"refine_sequence: need N-1 = {frames.shape[0] - 1} flows, got {flows_quarter.shape[0]}"
-        )
+        raise ValueError(f"refine_sequence: need N-1 = {frames.shape[0] - 1} flows, got {flows_quarter.shape[0]}")
     # One recurrence: the batched one with a batch of one sequence.
-    u = refine_sequences(refine, frames[None], flows_quarter[None], points0[None],
-                         patch_size=patch_size, flow_scale=flow_scale)
+    u = refine_sequences(
+        refine, frames[None], flows_quarter[None], points0[None], patch_size=patch_size, flow_scale=flow_scale
+    )
     return jax.tree.map(lambda a: a[0], u)
 
 
@@ -120,8 +120,19 @@ def refine_sequences(
 
     def step(carry, j):
         p_prev, p_prevprev = carry
-        y = refine_step(refine, x0, p_prev, p_prevprev, at(frames, j), at(frames, j + 1), at(flows_quarter, j),
-                        patch_size=patch_size, flow_scale=flow_scale, x0_mask=m0, coarse_lk=coarse_lk)
+        y = refine_step(
+            refine,
+            x0,
+            p_prev,
+            p_prevprev,
+            at(frames, j),
+            at(frames, j + 1),
+            at(flows_quarter, j),
+            patch_size=patch_size,
+            flow_scale=flow_scale,
+            x0_mask=m0,
+            coarse_lk=coarse_lk,
+        )
         return (y.positions, jax.lax.stop_gradient(p_prev)), y
 
     _, ys = jax.lax.scan(step, (points0, points0), jnp.arange(N - 1))
@@ -144,8 +155,12 @@ def _half(img: Float[Array, "B H W"]) -> Float[Array, "B h w"]:
 
 
 def half_resolution_lk(
-    img_prev: Float[Array, "B H W"], img_cur: Float[Array, "B H W"], p_prev: Float[Array, "B P 2"],
-    p_coarse: Float[Array, "B P 2"], patch_size: int = 31, window: int = 21,
+    img_prev: Float[Array, "B H W"],
+    img_cur: Float[Array, "B H W"],
+    p_prev: Float[Array, "B P 2"],
+    p_coarse: Float[Array, "B P 2"],
+    patch_size: int = 31,
+    window: int = 21,
 ) -> Float[Array, "B P 2"]:
     """``p_coarse`` moved by a translation-only LK of the previous frame's patch at ``p_prev``
     into the current frame, both at half resolution (one pyramid level of OpenCV's KLT, seeded by
@@ -163,9 +178,15 @@ def half_resolution_lk(
     flat = lambda a: a.reshape((B * P,) + a.shape[2:])  # noqa: E731
     t, _ = cut(hp, qp)
     x, _ = cut(hc, qc)
-    res = lk_align_batch(flat(t)[:, None], flat(x), jnp.zeros((B * P, 2), t.dtype), window=window,
-                         iterations=COARSE_LK_ITERATIONS, template_mask=flat(mask(qp))[:, None],
-                         patch_mask=flat(mask(qc)))
+    res = lk_align_batch(
+        flat(t)[:, None],
+        flat(x),
+        jnp.zeros((B * P, 2), t.dtype),
+        window=window,
+        iterations=COARSE_LK_ITERATIONS,
+        template_mask=flat(mask(qp))[:, None],
+        patch_mask=flat(mask(qc)),
+    )
     shift = 2.0 * res.offset.reshape(B, P, 2)
     use = res.accepted.reshape(B, P) & (jnp.linalg.norm(shift, axis=-1) >= COARSE_LK_MIN_SHIFT_PX)
     return jax.lax.stop_gradient(jnp.where(use[..., None], p_coarse + shift, p_coarse))
@@ -226,4 +247,3 @@ def refine_step(
     valid = in_border(p_prev, H, W) & in_border(pc, H, W)
     inside = in_border(jax.lax.stop_gradient(p), H, W)
     return Unrolled(p, p_coarse, out.offset, out.W, out.scale, out.raw, valid, inside)
-

@@ -85,8 +85,12 @@ def _bwd(stride, res, g):
     extra_w = W - ((n - 1) * stride + 1) - (kw - 1)
     w_t = jnp.swapaxes(w[::-1, ::-1], 2, 3)
     dx = lax.conv_general_dilated(
-        g, w_t, (1, 1), [(kh - 1, kh - 1 + extra_h), (kw - 1, kw - 1 + extra_w)],
-        lhs_dilation=(stride, stride), dimension_numbers=_DN,
+        g,
+        w_t,
+        (1, 1),
+        [(kh - 1, kh - 1 + extra_h), (kw - 1, kw - 1 + extra_w)],
+        lhs_dilation=(stride, stride),
+        dimension_numbers=_DN,
     )
     # Kernel gradient: batch and channels of x swapped (Ci becomes the batch, N the features),
     # g as an (m, n, N, Co) kernel dilated by the stride.
@@ -111,8 +115,11 @@ conv2d_valid.defvjp(_fwd, _bwd)
 
 
 def _taps(x, kh, kw, stride, ho, wo):
-    return [x[:, i : i + stride * (ho - 1) + 1 : stride, j : j + stride * (wo - 1) + 1 : stride, :]
-            for i in range(kh) for j in range(kw)]
+    return [
+        x[:, i : i + stride * (ho - 1) + 1 : stride, j : j + stride * (wo - 1) + 1 : stride, :]
+        for i in range(kh)
+        for j in range(kw)
+    ]
 
 
 def _out_size(x, w, stride):
@@ -129,7 +136,10 @@ def _shifted_sum(x, w, b, stride):
 
 
 def conv2d_valid_1ch(
-    x: Float[Array, "N H W 1"], w: Float[Array, "kh kw 1 Co"], b: Float[Array, " Co"], stride: int,
+    x: Float[Array, "N H W 1"],
+    w: Float[Array, "kh kw 1 Co"],
+    b: Float[Array, " Co"],
+    stride: int,
     grad: str = "matmul",
 ) -> Float[Array, "N h w Co"]:
     """``lax.conv_general_dilated(x, w, stride, "VALID") + b`` for a one-channel ``x`` (NHWC/HWIO),

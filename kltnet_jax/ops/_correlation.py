@@ -73,9 +73,7 @@ def corr_padding(radius: int) -> int:
     return 2 * radius + 2
 
 
-def all_pairs_correlation(
-    f1: Float[Array, "H W C"], f2: Float[Array, "h w C"]
-) -> Float[Array, "H W h w"]:
+def all_pairs_correlation(f1: Float[Array, "H W C"], f2: Float[Array, "h w C"]) -> Float[Array, "H W h w"]:
     """Reference all-pairs correlation ``<f1[p], f2[q]> / sqrt(C)`` (no padding, no pyramid)."""
     C = f1.shape[-1]
     return jnp.einsum("ijc,klc->ijkl", f1, f2) / jnp.sqrt(jnp.float32(C)).astype(f1.dtype)
@@ -120,17 +118,13 @@ def correlation_pyramid(
         if level > 0:
             g = avg_pool2(g)
         h, w = g.shape[0], g.shape[1]
-        vol = lax.dot_general(
-            a, cast(g.reshape(h * w, C)), (((1,), (1,)), ((), ())), preferred_element_type=out_dtype
-        )
+        vol = lax.dot_general(a, cast(g.reshape(h * w, C)), (((1,), (1,)), ((), ())), preferred_element_type=out_dtype)
         # Padding the product (a copy) is cheaper than multiplying by zero-padded features.
         out.append(jnp.pad(vol.reshape(H * W, h, w), ((0, 0), (p, p), (p, p))))
     return tuple(out)
 
 
-def _lookup_level(
-    vol: Float[Array, "N hp wp"], coords: Float[Array, "N 2"], radius: int
-) -> Float[Array, "N k k"]:
+def _lookup_level(vol: Float[Array, "N hp wp"], coords: Float[Array, "N 2"], radius: int) -> Float[Array, "N k k"]:
     r, p = radius, corr_padding(radius)
     h, w = vol.shape[1] - 2 * p, vol.shape[2] - 2 * p
     # Beyond these bounds every tap of the window is outside the map (zero), so clamping is exact

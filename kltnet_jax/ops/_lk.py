@@ -62,13 +62,17 @@ def lk_align(
     """:func:`lk_align_batch` for one patch: ``template`` is ``(r, r)`` or a stack ``(k, r, r)``."""
     r = patch.shape[-1]
     if patch.shape != (r, r) or template.shape[-2:] != (r, r) or template.ndim not in (2, 3):
-        raise ValueError(f"lk_align: template must be (r, r) or (k, r, r) and patch (r, r), got {template.shape}, {patch.shape}")
+        raise ValueError(
+            f"lk_align: template must be (r, r) or (k, r, r) and patch (r, r), got {template.shape}, {patch.shape}"
+        )
     res = lk_align_batch(template.reshape((1, -1, r, r)), patch[None], offset0[None], **kwargs)
     return jax.tree.map(lambda a: a[0], res)
 
 
 def shifted_window(
-    patch: Float[Array, "B r r"], offset: Float[Array, "B 2"], window: int,
+    patch: Float[Array, "B r r"],
+    offset: Float[Array, "B 2"],
+    window: int,
 ) -> Float[Array, "B w w"]:
     """The central ``window x window`` grid of each patch, shifted by ``offset`` (x, y) px and
     sampled bilinearly: ``bilinear_sample(patch, grid + offset)`` for ``|offset| <= (r - window) / 2``.
@@ -82,7 +86,8 @@ def shifted_window(
     frac = offset - floor
     start = (floor + lo).astype(jnp.int32)
     block = jax.vmap(lambda p, sy, sx: jax.lax.dynamic_slice(p, (sy, sx), (window + 1, window + 1)))(
-        patch, start[:, 1], start[:, 0])
+        patch, start[:, 1], start[:, 0]
+    )
     fx, fy = frac[:, 0, None, None], frac[:, 1, None, None]
     top = block[:, :-1, :-1] * (1 - fx) + block[:, :-1, 1:] * fx
     bottom = block[:, 1:, :-1] * (1 - fx) + block[:, 1:, 1:] * fx
@@ -125,9 +130,16 @@ def lk_align_batch(
     Written on whole batches (no vmap of a per-patch loop): the per-patch form ran ~5x slower on
     XLA:CPU for the tracker's 150 tracks.
     """
-    if patch.ndim != 3 or template.ndim != 4 or template.shape[0] != patch.shape[0] or \
-            template.shape[-2:] != patch.shape[-2:] or patch.shape[-1] != patch.shape[-2]:
-        raise ValueError(f"lk_align_batch: template must be (B, k, r, r) and patch (B, r, r), got {template.shape}, {patch.shape}")
+    if (
+        patch.ndim != 3
+        or template.ndim != 4
+        or template.shape[0] != patch.shape[0]
+        or template.shape[-2:] != patch.shape[-2:]
+        or patch.shape[-1] != patch.shape[-2]
+    ):
+        raise ValueError(
+            f"lk_align_batch: template must be (B, k, r, r) and patch (B, r, r), got {template.shape}, {patch.shape}"
+        )
     r = patch.shape[-1]
     if window % 2 == 0 or window < 3 or window > r - 2:
         raise ValueError(f"lk_align: window must be odd, >= 3 and <= r - 2 = {r - 2}, got {window}")
@@ -145,6 +157,7 @@ def lk_align_batch(
             # A matvec: XLA:CPU runs it as a dot, where a multiply-and-reduce over the window became
             # one slow small reduction fusion per call (LK with 150 tracks 2.3-2.8 vs 3.1-3.3 ms).
             return v.reshape(v.shape[:-2] + (-1,)) @ g_flat
+
         wg = g[None, None]
     else:
         B = patch.shape[0]

@@ -19,7 +19,6 @@ from jaxtyping import Array, Bool, Float
 from ._sampling import bilinear_sample
 
 
-
 def patch_offsets(size: int = 31, dtype=jnp.float32) -> Float[Array, "r r 2"]:
     """The ``(x, y)`` offsets of a patch's samples from its centre, row-major (row = y)."""
     if size < 1 or size % 2 == 0:
@@ -38,7 +37,7 @@ def extract_patches(
     centres: Float[Array, "P 2"],
     size: int = 31,
     method: Literal["auto", "block", "taps"] = "auto",
-) -> tuple[Float[Array, "P r r"], Bool[Array, "P"]]:
+) -> tuple[Float[Array, "P r r"], Bool[Array, " P"]]:
     """Bilinear ``size x size`` patches of ``image`` centred at sub-pixel ``centres`` (x, y).
 
     Samples outside the image replicate the border (``cv2.getRectSubPix``'s behaviour), so every
@@ -75,7 +74,9 @@ def extract_patches(
     return _block_patches(image, centres, size, m), valid
 
 
-def _block_patches(image: Float[Array, "H W"], centres: Float[Array, "P 2"], size: int, m: int) -> Float[Array, "P r r"]:
+def _block_patches(
+    image: Float[Array, "H W"], centres: Float[Array, "P 2"], size: int, m: int
+) -> Float[Array, "P r r"]:
     # Padding by m = size + 1 makes every sample in [-m, W-1+m] read what clamping to the image
     # would; a centre beyond h + 1 px outside the image has every sample clamped to the same
     # border row/column, so clamping the centre there first changes nothing.

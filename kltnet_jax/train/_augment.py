@@ -62,7 +62,7 @@ def _jitter_one(key: PRNGKeyArray, img: Float[Array, "H W *C"], cfg: ColorJitter
     # of a negative number would be NaN.
     img = jnp.clip(img * b, 0.0, 1.0)
     img = jnp.clip((img - jnp.mean(img)) * c + jnp.mean(img), 0.0, 1.0)
-    img = img ** g
+    img = img**g
     if cfg.noise_std > 0:
         sigma = jax.random.uniform(ks, maxval=cfg.noise_std)
         img = jnp.clip(img + sigma * jax.random.normal(kn, img.shape, img.dtype), 0.0, 1.0)

@@ -27,6 +27,8 @@ def initial_params(init, init_weights: Path | None):
     have = jax.tree.leaves(params)
     for (where, a), b in zip(want, have):
         if a.shape != b.shape:
-            raise ValueError(f"{path}: its parameters do not fit this run's architecture "
-                             f"({jax.tree_util.keystr(where)} is {b.shape}, this model's is {a.shape})")
+            raise ValueError(
+                f"{path}: its parameters do not fit this run's architecture "
+                f"({jax.tree_util.keystr(where)} is {b.shape}, this model's is {a.shape})"
+            )
     return params, hashlib.sha256(path.read_bytes()).hexdigest()

@@ -339,7 +339,7 @@ def fit(
                 "step": step,
                 "key_data": np.asarray(jax.random.key_data(state.key)).tolist(),
                 "wall_time_s": wall_before + time.perf_counter() - t0,
-                "time": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                "time": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
             }
             ckpts.save(step, state.params, state.opt_state, meta)
             last_saved = step

@@ -114,7 +114,7 @@ def shard_batch(batch, mesh: Mesh) -> Any:
     """Split the global ``batch`` (host arrays, the same in every process) along axis 0; scalar
     leaves are replicated."""
     size = check_batch(batch, mesh)
-    split, rep = batch_sharding(mesh), replicated(mesh)
+    split = batch_sharding(mesh)
     n_proc = jax.process_count()
     rows = size // n_proc
     lo = jax.process_index() * rows

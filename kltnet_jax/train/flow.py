@@ -17,9 +17,9 @@ import numpy as np
 
 from kltnet_jax import losses
 from kltnet_jax.models import CoarseFlowConfig, init_coarse_flow
-from kltnet_jax.train._init import initial_params
 from kltnet_jax.train._augment import AugmentConfig, augment_pair
 from kltnet_jax.train._config import LoopConfig, OptimConfig
+from kltnet_jax.train._init import initial_params
 from kltnet_jax.train._loop import fit
 from kltnet_jax.train._parallel import is_primary
 from kltnet_jax.train._precision import ComputeDtype, mixed_apply
@@ -129,7 +129,9 @@ def make_loss_fn(model, cfg: FlowTrainConfig):
         out = apply(params, img1, img2)
         loss = losses.mol_loss(out.flows, out.mol, flow_q, valid_q, gamma=cfg.gamma, max_flow=max_flow_q)
         if cfg.l1_weight:
-            loss = loss + cfg.l1_weight * losses.l1_sequence_loss(out.flows, flow_q, valid_q, gamma=cfg.gamma, max_flow=max_flow_q)
+            loss = loss + cfg.l1_weight * losses.l1_sequence_loss(
+                out.flows, flow_q, valid_q, gamma=cfg.gamma, max_flow=max_flow_q
+            )
         if cfg.match_weight:
             from kltnet_jax.models import CoarseFlowNet
 
@@ -158,7 +160,9 @@ def train_flow(cfg: FlowTrainConfig):
     H, W = cfg.augment.crop_size or source.item(0)["img1"].shape[:2]
     model, params = init_coarse_flow(jax.random.key(cfg.seed), cfg.model, (H, W))
     params, init_sha = initial_params(params, cfg.init_weights)
-    result = fit(make_loss_fn(model, cfg), params, source.batch, cfg.workdir, optim=cfg.optim, loop=cfg.loop, config=cfg)
+    result = fit(
+        make_loss_fn(model, cfg), params, source.batch, cfg.workdir, optim=cfg.optim, loop=cfg.loop, config=cfg
+    )
     meta = {
         "kind": "coarse_flow",
         "model_config": dataclasses.asdict(cfg.model),

@@ -35,7 +35,13 @@ import numpy as np
 from kltnet_jax import geometry, losses
 from kltnet_jax.io import cached_array
 from kltnet_jax.models import (
-    RefinerConfig, TriPatchRefiner, Unrolled, init_refiner, reference_patch, refine_sequence, refine_sequences,
+    RefinerConfig,
+    TriPatchRefiner,
+    Unrolled,
+    init_refiner,
+    reference_patch,
+    refine_sequence,
+    refine_sequences,
 )
 from kltnet_jax.ops import to_gray
 from kltnet_jax.train._config import LoopConfig, OptimConfig
@@ -136,7 +142,9 @@ def sequence_loss(
     return unrolled_loss(u, batch, cfg)
 
 
-def unrolled_loss(u: Unrolled, batch: dict[str, jax.Array], cfg: RefinerTrainConfig) -> tuple[jax.Array, dict[str, jax.Array]]:
+def unrolled_loss(
+    u: Unrolled, batch: dict[str, jax.Array], cfg: RefinerTrainConfig
+) -> tuple[jax.Array, dict[str, jax.Array]]:
     """The loss of one sequence from its unrolled recurrence ``u`` (fields ``(N-1, P, ...)``);
     ``batch`` as in :func:`sequence_loss`."""
     gt = batch["gt"][1:]
@@ -189,6 +197,7 @@ def make_loss_fn(model: TriPatchRefiner, cfg: RefinerTrainConfig):
     Same maths; the per-sequence loss is :func:`unrolled_loss` in both."""
 
     if cfg.unroll == "per_sequence":
+
         def loss_fn(params, batch, key):
             del key
             loss, aux = jax.vmap(lambda b: sequence_loss(model, params, b, cfg))(batch)
@@ -203,8 +212,14 @@ def make_loss_fn(model: TriPatchRefiner, cfg: RefinerTrainConfig):
         apply = mixed_apply(model.apply, cfg.compute_dtype)
         # X0's features once per track, not once per frame (same maths, a third of FeatEnc saved).
         reference = mixed_apply(functools.partial(reference_patch, model), cfg.compute_dtype)
-        u = refine_sequences(lambda *a: apply(params, *a), batch["frames"], batch["flows"], batch["gt"][:, 0],
-                             patch_size=cfg.refiner.patch_size, reference=lambda x0: reference(params, x0))
+        u = refine_sequences(
+            lambda *a: apply(params, *a),
+            batch["frames"],
+            batch["flows"],
+            batch["gt"][:, 0],
+            patch_size=cfg.refiner.patch_size,
+            reference=lambda x0: reference(params, x0),
+        )
         loss, aux = jax.vmap(lambda uu, b: unrolled_loss(uu, b, cfg))(u, batch)
         return loss.mean(), jax.tree.map(jnp.mean, aux)
 
@@ -262,7 +277,9 @@ class SequenceSource:
     def flows(self, i: int, frames_gray: np.ndarray) -> np.ndarray:
         return cached_array(
             self.cache / f"{self.ds.names[i]}_{self.cfg.seq_len}.npy",
-            lambda: np.stack([np.asarray(self.flow_fn(frames_gray[j], frames_gray[j + 1])) for j in range(len(frames_gray) - 1)]),
+            lambda: np.stack(
+                [np.asarray(self.flow_fn(frames_gray[j], frames_gray[j + 1])) for j in range(len(frames_gray) - 1)]
+            ),
         )
 
     def gray_frames(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -273,7 +290,9 @@ class SequenceSource:
         than a training step's share of the device time once a dataset outgrows the memory cache."""
         N = self.cfg.seq_len
         K, T_world_cam = self.ds.calibration(i)
-        frames = cached_array(self.gray_cache / f"{self.ds.names[i]}_{N}.npy", lambda: to_gray(self.ds.frames(i)[0][:N]))
+        frames = cached_array(
+            self.gray_cache / f"{self.ds.names[i]}_{N}.npy", lambda: to_gray(self.ds.frames(i)[0][:N])
+        )
         return frames, K, T_world_cam
 
     def _clip(self, k: int) -> dict[str, np.ndarray]:
@@ -283,8 +302,13 @@ class SequenceSource:
                 return self._cache[k]
         N, i = self.cfg.seq_len, self.indices[k]
         frames, K, T_world_cam = self.gray_frames(i)
-        clip = {"frames": frames, "flows": self.flows(i, frames).astype(np.float32), "tracks": self.ds.tracks(i).tracks[:N],
-                "K": K, "T_world_cam": T_world_cam[:N]}
+        clip = {
+            "frames": frames,
+            "flows": self.flows(i, frames).astype(np.float32),
+            "tracks": self.ds.tracks(i).tracks[:N],
+            "K": K,
+            "T_world_cam": T_world_cam[:N],
+        }
         size = sum(a.nbytes for a in clip.values())
         with self._lock:
             self._cache[k] = clip
@@ -295,7 +319,7 @@ class SequenceSource:
         return clip
 
     def sequence_item(self, k: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-        cfg, N = self.cfg, self.cfg.seq_len
+        cfg = self.cfg
         clip = self._clip(k)
         frames = clip["frames"]
         cand = self.candidates[k]
@@ -317,7 +341,9 @@ class SequenceSource:
 
     def batch(self, step: int) -> dict[str, np.ndarray]:
         rng = np.random.default_rng([self.cfg.seed, step])
-        ks = rng.choice(len(self.indices), size=self.cfg.sequences_per_step, replace=len(self.indices) < self.cfg.sequences_per_step)
+        ks = rng.choice(
+            len(self.indices), size=self.cfg.sequences_per_step, replace=len(self.indices) < self.cfg.sequences_per_step
+        )
         items = [self.sequence_item(int(k), rng) for k in ks]
         return {key: np.stack([it[key] for it in items]) for key in items[0]}
 
@@ -344,7 +370,9 @@ def median_scale(model, params, source: SequenceSource, n: int, *, spread: bool 
     return float(np.median(np.concatenate(scales))) if scales else 1.0
 
 
-def calibrate_lk_weight_gain(model, params, source: SequenceSource, target_median: float, n: int) -> tuple[float, float]:
+def calibrate_lk_weight_gain(
+    model, params, source: SequenceSource, target_median: float, n: int
+) -> tuple[float, float]:
     """``(gain, median)`` for ``RefinerConfig.lk_weights="hessian"``: the median trace of the
     Hessian W at gain 1 over ``n`` sequences spread over ``source``, and the gain that moves it
     to ``target_median`` (the weights file's ``median_scale``), so that the tracker's division
@@ -357,7 +385,11 @@ def calibrate_lk_weight_gain(model, params, source: SequenceSource, target_media
 
 
 def train_refiner(
-    cfg: RefinerTrainConfig, flow_fn=None, flow_id: str = "custom", flow_sha256: str | None = None, eval_fn_for=None,
+    cfg: RefinerTrainConfig,
+    flow_fn=None,
+    flow_id: str = "custom",
+    flow_sha256: str | None = None,
+    eval_fn_for=None,
 ):
     """Train, export ``<workdir>/refiner.msgpack`` (+ metadata with the median scale), return the
     :class:`~kltnet_jax.train.FitResult`.
@@ -375,14 +407,31 @@ def train_refiner(
     model, params = init_refiner(jax.random.key(cfg.seed), cfg.model_config)
     params, init_sha = initial_params(params, cfg.init_weights)
     result = fit(
-        make_loss_fn(model, cfg), params, source.batch, cfg.workdir, optim=cfg.optim, loop=cfg.loop, config=cfg,
+        make_loss_fn(model, cfg),
+        params,
+        source.batch,
+        cfg.workdir,
+        optim=cfg.optim,
+        loop=cfg.loop,
+        config=cfg,
         eval_fn=None if eval_fn_for is None else eval_fn_for(model),
     )
     # Every process measures the median scale (the parameters are global arrays), process 0 writes.
-    init_meta = {"init_weights": None if cfg.init_weights is None else str(cfg.init_weights),
-                 "init_weights_sha256": init_sha}
-    med = _export(cfg, model, result.params, source, Path(cfg.workdir) / "refiner.msgpack",
-                  cfg.optim.total_steps, result.wall_time_s, flow_sha256, extra=init_meta)
+    init_meta = {
+        "init_weights": None if cfg.init_weights is None else str(cfg.init_weights),
+        "init_weights_sha256": init_sha,
+    }
+    med = _export(
+        cfg,
+        model,
+        result.params,
+        source,
+        Path(cfg.workdir) / "refiner.msgpack",
+        cfg.optim.total_steps,
+        result.wall_time_s,
+        flow_sha256,
+        extra=init_meta,
+    )
     if is_primary():
         (Path(cfg.workdir) / "median_scale.json").write_text(json.dumps({"median_scale": med}))
     return result
@@ -399,8 +448,17 @@ def _flow(cfg: RefinerTrainConfig, flow_fn, flow_id: str, flow_sha256: str | Non
     return FlowPredictor.load(path).pair_flow, sha[:16], sha
 
 
-def _export(cfg: RefinerTrainConfig, model, params, source: SequenceSource, path: Path, steps: int,
-            wall_time_s: float | None, flow_sha256: str | None, extra: dict | None = None) -> float:
+def _export(
+    cfg: RefinerTrainConfig,
+    model,
+    params,
+    source: SequenceSource,
+    path: Path,
+    steps: int,
+    wall_time_s: float | None,
+    flow_sha256: str | None,
+    extra: dict | None = None,
+) -> float:
     """Measure the median scale on ``source`` and (process 0) write ``path`` + sidecar with it and
     the run's provenance; returns the median scale."""
     from kltnet_jax.io import save_params
@@ -424,8 +482,15 @@ def _export(cfg: RefinerTrainConfig, model, params, source: SequenceSource, path
     return med
 
 
-def export_checkpoint(workdir: str | Path, out: str | Path, *, step: int | None = None,
-                      flow_fn=None, flow_id: str = "custom", flow_sha256: str | None = None) -> Path:
+def export_checkpoint(
+    workdir: str | Path,
+    out: str | Path,
+    *,
+    step: int | None = None,
+    flow_fn=None,
+    flow_id: str = "custom",
+    flow_sha256: str | None = None,
+) -> Path:
     """Export one checkpoint of a stage-2 run directory (default: the latest) as a weights file
     like the one :func:`train_refiner` writes at the end, to look at a run while it trains.
 
@@ -457,6 +522,15 @@ def export_checkpoint(workdir: str | Path, out: str | Path, *, step: int | None 
     source = SequenceSource(cfg, flow_fn, flow_id)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    _export(cfg, model, params, source, out, step, wall, flow_sha256,
-            {"total_steps": cfg.optim.total_steps, "exported_from": str(workdir)})
+    _export(
+        cfg,
+        model,
+        params,
+        source,
+        out,
+        step,
+        wall,
+        flow_sha256,
+        {"total_steps": cfg.optim.total_steps, "exported_from": str(workdir)},
+    )
     return out

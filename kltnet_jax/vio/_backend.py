@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Sequence
+from collections.abc import Sequence
 
 import gtsam
 import numpy as np
@@ -96,8 +96,11 @@ def _robust_noise(W_px: np.ndarray, config: VioConfig):
 
 def _check_types(imu, calib, noise, init_state, config) -> None:
     for name, value, kind in (
-        ("imu", imu, ImuData), ("calib", calib, Calibration), ("noise", noise, ImuNoise),
-        ("init_state", init_state, VioState), ("config", config, VioConfig),
+        ("imu", imu, ImuData),
+        ("calib", calib, Calibration),
+        ("noise", noise, ImuNoise),
+        ("init_state", init_state, VioState),
+        ("config", config, VioConfig),
     ):
         if not isinstance(value, kind):
             raise ValueError(f"run_vio: {name} must be a {kind.__name__}, got {type(value).__name__}")
@@ -171,9 +174,11 @@ class _Estimator:
             stamps[key] = float(kf)
 
     def _add_projection(self, graph, new: list, kf: int, lm: int, uv: np.ndarray, W_px: np.ndarray) -> None:
-        graph.add(gtsam.GenericProjectionFactorCal3_S2(
-            uv, _robust_noise(W_px, self.config), X(kf), L(lm), self.cal, self.body_P_cam
-        ))
+        graph.add(
+            gtsam.GenericProjectionFactorCal3_S2(
+                uv, _robust_noise(W_px, self.config), X(kf), L(lm), self.cal, self.body_P_cam
+            )
+        )
         rec = _Projection(kf, lm, uv)
         new.append((graph.size() - 1, rec))
         self.projections.append(rec)
@@ -284,8 +289,15 @@ class _Estimator:
             for n, (j, u, W) in enumerate(self.pending[tid]):
                 uv[b, n], Wp[b, n], T[b, n], mask[b, n] = u, W, poses[j], True
         tri = triangulate_tracks(
-            uv, Wp, T, mask, self.calib.K, iterations=c.triangulation_iterations,
-            damping=c.triangulation_damping, min_depth=c.landmark_min_depth_m, max_depth=c.landmark_max_depth_m,
+            uv,
+            Wp,
+            T,
+            mask,
+            self.calib.K,
+            iterations=c.triangulation_iterations,
+            damping=c.triangulation_damping,
+            min_depth=c.landmark_min_depth_m,
+            max_depth=c.landmark_max_depth_m,
         )
         for b, tid in enumerate(ready):
             views = self.pending[tid]
@@ -478,8 +490,9 @@ class VioStream:
     a bad frame raises ValueError and leaves the stream as it was.
     """
 
-    def __init__(self, imu: ImuData, calib: Calibration, noise: ImuNoise, init_state: VioState,
-                 config: VioConfig = VioConfig()):
+    def __init__(
+        self, imu: ImuData, calib: Calibration, noise: ImuNoise, init_state: VioState, config: VioConfig = VioConfig()
+    ):
         _check_types(imu, calib, noise, init_state, config)
         self._imu, self._calib, self._config, self._init = imu, calib, config, init_state
         self._est = _Estimator(imu, calib, noise, config)
@@ -498,8 +511,9 @@ class VioStream:
         can use, so that the first keyframes do not pay ~2 s for it; what a live system does before
         its camera starts.  Optional: without it the first keyframe that triangulates does it."""
         c = self._config
-        warm_up_triangulation(c.window_keyframes, self._calib.K, iterations=c.triangulation_iterations,
-                              damping=c.triangulation_damping)
+        warm_up_triangulation(
+            c.window_keyframes, self._calib.K, iterations=c.triangulation_iterations, damping=c.triangulation_damping
+        )
 
     @property
     def frames(self) -> int:
@@ -517,13 +531,16 @@ class VioStream:
         if f == 0:
             if abs(self._init.t_s - o.t_s) > _TIME_TOLERANCE_S:
                 raise ValueError(
-                    f"run_vio: init_state.t_s = {self._init.t_s:.6f} s must be the first frame's time {o.t_s:.6f} s")
+                    f"run_vio: init_state.t_s = {self._init.t_s:.6f} s must be the first frame's time {o.t_s:.6f} s"
+                )
             check_imu_covers(self._imu, np.array([o.t_s]), _TIME_TOLERANCE_S)
             return
         t_prev = self._frame_t[-1]
         if not o.t_s > t_prev:
-            raise ValueError(f"VioStream.push: frame timestamps must be strictly increasing (non-monotonic timestamps): "
-                             f"frame {f} at {o.t_s:.9f} s follows frame {f - 1} at {t_prev:.9f} s")
+            raise ValueError(
+                f"VioStream.push: frame timestamps must be strictly increasing (non-monotonic timestamps): "
+                f"frame {f} at {o.t_s:.9f} s follows frame {f - 1} at {t_prev:.9f} s"
+            )
         try:
             check_imu_covers(self._imu, np.array([t_prev, o.t_s]), _TIME_TOLERANCE_S)
         except ValueError as e:

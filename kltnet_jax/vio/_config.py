@@ -164,7 +164,11 @@ class VioConfig:
             raise ValueError(
                 f"VioConfig.keyframe_min_shared_tracks must be an int >= 0, got {self.keyframe_min_shared_tracks!r}"
             )
-        if not (isinstance(self.lambda_initial, (int, float)) and self.lambda_initial > 0 and math.isfinite(self.lambda_initial)):
+        if not (
+            isinstance(self.lambda_initial, (int, float))
+            and self.lambda_initial > 0
+            and math.isfinite(self.lambda_initial)
+        ):
             raise ValueError(f"VioConfig.lambda_initial must be a finite number > 0, got {self.lambda_initial!r}")
         if self.window_keyframes < 2:
             raise ValueError(f"VioConfig.window_keyframes must be >= 2, got {self.window_keyframes}")
@@ -185,12 +189,25 @@ class VioConfig:
         if self.robust_kernel not in ("huber", "cauchy", "none"):
             raise ValueError(f"VioConfig.robust_kernel must be 'huber', 'cauchy' or 'none', got {self.robust_kernel!r}")
         positive = (
-            "robust_threshold_px", "outlier_threshold_px", "landmark_min_depth_m", "landmark_max_depth_m",
-            "landmark_prior_sigma_m", "triangulation_damping", "imu_integration_sigma",
-            "prior_rotation_sigma_rad", "prior_position_sigma_m", "prior_velocity_sigma_mps",
-            "prior_gyro_bias_sigma", "prior_accel_bias_sigma", "keyframe_parallax_px",
-            "landmark_default_depth_m", "landmark_depth_prior_ratio", "prior_unknown_velocity_sigma_mps",
-            "prior_unknown_gyro_bias_sigma", "prior_unknown_accel_bias_sigma", "low_parallax_max_baseline_m",
+            "robust_threshold_px",
+            "outlier_threshold_px",
+            "landmark_min_depth_m",
+            "landmark_max_depth_m",
+            "landmark_prior_sigma_m",
+            "triangulation_damping",
+            "imu_integration_sigma",
+            "prior_rotation_sigma_rad",
+            "prior_position_sigma_m",
+            "prior_velocity_sigma_mps",
+            "prior_gyro_bias_sigma",
+            "prior_accel_bias_sigma",
+            "keyframe_parallax_px",
+            "landmark_default_depth_m",
+            "landmark_depth_prior_ratio",
+            "prior_unknown_velocity_sigma_mps",
+            "prior_unknown_gyro_bias_sigma",
+            "prior_unknown_accel_bias_sigma",
+            "low_parallax_max_baseline_m",
         )
         for name in positive:
             v = getattr(self, name)
@@ -203,8 +220,10 @@ class VioConfig:
         if self.low_parallax not in ("depth_prior", "wait"):
             raise ValueError(f"VioConfig.low_parallax must be 'depth_prior' or 'wait', got {self.low_parallax!r}")
         if not (self.min_projection_factors_per_keyframe >= 0):
-            raise ValueError("VioConfig.min_projection_factors_per_keyframe must be >= 0, "
-                             f"got {self.min_projection_factors_per_keyframe!r}")
+            raise ValueError(
+                "VioConfig.min_projection_factors_per_keyframe must be >= 0, "
+                f"got {self.min_projection_factors_per_keyframe!r}"
+            )
         if not math.isfinite(self.gravity):
             raise ValueError(f"VioConfig.gravity must be finite, got {self.gravity!r}")
         if self.landmark_max_depth_m <= self.landmark_min_depth_m:

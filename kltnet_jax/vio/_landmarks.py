@@ -51,6 +51,7 @@ def ray_angles_deg(
 ) -> np.ndarray:
     """Angle ``(B,)`` in degrees between the world-frame viewing rays of pixels ``uv_a (B, 2)`` and
     ``uv_b (B, 2)`` seen by cameras with rotations ``R_world_cam_a (B, 3, 3)``, ``R_world_cam_b``."""
+
     def rays(uv, R):
         h = np.concatenate([uv, np.ones_like(uv[:, :1])], axis=-1) @ K_inv.T
         r = np.einsum("bij,bj->bi", R, h)
@@ -114,7 +115,9 @@ def triangulate_tracks(
         n = min(B - start, _BATCH_BUCKETS[-1])
         size = next(b for b in _BATCH_BUCKETS if b >= n)
         sl = slice(start, start + n)
-        pad = lambda a, fill: np.concatenate([a[sl], np.broadcast_to(fill, (size - n,) + a.shape[1:])], axis=0)
+        pad = lambda a, fill, sl=sl, size=size, n=n: np.concatenate(
+            [a[sl], np.broadcast_to(fill, (size - n,) + a.shape[1:])], axis=0
+        )
         # Padding rows have every view masked: the solver flags them invalid, and they are dropped.
         res = triangulate_result(
             pad(x, 0.0).astype(np.float32),
@@ -141,7 +144,13 @@ def warm_up_triangulation(n_views: int, K: np.ndarray, *, iterations: int, dampi
     views (all-masked inputs, the padding rows' shape and dtypes), so that no keyframe pays for it."""
     for size in _BATCH_BUCKETS:
         triangulate_tracks(
-            np.zeros((size, n_views, 2)), np.broadcast_to(np.eye(2), (size, n_views, 2, 2)),
-            np.broadcast_to(np.eye(4), (size, n_views, 4, 4)), np.zeros((size, n_views), bool), K,
-            iterations=iterations, damping=damping, min_depth=0.1, max_depth=1.0,
+            np.zeros((size, n_views, 2)),
+            np.broadcast_to(np.eye(2), (size, n_views, 2, 2)),
+            np.broadcast_to(np.eye(4), (size, n_views, 4, 4)),
+            np.zeros((size, n_views), bool),
+            K,
+            iterations=iterations,
+            damping=damping,
+            min_depth=0.1,
+            max_depth=1.0,
         )

@@ -168,8 +168,12 @@ def ate(
     ape.process_data((ref, est))
     s = ape.get_all_statistics()
     return AteResult(
-        rmse_m=float(s["rmse"]), mean_m=float(s["mean"]), median_m=float(s["median"]),
-        max_m=float(s["max"]), num_poses=int(ref.num_poses), alignment=T,
+        rmse_m=float(s["rmse"]),
+        mean_m=float(s["mean"]),
+        median_m=float(s["median"]),
+        max_m=float(s["max"]),
+        num_poses=int(ref.num_poses),
+        alignment=T,
     )
 
 
@@ -203,8 +207,14 @@ def rpe(
     m.process_data((ref, est))
     s = m.get_all_statistics()
     return RpeResult(
-        rmse_m=float(s["rmse"]), mean_m=float(s["mean"]), median_m=float(s["median"]), max_m=float(s["max"]),
-        num_pairs=int(len(m.error)), delta=float(delta), delta_unit=delta_unit, delta_frames=frames,
+        rmse_m=float(s["rmse"]),
+        mean_m=float(s["mean"]),
+        median_m=float(s["median"]),
+        max_m=float(s["max"]),
+        num_pairs=int(len(m.error)),
+        delta=float(delta),
+        delta_unit=delta_unit,
+        delta_frames=frames,
     )
 
 
@@ -227,8 +237,9 @@ def trajectory_metrics(
         f"ate_{name}_rmse_m": ate(t_est, T_est, t_ref, T_ref, alignment=a, max_time_diff_s=max_time_diff_s).rmse_m
         for name, a in (("se3", "se3"), ("4dof", "4dof"), ("unaligned", "none"))
     }
-    out["rpe_trans_rmse_m"] = rpe(t_est, T_est, t_ref, T_ref, delta=rpe_delta_s, delta_unit="s",
-                                  max_time_diff_s=max_time_diff_s).rmse_m
+    out["rpe_trans_rmse_m"] = rpe(
+        t_est, T_est, t_ref, T_ref, delta=rpe_delta_s, delta_unit="s", max_time_diff_s=max_time_diff_s
+    ).rmse_m
     ref, _ = associate(t_est, T_est, t_ref, T_ref, max_time_diff_s)
     out["num_poses"] = float(ref.num_poses)
     out["path_length_m"] = float(ref.path_length)

@@ -104,8 +104,6 @@ def observations_from_tracks(
         bad = check_spd_2x2("weights", W_px[t][keep])
         if bad.size:
             slot = int(np.flatnonzero(keep)[bad[0]])
-            raise ValueError(
-                f"weights[{t}, {slot}] is not symmetric positive definite: {W_px[t, slot].tolist()}"
-            )
+            raise ValueError(f"weights[{t}, {slot}] is not symmetric positive definite: {W_px[t, slot].tolist()}")
         out.append(FrameObservations(float(t_s[t]), track_ids[t][keep], tracks[t][keep], W_px[t][keep]))
     return out

@@ -6,8 +6,8 @@ changes the process-wide pyplot backend.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
 import numpy as np
 

@@ -80,10 +80,14 @@ def visual_warnings(projection_factors: int, keyframes: int, config) -> tuple[st
     if not config.visual_factors:
         return ("visual factors are switched off (VioConfig.visual_factors=False): the estimate is the IMU alone",)
     if projection_factors == 0:
-        return (f"no visual factors over {keyframes} keyframes (no track reached a landmark): "
-                "the estimate is the IMU alone",)
+        return (
+            f"no visual factors over {keyframes} keyframes (no track reached a landmark): "
+            "the estimate is the IMU alone",
+        )
     per = projection_factors / max(keyframes, 1)
     if per < config.min_projection_factors_per_keyframe:
-        return (f"few visual factors: {per:.1f} projection factors per keyframe over {keyframes} keyframes "
-                f"(fewer than {config.min_projection_factors_per_keyframe:g}): the estimate is mostly the IMU's",)
+        return (
+            f"few visual factors: {per:.1f} projection factors per keyframe over {keyframes} keyframes "
+            f"(fewer than {config.min_projection_factors_per_keyframe:g}): the estimate is mostly the IMU's",
+        )
     return ()

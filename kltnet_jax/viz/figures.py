@@ -129,8 +129,13 @@ def temporal_boxplot_figure(
             stats.append(_box_stats(e[c], cap))
             positions.append(i - 0.4 + width * (k + 0.5))
         art = ax.bxp(
-            stats, positions=positions, widths=0.85 * width, patch_artist=True, showfliers=False,
-            manage_ticks=False, medianprops=dict(color="black"),
+            stats,
+            positions=positions,
+            widths=0.85 * width,
+            patch_artist=True,
+            showfliers=False,
+            manage_ticks=False,
+            medianprops=dict(color="black"),
         )
         for box in art["boxes"]:
             box.set_facecolor(f"C{k}")
@@ -178,9 +183,7 @@ def ablation_bars_figure(
     if figsize is None:
         figsize = (max(3.0, 0.8 * len(names) + 1.5), 3.5)
     fig, ax = _new_figure(figsize)
-    bars = ax.bar(
-        np.arange(len(names)), np.where(finite, values, 0.0), color=[f"C{k}" for k in range(len(names))]
-    )
+    bars = ax.bar(np.arange(len(names)), np.where(finite, values, 0.0), color=[f"C{k}" for k in range(len(names))])
     ax.bar_label(bars, labels=[fmt.format(v) if f else "n/a" for v, f in zip(values, finite)], fontsize=8)
     ax.set_xticks(np.arange(len(names)))
     # tilt labels once they would collide: many bars, or names longer than a bar is wide

@@ -114,9 +114,7 @@ def _recent_trail(tracks: np.ndarray, valid: np.ndarray, t: int, p: int, trail: 
 def _check_inputs(frames, tracks, gt, gt_visible, K, T_world_cam, points_world) -> None:
     T, P = tracks.valid.shape
     if frames.ndim not in (3, 4) or frames.shape[0] != T:
-        raise ValueError(
-            f"log_sequence: frames must be (T, H, W[, 3]) with T = {T} (tracks), got {frames.shape}"
-        )
+        raise ValueError(f"log_sequence: frames must be (T, H, W[, 3]) with T = {T} (tracks), got {frames.shape}")
     if (gt is None) != (gt_visible is None):
         raise ValueError("log_sequence: pass gt and gt_visible together")
     if gt is not None and (np.shape(gt) != (T, P, 2) or np.shape(gt_visible) != (T, P)):
@@ -207,8 +205,11 @@ def log_sequence(
         rec.log(
             f"{image_path}/tracks",
             rr.Points2D(
-                pos[t, live] + off, colors=colors[live], labels=[str(i) for i in live],
-                show_labels=False, radii=_POINT_RADIUS,
+                pos[t, live] + off,
+                colors=colors[live],
+                labels=[str(i) for i in live],
+                show_labels=False,
+                radii=_POINT_RADIUS,
             ),
         )
         strips = [_recent_trail(pos, valid, t, p, trail) + off for p in live.tolist()]
@@ -218,7 +219,10 @@ def log_sequence(
             rr.LineStrips2D([strips[k] for k in keep], colors=colors[live[keep]], radii=_LINE_RADIUS),
         )
         polys = weight_ellipses(
-            pos[t, live], weights[t, live], K=K, scale_px=ellipse_scale_px,
+            pos[t, live],
+            weights[t, live],
+            K=K,
+            scale_px=ellipse_scale_px,
             max_radius_px=ellipse_max_px,
         )
         rec.log(
@@ -319,8 +323,10 @@ def log_vio_frame(
         image = image.compress(jpeg_quality=jpeg_quality)
     rec.log(f"{image_path}/rgb", image)
     ids = np.asarray(ids)
-    rec.log(f"{image_path}/observations",
-            rr.Points2D(np.asarray(positions, np.float64) + off, colors=track_colors(ids), radii=_POINT_RADIUS))
+    rec.log(
+        f"{image_path}/observations",
+        rr.Points2D(np.asarray(positions, np.float64) + off, colors=track_colors(ids), radii=_POINT_RADIUS),
+    )
 
 
 def log_vio_trajectories(
@@ -335,6 +341,7 @@ def log_vio_trajectories(
     ``{name}/estimate/<label>`` per entry of ``estimates`` (``(N, 4, 4)`` body-to-world poses, already
     aligned to the ground truth).  ``frame_poses (T, 4, 4)`` (camera-to-world, one per logged frame)
     moves ``{name}/camera`` along the frame timeline, so the image sits in its estimated frustum."""
+
     def centres(T):
         return np.asarray(T, np.float64)[:, :3, 3]
 

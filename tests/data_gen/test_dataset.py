@@ -7,12 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from dg_helpers import H, W
+
 from data_gen import storage
 from data_gen.__main__ import main as cli_main
 from data_gen.presets import preset
 from data_gen.sequence import generate_sequence
-
-from dg_helpers import H, W
 
 
 def _cfg(seed=0, sequences=3):
@@ -70,8 +70,25 @@ def test_interrupted_then_resumed_equals_uninterrupted(reference, tmp_path, monk
 
     # The finished sequence is skipped on resume, not regenerated.
     mtime = (tmp_path / "seq_00000" / "depth.npy").stat().st_mtime_ns
-    assert cli_main(["--out", str(tmp_path), "--preset", "debug", "--sequences", "3", "--frames", "4",
-                     "--width", str(W), "--height", str(H)]) == 0
+    assert (
+        cli_main(
+            [
+                "--out",
+                str(tmp_path),
+                "--preset",
+                "debug",
+                "--sequences",
+                "3",
+                "--frames",
+                "4",
+                "--width",
+                str(W),
+                "--height",
+                str(H),
+            ]
+        )
+        == 0
+    )
     assert (tmp_path / "seq_00000" / "depth.npy").stat().st_mtime_ns == mtime
     a, b = _tree(reference), _tree(tmp_path)
     assert a.keys() == b.keys() and all(a[k] == b[k] for k in a)
@@ -113,7 +130,9 @@ def test_missing_file_and_mismatched_config_are_clear_errors(reference, tmp_path
         storage.load_sequence(root / "seq_00000")
     with pytest.raises(storage.DatasetError, match="different config"):
         storage.write_dataset(root, _cfg(seed=7), preset="debug")
-    assert storage.verify_dataset(tmp_path / "nowhere")[0].endswith("missing (not a data_gen dataset, or generation never finished a sequence)")
+    assert storage.verify_dataset(tmp_path / "nowhere")[0].endswith(
+        "missing (not a data_gen dataset, or generation never finished a sequence)"
+    )
 
 
 def test_dataset_api_round_trip(reference):

@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+
 from data_gen import storage
 from data_gen.__main__ import main as cli_main
 from data_gen.config import ImuConfig
@@ -56,7 +57,11 @@ def test_round_trip_is_exact(synthetic):
     assert eu.distortion_model == "radtan" and not eu.distortion.any()
     c, cfg = eu.calib, vi.imu_config
     assert (c.gyro_noise_density, c.gyro_random_walk, c.accel_noise_density, c.accel_random_walk) == (
-        cfg.gyro_noise_density, cfg.gyro_random_walk, cfg.accel_noise_density, cfg.accel_random_walk)
+        cfg.gyro_noise_density,
+        cfg.gyro_random_walk,
+        cfg.accel_noise_density,
+        cfg.accel_random_walk,
+    )
     assert c.resolution == (W, H) and c.camera_rate_hz == 20.0 and c.imu_rate_hz == 200.0
     np.testing.assert_array_equal(eu.frames(), vi.sequence.frames)
     seq, tracks = load_extras(eu)
@@ -89,8 +94,22 @@ def test_noise_seed_redraws_the_imu_and_keeps_the_images(synthetic):
 
 
 def test_cli_writes_resumes_and_verifies_euroc(tmp_path):
-    args = ["--out", str(tmp_path), "--preset", "debug", "--sequences", "2", "--frames", "3",
-            "--width", str(W), "--height", str(H), "--format", "euroc"]
+    args = [
+        "--out",
+        str(tmp_path),
+        "--preset",
+        "debug",
+        "--sequences",
+        "2",
+        "--frames",
+        "3",
+        "--width",
+        str(W),
+        "--height",
+        str(H),
+        "--format",
+        "euroc",
+    ]
     assert cli_main(args) == 0
     assert storage.verify_dataset(tmp_path) == []
     man = json.loads((tmp_path / "manifest.json").read_text())
@@ -160,13 +179,19 @@ accelerometer_random_walk: 3.0000e-3    # [ m / s^3 / sqrt(Hz) ].  ( accel bias 
 CAM_T = [1403715273262142976, 1403715273312143104, 1403715273362142976]
 # IMU periods in the real files wobble by tens of nanoseconds around 5 ms.
 IMU_T = [1403715273262142976 + 5_000_000 * k + (64 if k % 3 == 1 else 0) for k in range(21)]
-GT_ROW = ("0.878612,2.142470,0.947262,0.060514,-0.828459,-0.058956,-0.553641,0.009474,-0.014009,-0.002145,"
-          "-0.002229,0.020700,0.076350,-0.012492,0.547666,0.069073")
-GT_HEADER = ("#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], q_RS_y [], q_RS_z [], "
-             "v_RS_R_x [m s^-1], v_RS_R_y [m s^-1], v_RS_R_z [m s^-1], b_w_RS_S_x [rad s^-1], b_w_RS_S_y [rad s^-1], "
-             "b_w_RS_S_z [rad s^-1], b_a_RS_S_x [m s^-2], b_a_RS_S_y [m s^-2], b_a_RS_S_z [m s^-2]")
-IMU_HEADER = ("#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
-              "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]")
+GT_ROW = (
+    "0.878612,2.142470,0.947262,0.060514,-0.828459,-0.058956,-0.553641,0.009474,-0.014009,-0.002145,"
+    "-0.002229,0.020700,0.076350,-0.012492,0.547666,0.069073"
+)
+GT_HEADER = (
+    "#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], q_RS_y [], q_RS_z [], "
+    "v_RS_R_x [m s^-1], v_RS_R_y [m s^-1], v_RS_R_z [m s^-1], b_w_RS_S_x [rad s^-1], b_w_RS_S_y [rad s^-1], "
+    "b_w_RS_S_z [rad s^-1], b_a_RS_S_x [m s^-2], b_a_RS_S_y [m s^-2], b_a_RS_S_z [m s^-2]"
+)
+IMU_HEADER = (
+    "#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
+    "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]"
+)
 
 
 def _imu_row(k: int) -> str:
@@ -186,7 +211,8 @@ def _write_euroc_fixture(root: Path, cam_yaml: str = EUROC_CAM_YAML) -> Path:
     (mav0 / "imu0" / "sensor.yaml").write_text(EUROC_IMU_YAML)
     (mav0 / "state_groundtruth_estimate0").mkdir()
     (mav0 / "state_groundtruth_estimate0" / "data.csv").write_text(
-        GT_HEADER + "\n" + "".join(f"{t},{GT_ROW}\n" for t in IMU_T[::5]))
+        GT_HEADER + "\n" + "".join(f"{t},{GT_ROW}\n" for t in IMU_T[::5])
+    )
     return root
 
 
@@ -243,7 +269,8 @@ def test_reads_a_tumvi_sequence_with_equidistant_distortion_and_mocap(tmp_path):
     (root / "mav0" / "mocap0").mkdir()
     (root / "mav0" / "mocap0" / "data.csv").write_text(
         "#timestamp [ns],p_RS_R_x [m],p_RS_R_y [m],p_RS_R_z [m],q_RS_w [],q_RS_x [],q_RS_y [],q_RS_z []\n"
-        "1403715273262142976,0.8,2.1,0.9,1.0,0.0,0.0,0.0\n1403715273270476309,0.81,2.1,0.9,0.0,1.0,0.0,0.0\n")
+        "1403715273262142976,0.8,2.1,0.9,1.0,0.0,0.0,0.0\n1403715273270476309,0.81,2.1,0.9,0.0,1.0,0.0,0.0\n"
+    )
     # TUM-VI's "_16" exports hold 16-bit mono PNGs.
     raw = np.random.default_rng(2).integers(0, 65536, (6, 8), dtype=np.uint16)
     for t in CAM_T:
@@ -266,29 +293,51 @@ def _edit(path: Path, old: str, new: str) -> None:
 
 BAD_INPUTS = {
     "missing imu0": (lambda m: shutil.rmtree(m / "imu0"), r"mav0/imu0: missing"),
-    "non-monotonic imu": (lambda m: _edit(m / "imu0/data.csv", str(IMU_T[3]) + ",", str(IMU_T[1]) + ","),
-                          r"imu0/data.csv:5: timestamp 1403715273267143040 is not after"),
-    "non-monotonic camera": (lambda m: _edit(m / "cam0/data.csv", f"{CAM_T[2]},", f"{CAM_T[0]},"),
-                             r"cam0/data.csv:4: timestamp .* is not after"),
-    "camera rate": (lambda m: _edit(m / "cam0/sensor.yaml", "rate_hz: 20", "rate_hz: 30"),
-                    r"cam0/sensor.yaml:15: rate_hz 30 disagrees with .*cam0/data.csv: median timestamp spacing "
-                    r"50000000 ns \(20.000 Hz\)"),
-    "imu rate": (lambda m: _edit(m / "imu0/sensor.yaml", "rate_hz: 200", "rate_hz: 100"),
-                 r"imu0/sensor.yaml:\d+: rate_hz 100 disagrees"),
-    "short imu row": (lambda m: _edit(m / "imu0/data.csv", ",-0.37592158333333331,-2.4026292499999999\n", "\n"),
-                      r"imu0/data.csv:2: expected 7 columns .*, got 5"),
-    "header without columns": (lambda m: _edit(m / "imu0/data.csv", ",a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]", ""),
-                               r"imu0/data.csv:1: header has 5 columns, expected 7: missing a_RS_S_y"),
-    "short ground truth": (lambda m: _edit(m / "state_groundtruth_estimate0/data.csv", ",0.069073\n", "\n"),
-                           r"state_groundtruth_estimate0/data.csv:2: expected 17 columns"),
-    "not a number": (lambda m: _edit(m / "imu0/data.csv", "8.1476917083333333", "8.14x"),
-                     r"imu0/data.csv:2: '8.14x' is not a number"),
-    "missing image": (lambda m: (m / f"cam0/data/{CAM_T[1]}.png").unlink(),
-                      rf"cam0/data.csv:3: image .*{CAM_T[1]}.png is missing"),
-    "missing key": (lambda m: _edit(m / "cam0/sensor.yaml", "intrinsics:", "intrinsix:"),
-                    r"cam0/sensor.yaml: missing key 'intrinsics'"),
-    "fisheye camera model": (lambda m: _edit(m / "cam0/sensor.yaml", "camera_model: pinhole", "camera_model: omni"),
-                             r"cam0/sensor.yaml:17: camera_model 'omni' is not supported"),
+    "non-monotonic imu": (
+        lambda m: _edit(m / "imu0/data.csv", str(IMU_T[3]) + ",", str(IMU_T[1]) + ","),
+        r"imu0/data.csv:5: timestamp 1403715273267143040 is not after",
+    ),
+    "non-monotonic camera": (
+        lambda m: _edit(m / "cam0/data.csv", f"{CAM_T[2]},", f"{CAM_T[0]},"),
+        r"cam0/data.csv:4: timestamp .* is not after",
+    ),
+    "camera rate": (
+        lambda m: _edit(m / "cam0/sensor.yaml", "rate_hz: 20", "rate_hz: 30"),
+        r"cam0/sensor.yaml:15: rate_hz 30 disagrees with .*cam0/data.csv: median timestamp spacing "
+        r"50000000 ns \(20.000 Hz\)",
+    ),
+    "imu rate": (
+        lambda m: _edit(m / "imu0/sensor.yaml", "rate_hz: 200", "rate_hz: 100"),
+        r"imu0/sensor.yaml:\d+: rate_hz 100 disagrees",
+    ),
+    "short imu row": (
+        lambda m: _edit(m / "imu0/data.csv", ",-0.37592158333333331,-2.4026292499999999\n", "\n"),
+        r"imu0/data.csv:2: expected 7 columns .*, got 5",
+    ),
+    "header without columns": (
+        lambda m: _edit(m / "imu0/data.csv", ",a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]", ""),
+        r"imu0/data.csv:1: header has 5 columns, expected 7: missing a_RS_S_y",
+    ),
+    "short ground truth": (
+        lambda m: _edit(m / "state_groundtruth_estimate0/data.csv", ",0.069073\n", "\n"),
+        r"state_groundtruth_estimate0/data.csv:2: expected 17 columns",
+    ),
+    "not a number": (
+        lambda m: _edit(m / "imu0/data.csv", "8.1476917083333333", "8.14x"),
+        r"imu0/data.csv:2: '8.14x' is not a number",
+    ),
+    "missing image": (
+        lambda m: (m / f"cam0/data/{CAM_T[1]}.png").unlink(),
+        rf"cam0/data.csv:3: image .*{CAM_T[1]}.png is missing",
+    ),
+    "missing key": (
+        lambda m: _edit(m / "cam0/sensor.yaml", "intrinsics:", "intrinsix:"),
+        r"cam0/sensor.yaml: missing key 'intrinsics'",
+    ),
+    "fisheye camera model": (
+        lambda m: _edit(m / "cam0/sensor.yaml", "camera_model: pinhole", "camera_model: omni"),
+        r"cam0/sensor.yaml:17: camera_model 'omni' is not supported",
+    ),
 }
 
 

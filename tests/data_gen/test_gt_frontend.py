@@ -33,7 +33,7 @@ def test_positions_are_projections_ids_stable_and_refill(seq):
                 assert oracle.visible[j, c], "a track the visibility test drops must not be reported"
                 np.testing.assert_allclose(p, oracle.tracks[j, c], atol=1e-3)
         # Frame-0 points the visibility test drops are gone from the output.
-        gone = [i for i, c in id_to_col.items() if not oracle.visible[:j + 1, c].all()]
+        gone = [i for i, c in id_to_col.items() if not oracle.visible[: j + 1, c].all()]
         assert not set(gone) & set(out.ids[live].tolist())
         new, old = live & out.new, live & ~out.new
         if new.any() and old.any():

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
+from dg_helpers import CLEAN, TRACKS, H, K, W, pose, texture
+
 from data_gen.gt import detect_features, sequence_flow, track_points
 from data_gen.scene import single_quad_scene
 from data_gen.sequence import render_sequence
 from kltnet_jax.geometry import invert_pose
-
-from dg_helpers import CLEAN, H, K, TRACKS, W, pose, texture
 
 
 def test_tracks_match_plane_homography():
@@ -23,12 +23,15 @@ def test_tracks_match_plane_homography():
     u_axis /= np.linalg.norm(u_axis)
     v_axis = np.cross(u_axis, n_world)
     centre = np.array([0.0, 0.0, 4.0])
-    scene = single_quad_scene(centre - 6 * u_axis - 6 * v_axis, 12 * u_axis, 12 * v_axis,
-                              texture("noise", 1), tiles=(6.0, 6.0))
-    poses = np.stack([
-        pose(0.04 * np.array([np.sin(j), 0.5 * j / 8, 0.3 * np.cos(j)]), [0.08 * j, -0.03 * j, 0.05 * j])
-        for j in range(8)
-    ])
+    scene = single_quad_scene(
+        centre - 6 * u_axis - 6 * v_axis, 12 * u_axis, 12 * v_axis, texture("noise", 1), tiles=(6.0, 6.0)
+    )
+    poses = np.stack(
+        [
+            pose(0.04 * np.array([np.sin(j), 0.5 * j / 8, 0.3 * np.cos(j)]), [0.08 * j, -0.03 * j, 0.05 * j])
+            for j in range(8)
+        ]
+    )
     poses[0] = np.eye(4)
     seq = render_sequence(scene, K, poses, CLEAN, np.random.default_rng(0))
 

@@ -9,6 +9,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+
 from data_gen import camera_path as cp
 from data_gen.config import ImuConfig
 from data_gen.imu import bias_walk, gravity_vector, imu_truth, simulate_imu, white_noise
@@ -19,8 +20,14 @@ from data_gen.trajectory import rig_trajectory
 from kltnet_jax.geometry import rotation_from_axis_angle
 
 LO, HI = np.full(3, 0.6), np.array([6.0, 6.0, 2.5])
-NOISE_FREE = ImuConfig(gyro_noise_density=0.0, accel_noise_density=0.0, gyro_random_walk=0.0,
-                       accel_random_walk=0.0, gyro_bias_sigma=0.0, accel_bias_sigma=0.0)
+NOISE_FREE = ImuConfig(
+    gyro_noise_density=0.0,
+    accel_noise_density=0.0,
+    gyro_random_walk=0.0,
+    accel_random_walk=0.0,
+    gyro_bias_sigma=0.0,
+    accel_bias_sigma=0.0,
+)
 
 
 def _trajectory(preset_name: str, frames: int, seed: int = 0, imu: ImuConfig = NOISE_FREE):
@@ -74,8 +81,9 @@ def test_resting_imu_reads_gravity_on_its_up_axis():
         np.testing.assert_allclose(gyro, 0.0, atol=1e-15)
         np.testing.assert_allclose(accel, np.tile(R.T @ [0.0, 0.0, 9.81], (7, 1)), atol=1e-12)
     # Rotated back to the world, the reading is "up" at 9.81.
-    np.testing.assert_allclose(imu_truth(spline, np.zeros(1), gravity_vector(ImuConfig()))[1] @ R.T, [[0, 0, 9.81]],
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        imu_truth(spline, np.zeros(1), gravity_vector(ImuConfig()))[1] @ R.T, [[0, 0, 9.81]], atol=1e-12
+    )
 
 
 @pytest.mark.parametrize("name", ["vio", "vio_fast"])

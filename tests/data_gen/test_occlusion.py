@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
+from dg_helpers import CLEAN, TRACKS, H, K, W, pose, texture
+
 from data_gen.gt import detect_features, track_points
 from data_gen.scene import merge_scenes, single_quad_scene
 from data_gen.sequence import render_sequence
-
-from dg_helpers import CLEAN, H, K, TRACKS, W, pose, texture
 
 WALL_Z, PANEL_Z = 6.0, 3.0
 PANEL = (-0.2, -0.45, 0.5, 0.9)  # x0, y0, width, height at z = PANEL_Z
@@ -19,8 +19,9 @@ def test_occlusion_matches_analytic_geometry():
     the panel rectangle.  Expected visibility = inside the 15 px margin and not hidden.  Pairs
     within 1.5 px of the panel's silhouette (the one-pixel band where the depth-map test is
     conservative by design) are left out; every other (frame, track) must agree exactly."""
-    wall = single_quad_scene([-8.0, -6.0, WALL_Z], [16.0, 0.0, 0.0], [0.0, 12.0, 0.0],
-                             texture("noise", 5), tiles=(8.0, 6.0))
+    wall = single_quad_scene(
+        [-8.0, -6.0, WALL_Z], [16.0, 0.0, 0.0], [0.0, 12.0, 0.0], texture("noise", 5), tiles=(8.0, 6.0)
+    )
     x0, y0, w, h = PANEL
     panel = single_quad_scene([x0, y0, PANEL_Z], [w, 0.0, 0.0], [0.0, h, 0.0], texture("checker", 6))
     scene = merge_scenes(wall, panel)

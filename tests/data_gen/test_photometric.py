@@ -6,13 +6,13 @@ import dataclasses
 
 import cv2
 import numpy as np
+from dg_helpers import CLEAN, TRACKS, K, pose
+
 import data_gen as dg
 from data_gen.gt import compute_tracks
 from data_gen.scene import single_quad_scene
 from data_gen.sequence import render_sequence
 from data_gen.textures import photo_texture
-
-from dg_helpers import CLEAN, K, TRACKS, pose
 
 
 def _bilinear(img: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -30,8 +30,13 @@ def test_intensity_constant_along_tracks():
     (<= 0.5 in each frame) and bilinear interpolation of frame j between pixel centres, bounded by
     ``(|I_xx| + |I_yy|) / 8 + |I_xy| / 4`` with second differences taken around the track.  Shifting
     the tracks by half a pixel must break the bound (the test can fail)."""
-    scene = single_quad_scene([-6.0, -6.0, 3.0], [12.0, 0.0, 0.0], [0.0, 12.0, 0.0],
-                              photo_texture("astronaut", 256, np.random.default_rng(3)), tiles=(1.5, 1.5))
+    scene = single_quad_scene(
+        [-6.0, -6.0, 3.0],
+        [12.0, 0.0, 0.0],
+        [0.0, 12.0, 0.0],
+        photo_texture("astronaut", 256, np.random.default_rng(3)),
+        tiles=(1.5, 1.5),
+    )
     poses = np.stack([pose([0, 0, 0], [0.037 * j, 0.021 * j, 0.0]) for j in range(10)])
     seq = render_sequence(scene, K, poses, CLEAN, np.random.default_rng(0))
     tr = compute_tracks(seq, TRACKS)
@@ -73,7 +78,7 @@ def test_sensor_model_shot_noise_vignetting_and_jpeg():
     for level in (40.0, 200.0):
         flat = np.full((H, W, 3), level, np.float32)
         out = apply_photometry(flat, 1.0, 1.0, 2.0, rng, shot_noise=0.25).astype(np.float64)
-        want = 2.0 ** 2 + 0.25 * level
+        want = 2.0**2 + 0.25 * level
         assert abs(out.var() / want - 1) < 0.05, (level, out.var(), want)
     flat = np.full((H, W, 3), 200.0, np.float32)
     vig = apply_photometry(flat, 1.0, 1.0, 0.0, rng, vignetting=0.3).astype(np.float64)

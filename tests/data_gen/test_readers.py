@@ -4,18 +4,20 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+from dg_helpers import TRACKS
+
 from data_gen.gt import track_points
 from data_gen.readers import NED_FROM_OPTICAL, TARTANAIR_K, quaternion_to_rotation, read_replica, read_tartanair
 from kltnet_jax.geometry import invert_pose, project_to_pixels
 
-from dg_helpers import TRACKS
-
 # NED body poses: position, quaternion (qx, qy, qz, qw) -- small yaw/pitch/roll changes.
-POSES = np.array([
-    [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
-    [0.3, 0.1, -0.05, 0.0, 0.0, np.sin(0.05), np.cos(0.05)],
-    [0.6, 0.25, -0.1, np.sin(0.03) * 0.6, np.sin(0.03) * 0.8, 0.0, np.cos(0.03)],
-])
+POSES = np.array(
+    [
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+        [0.3, 0.1, -0.05, 0.0, 0.0, np.sin(0.05), np.cos(0.05)],
+        [0.6, 0.25, -0.1, np.sin(0.03) * 0.6, np.sin(0.03) * 0.8, 0.0, np.cos(0.03)],
+    ]
+)
 GROUND_Z = 1.5  # NED: the ground 1.5 m below the start (z down)
 
 

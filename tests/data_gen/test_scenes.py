@@ -5,12 +5,12 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from dg_helpers import H, W
+
 from data_gen.gt import compute_tracks
 from data_gen.presets import PRESETS, preset
 from data_gen.sequence import generate_sequence
 from data_gen.textures import EVAL_PHOTOS, TRAIN_PHOTOS
-
-from dg_helpers import H, W
 
 
 def test_train_and_eval_textures_are_disjoint():
@@ -23,9 +23,12 @@ def test_train_and_eval_textures_are_disjoint():
 
 def test_low_texture_has_less_texture_than_default():
     """Mean gradient energy of low-texture corridors is well below textured scenes (same seeds)."""
+
     def grad_energy(name: str) -> float:
-        cfg = dataclasses.replace(preset(name, frames=2, width=W, height=H).sequence,
-                                  photometric=dataclasses.replace(PRESETS[name].sequence.photometric, enabled=False))
+        cfg = dataclasses.replace(
+            preset(name, frames=2, width=W, height=H).sequence,
+            photometric=dataclasses.replace(PRESETS[name].sequence.photometric, enabled=False),
+        )
         e = []
         for seed in range(3):
             g = generate_sequence(cfg, seed).frames[0].astype(np.float32).mean(-1)
@@ -77,8 +80,16 @@ def test_blurred_end_frames_are_centred_on_their_gt_pose_with_shrink():
     import cv2
 
     base = preset("train", frames=4, width=320, height=240).sequence
-    ph = dataclasses.replace(base.photometric, gain=(1.0, 1.0), gain_step=0.0, gamma=(1.0, 1.0), gamma_step=0.0,
-                             noise_sigma=(0.0, 0.0), motion_blur_prob=1.0, exposure=(0.8, 0.8))
+    ph = dataclasses.replace(
+        base.photometric,
+        gain=(1.0, 1.0),
+        gain_step=0.0,
+        gamma=(1.0, 1.0),
+        gamma_step=0.0,
+        noise_sigma=(0.0, 0.0),
+        motion_blur_prob=1.0,
+        exposure=(0.8, 0.8),
+    )
     clean = generate_sequence(dataclasses.replace(base, photometric=dataclasses.replace(ph, enabled=False)), 5)
     shift = {}
     for ends in ("clip", "shrink"):

@@ -33,12 +33,12 @@ def test_the_imu_is_the_source_unchanged_over_the_span(written):
     src = _rows(SOURCE / "mav0/imu0/data.csv")
     out = _rows(written / "mav0/imu0/data.csv")
     i0 = src.index(out[0])
-    assert src[i0: i0 + len(out)] == out  # the same lines, in order, none skipped
+    assert src[i0 : i0 + len(out)] == out  # the same lines, in order, none skipped
     seq = read_euroc(written)
     raw = np.loadtxt(SOURCE / "mav0/imu0/data.csv", delimiter=",", comments="#")
-    np.testing.assert_array_equal(seq.imu_t_ns, [int(ln.split(",")[0]) for ln in src[i0: i0 + len(out)]])
-    np.testing.assert_array_equal(seq.gyro, raw[i0: i0 + len(out), 1:4])  # bit-identical float64
-    np.testing.assert_array_equal(seq.accel, raw[i0: i0 + len(out), 4:7])
+    np.testing.assert_array_equal(seq.imu_t_ns, [int(ln.split(",")[0]) for ln in src[i0 : i0 + len(out)]])
+    np.testing.assert_array_equal(seq.gyro, raw[i0 : i0 + len(out), 1:4])  # bit-identical float64
+    np.testing.assert_array_equal(seq.accel, raw[i0 : i0 + len(out), 4:7])
     # It spans the frames with 0.1 s to spare on each side.
     assert seq.imu_t_ns[0] <= seq.cam_t_ns[0] - 95_000_000 and seq.imu_t_ns[-1] >= seq.cam_t_ns[-1] + 95_000_000
 

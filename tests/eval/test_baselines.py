@@ -67,8 +67,11 @@ def test_klt_front_end_keeps_ids_tracks_motion_and_refills():
         assert out.valid.sum() <= 30 and len(set(out.ids[live])) == live.sum()
         np.testing.assert_array_equal(out.weights[live], np.broadcast_to(np.eye(2), (live.sum(), 2, 2)))
         old, new = live & ~out.new, live & out.new
-        err = [np.abs(p - first[int(i)] - offsets[j]).max() for i, p in zip(out.ids[old], out.positions[old])
-               if int(i) in first]
+        err = [
+            np.abs(p - first[int(i)] - offsets[j]).max()
+            for i, p in zip(out.ids[old], out.positions[old])
+            if int(i) in first
+        ]
         # LK's own accuracy on this texture at 4 px/frame: median ~0.03 px, worst ~0.46 px (a wrong
         # id or a feature left behind would be off by the whole motion, >= 4 px).
         assert err and np.median(err) < 0.1 and max(err) < 0.6, (j, sorted(err)[-3:])

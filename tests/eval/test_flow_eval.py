@@ -19,8 +19,15 @@ from kltnet_jax.train import save_params
 
 METHODS = ("kltnet", "dis", "farneback")
 EPE_KEYS = ("epe_all", "epe_corners", "epe_corners_median", "epe_quarter", "ms_per_pair")
-SUMMARY_KEYS = {"epe_all", "epe_corners", "epe_corners_median", "corners_within_1px", "epe_quarter",
-                "ms_per_pair", "per_pair"}
+SUMMARY_KEYS = {
+    "epe_all",
+    "epe_corners",
+    "epe_corners_median",
+    "corners_within_1px",
+    "epe_quarter",
+    "ms_per_pair",
+    "per_pair",
+}
 GRID = CoarseFlowConfig().downsample
 
 
@@ -50,7 +57,7 @@ def _blocks(a, g):
 
 
 def test_evaluate_pairs_values_on_known_outputs(rng):
-    """"exact" returns the GT, "zero" nothing, "coarse" a constant c on the 1/g grid (c * g px at
+    """ "exact" returns the GT, "zero" nothing, "coarse" a constant c on the 1/g grid (c * g px at
     full resolution): their EPEs follow from the GT alone, computed here with plain NumPy."""
     pairs = _pairs(rng)
     c = np.float32([0.5, -0.25])
@@ -68,19 +75,37 @@ def test_evaluate_pairs_values_on_known_outputs(rng):
     corner_cfg = fe.CornerConfig(margin=4, min_distance=5.0)
     r = fe.evaluate_pairs(methods, pairs, corner_cfg, grid=GRID)
 
-    assert set(r) == {"size", "pairs", "valid_pixels", "corners", "max_gt_flow", "mean_gt_flow", "methods", "gt_quarter"}
+    assert set(r) == {
+        "size",
+        "pairs",
+        "valid_pixels",
+        "corners",
+        "max_gt_flow",
+        "mean_gt_flow",
+        "methods",
+        "gt_quarter",
+    }
     assert list(r["methods"]) == ["exact", "zero", "coarse"]
     assert all(set(m) == SUMMARY_KEYS for m in [*r["methods"].values(), r["gt_quarter"]])
     assert calls["exact"] == 3  # one untimed warm-up for the image size, then one call per pair
     mags = [np.linalg.norm(p.flow[p.valid], axis=-1) for p in pairs]
     cc = corner_cfg
-    corners = [cv2.goodFeaturesToTrack(cv2.cvtColor(p.frame0, cv2.COLOR_RGB2GRAY), cc.max_corners, cc.quality,
-                                       cc.min_distance, mask=np.pad(np.ones((56, 88), np.uint8), 4),
-                                       blockSize=cc.block_size)[:, 0] for p in pairs]
+    corners = [
+        cv2.goodFeaturesToTrack(
+            cv2.cvtColor(p.frame0, cv2.COLOR_RGB2GRAY),
+            cc.max_corners,
+            cc.quality,
+            cc.min_distance,
+            mask=np.pad(np.ones((56, 88), np.uint8), 4),
+            blockSize=cc.block_size,
+        )[:, 0]
+        for p in pairs
+    ]
     assert [len(q) for q in corners] == [len(fe.gftt_corners(to_gray(p.frame0, "uint8"), corner_cfg)) for p in pairs]
     at_corners = [(p.valid[q[:, 1].astype(int), q[:, 0].astype(int)], q.astype(int)) for p, q in zip(pairs, corners)]
-    corner_mags = np.concatenate([np.linalg.norm(p.flow[q[ok, 1], q[ok, 0]], axis=-1)
-                                  for p, (ok, q) in zip(pairs, at_corners)])
+    corner_mags = np.concatenate(
+        [np.linalg.norm(p.flow[q[ok, 1], q[ok, 0]], axis=-1) for p, (ok, q) in zip(pairs, at_corners)]
+    )
     assert r["size"] == [64, 96] and r["pairs"] == 2
     assert r["valid_pixels"] == sum(p.valid.sum() for p in pairs)
     assert r["corners"] == len(corner_mags) > 10
@@ -105,9 +130,18 @@ def test_evaluate_pairs_values_on_known_outputs(rng):
     q_err = np.concatenate(q_err)
     assert q_err.size > 0
     assert coarse["epe_quarter"] == pytest.approx(q_err.mean())
-    assert zero["epe_quarter"] == pytest.approx(np.mean(np.concatenate(
-        [np.linalg.norm(_blocks(p.flow, GRID).mean(axis=(1, 3))[_blocks(p.valid, GRID).all(axis=(1, 3))], axis=-1)
-         for p in pairs])))
+    assert zero["epe_quarter"] == pytest.approx(
+        np.mean(
+            np.concatenate(
+                [
+                    np.linalg.norm(
+                        _blocks(p.flow, GRID).mean(axis=(1, 3))[_blocks(p.valid, GRID).all(axis=(1, 3))], axis=-1
+                    )
+                    for p in pairs
+                ]
+            )
+        )
+    )
     full_err = np.concatenate([np.linalg.norm(c * GRID - p.flow[p.valid], axis=-1) for p in pairs])
     assert coarse["epe_all"] == pytest.approx(full_err.mean(), rel=1e-5)  # a constant upsamples to itself
     for m in (ex, zero, coarse):
@@ -124,14 +158,16 @@ def test_evaluate_pairs_on_no_pairs_gives_nan():
 
 def _zero_predictor(config):
     """A FlowPredictor stand-in that predicts zero flow on the model's 1/downsample grid."""
+
     def pair_flow(g0, g1):
         return np.zeros((g0.shape[0] // config.downsample, g0.shape[1] // config.downsample, 2), np.float32)
 
     def with_iterations(n):
         return _zero_predictor(dataclasses.replace(config, iterations=n))
 
-    return types.SimpleNamespace(model=types.SimpleNamespace(config=config), pair_flow=pair_flow,
-                                 with_iterations=with_iterations)
+    return types.SimpleNamespace(
+        model=types.SimpleNamespace(config=config), pair_flow=pair_flow, with_iterations=with_iterations
+    )
 
 
 def test_evaluate_flow_returns_the_results_and_writes_nothing(tiny_dataset, tmp_path, monkeypatch):
@@ -165,8 +201,21 @@ def test_cli_report_has_every_method_and_both_epe_kinds(tiny_dataset, tmp_path, 
     weights = tmp_path / "random.msgpack"
     save_params(weights, params, {"model_config": dataclasses.asdict(CoarseFlowConfig())})
     out = tmp_path / "report" / "flow.json"
-    cli.main(["eval-flow", "--data", str(tiny_dataset), "--weights", str(weights), "--max-pairs", "3",
-              "--iterations", "3", "--out", str(out)])
+    cli.main(
+        [
+            "eval-flow",
+            "--data",
+            str(tiny_dataset),
+            "--weights",
+            str(weights),
+            "--max-pairs",
+            "3",
+            "--iterations",
+            "3",
+            "--out",
+            str(out),
+        ]
+    )
     md = out.with_suffix(".md").read_text()
     assert capsys.readouterr().out == f"{md}\nwrote {out} and {out.with_suffix('.md')}\n"
     res = json.loads(out.read_text())

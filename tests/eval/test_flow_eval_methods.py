@@ -30,7 +30,9 @@ def test_uint8_gray_is_opencvs(rng):
     np.testing.assert_array_equal(to_gray(img, "uint8"), ref)
     assert np.any(np.rint(255 * to_gray(img)).astype(np.uint8) != ref)
     frames = rng.integers(0, 256, (2, 5, 7, 3), dtype=np.uint8)
-    np.testing.assert_array_equal(np.asarray(to_gray(jnp.asarray(frames), "uint8"))[1], cv2.cvtColor(frames[1], cv2.COLOR_RGB2GRAY))
+    np.testing.assert_array_equal(
+        np.asarray(to_gray(jnp.asarray(frames), "uint8"))[1], cv2.cvtColor(frames[1], cv2.COLOR_RGB2GRAY)
+    )
     np.testing.assert_array_equal(to_gray(ref[..., 0], "uint8"), ref[..., 0])
     with pytest.raises(ValueError, match="dtype"):
         to_gray(img, "float64")
@@ -91,7 +93,9 @@ def test_dis_on_pure_translation_has_subpixel_epe():
     mask = np.zeros_like(pair.valid)
     mask[10:-10, 10:-10] = True
     ours = fe.endpoint_errors(flow, pair.flow, mask).mean()
-    assert ours == pytest.approx(float(losses.epe(jnp.asarray(flow), jnp.asarray(pair.flow), jnp.asarray(mask))), rel=1e-5)
+    assert ours == pytest.approx(
+        float(losses.epe(jnp.asarray(flow), jnp.asarray(pair.flow), jnp.asarray(mask))), rel=1e-5
+    )
 
 
 def test_motorcycle_gt_sign_convention():

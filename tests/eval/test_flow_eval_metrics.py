@@ -12,8 +12,7 @@ GRID = CoarseFlowConfig().downsample
 
 def _field():
     """A 2x3 flow against zero GT: errors |(3, 4)| = 5, |(1, 1)| = sqrt 2, |(-1, 0)| = 1, ..."""
-    flow = np.float32([[[3, 4], [0, 2], [6, 8]],
-                       [[1, 1], [-1, 0], [0, -3]]])
+    flow = np.float32([[[3, 4], [0, 2], [6, 8]], [[1, 1], [-1, 0], [0, -3]]])
     valid = np.array([[True, False, True], [True, True, False]])
     return flow, np.zeros_like(flow), valid
 
@@ -50,7 +49,9 @@ def test_reductions_and_their_empty_cases():
     assert fe.fraction_below(e, 1.0) == pytest.approx(0.25)  # strictly below: 1.0 does not count
     assert fe.fraction_below(e, 1.0 + 1e-9) == pytest.approx(0.5)
     empty = np.zeros(0)
-    assert np.isnan(fe.mean_error(empty)) and np.isnan(fe.median_error(empty)) and np.isnan(fe.fraction_below(empty, 1.0))
+    assert (
+        np.isnan(fe.mean_error(empty)) and np.isnan(fe.median_error(empty)) and np.isnan(fe.fraction_below(empty, 1.0))
+    )
 
 
 def test_block_flow_means_and_validity():

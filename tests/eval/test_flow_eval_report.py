@@ -7,9 +7,15 @@ from kltnet_jax.eval import flow as fe
 
 
 def _row(epe_all, corners, median, within, quarter, ms):
-    return {"epe_all": epe_all, "epe_corners": corners, "epe_corners_median": median,
-            "corners_within_1px": within, "epe_quarter": quarter, "ms_per_pair": ms,
-            "per_pair": [{"epe_all": epe_all, "epe_corners": corners}]}
+    return {
+        "epe_all": epe_all,
+        "epe_corners": corners,
+        "epe_corners_median": median,
+        "corners_within_1px": within,
+        "epe_quarter": quarter,
+        "ms_per_pair": ms,
+        "per_pair": [{"epe_all": epe_all, "epe_corners": corners}],
+    }
 
 
 def _result():
@@ -20,11 +26,18 @@ def _result():
         "grid": 2,
         "machine": {"cpu": "test"},
         "synthetic": {
-            "pair_indices": [0, 3], "size": [120, 160], "pairs": 2, "valid_pixels": 100, "corners": 3,
-            "max_gt_flow": 1.26, "mean_gt_flow": 0.456,
-            "methods": {"kltnet": _row(0.123, 1.5, 0.0, 0.5, 0.0012, 12.34),
-                        "dis": _row(2.0, nan, nan, nan, 0.25, 3.0),
-                        "mystery": _row(0.5, 0.5, 0.5, 1.0, 0.5, 1.0)},
+            "pair_indices": [0, 3],
+            "size": [120, 160],
+            "pairs": 2,
+            "valid_pixels": 100,
+            "corners": 3,
+            "max_gt_flow": 1.26,
+            "mean_gt_flow": 0.456,
+            "methods": {
+                "kltnet": _row(0.123, 1.5, 0.0, 0.5, 0.0012, 12.34),
+                "dis": _row(2.0, nan, nan, nan, 0.25, 3.0),
+                "mystery": _row(0.5, 0.5, 0.5, 1.0, 0.5, 1.0),
+            },
             "gt_quarter": _row(0.001, 0.02, 0.003, 1.0, 0.0, nan),
         },
     }
@@ -45,11 +58,18 @@ def test_write_report_writes_the_dict_as_json_and_markdown(tmp_path):
     assert fe.format_markdown(record) == fe.format_markdown(result) == text
 
     lines = text.splitlines()
-    assert lines[0] == ("CoarseFlowNet weights: checkpoint step 7 of runs/flow, 5 update iterations; "
-                        "DIS preset fast. EPE in full-resolution pixels (corners: GFTT on frame 0, valid GT).")
-    assert ("- held-out synthetic: 2 pair(s) at 160x120, 100 valid px, 3 corners, "
-            "GT flow mean 0.46 px (= EPE of zero flow), largest 1.3 px") in lines
-    assert "| data | method | EPE all px | EPE corners | median corners | corners < 1 px | EPE 1/2 grid | ms/pair |" in lines
+    assert lines[0] == (
+        "CoarseFlowNet weights: checkpoint step 7 of runs/flow, 5 update iterations; "
+        "DIS preset fast. EPE in full-resolution pixels (corners: GFTT on frame 0, valid GT)."
+    )
+    assert (
+        "- held-out synthetic: 2 pair(s) at 160x120, 100 valid px, 3 corners, "
+        "GT flow mean 0.46 px (= EPE of zero flow), largest 1.3 px"
+    ) in lines
+    assert (
+        "| data | method | EPE all px | EPE corners | median corners | corners < 1 px | EPE 1/2 grid | ms/pair |"
+        in lines
+    )
     rows = [ln for ln in lines if ln.startswith("| synthetic |")]
     assert rows == [
         "| synthetic | CoarseFlowNet | 0.12 | 1.50 | 0.00 | 50% | 1.2e-03 | 12.3 |",

@@ -62,8 +62,18 @@ def test_one_step_from_gt_zero_refiner_equals_coarse():
     img = skimage.data.camera().astype(np.float32)
     d = np.array([1.5, -0.75])
     T = 3
-    frames = np.stack([cv2.warpAffine(img, np.float32([[1, 0, j * d[0]], [0, 1, j * d[1]]]), (512, 512),
-                                      flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT) for j in range(T)])
+    frames = np.stack(
+        [
+            cv2.warpAffine(
+                img,
+                np.float32([[1, 0, j * d[0]], [0, 1, j * d[1]]]),
+                (512, 512),
+                flags=cv2.INTER_CUBIC,
+                borderMode=cv2.BORDER_REFLECT,
+            )
+            for j in range(T)
+        ]
+    )
     u8 = np.clip(np.rint(frames), 0, 255).astype(np.uint8)
     grays = u8.astype(np.float32) / 255
     _, pts = _image_and_points(15)

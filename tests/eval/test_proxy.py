@@ -125,7 +125,9 @@ def test_summaries_define_their_keys_and_handle_nothing_scored(rng):
     assert s["n"] == 0 and np.isnan(s["weighted/rot_deg_median"])
     s = proxy.triangulation_proxy(uv, valid, W, K, T_wc, X)
     assert s["n"] == 3
-    assert set(s) == {"n"} | {f"{v}/{q}_{a}" for v in proxy.VARIANTS for q in ("err", "rel_err") for a in ("median", "mean")}
+    assert set(s) == {"n"} | {
+        f"{v}/{q}_{a}" for v in proxy.VARIANTS for q in ("err", "rel_err") for a in ("median", "mean")
+    }
     both = proxy.concat_errors([proxy.triangulation_errors(uv, valid, W, K, T_wc, X)] * 2)
     assert proxy.summarize_errors(both)["n"] == 6
     with pytest.raises(ValueError):

@@ -41,10 +41,25 @@ def test_write_records_the_gain_of_an_exported_file(tmp_path, monkeypatch, capsy
 
     monkeypatch.setattr(refiner_training, "SequenceSource", Source)
     monkeypatch.setattr(refiner_training, "calibrate_lk_weight_gain", fake)
-    argv = ["--data", str(data), "--workdir", str(tmp_path / "w"), "--refiner", str(path), "--sequences", "2", "--write"]
+    argv = [
+        "--data",
+        str(data),
+        "--workdir",
+        str(tmp_path / "w"),
+        "--refiner",
+        str(path),
+        "--sequences",
+        "2",
+        "--write",
+    ]
     assert calibrate_lk_weights.main(argv) == 0
     cfg = seen["config"]
-    assert cfg.lk_iterations == 5 and cfg.lk_template == "joint" and cfg.lk_weights == "hessian" and cfg.lk_weight_gain == 1.0
+    assert (
+        cfg.lk_iterations == 5
+        and cfg.lk_template == "joint"
+        and cfg.lk_weights == "hessian"
+        and cfg.lk_weight_gain == 1.0
+    )
     assert seen["target"] == meta["median_scale"] and seen["n"] == 2
     tc = seen["train_config"]
     assert tc.data == data and tc.workdir == tmp_path / "w" and tc.tracks_per_sequence == 64

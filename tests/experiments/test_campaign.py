@@ -38,7 +38,9 @@ _LOOP = LoopConfig(seed=3, checkpoint_every=4, keep_checkpoints=2, progress=Fals
 
 def _fit(workdir, batch_fn=_batch):
     params = _Mlp().init(jax.random.key(0), jnp.zeros((1, 3)))["params"]
-    return fit(_loss, params, batch_fn, workdir, optim=_OPTIM, loop=_LOOP, config={"campaign": "test", "workdir": str(workdir)})
+    return fit(
+        _loss, params, batch_fn, workdir, optim=_OPTIM, loop=_LOOP, config={"campaign": "test", "workdir": str(workdir)}
+    )
 
 
 def _stopped_run(workdir):

@@ -106,8 +106,13 @@ def test_smoke_trainings_export_weights_and_metrics(smoke_run):
     triangulation term only where the strategy has it)."""
     from kltnet_jax.train import read_metrics, read_params_metadata
 
-    weights = {"fixed": "none", "nll_iso": "isotropic", "nll_aniso": "anisotropic", "tri_iso": "isotropic",
-               "tri_aniso": "anisotropic"}
+    weights = {
+        "fixed": "none",
+        "nll_iso": "isotropic",
+        "nll_aniso": "anisotropic",
+        "tri_iso": "isotropic",
+        "tri_aniso": "anisotropic",
+    }
     seen = set()
     for wd in sorted((smoke_run / "train").iterdir()):
         if not (wd / "refiner.msgpack").exists():
@@ -182,8 +187,9 @@ def test_cached_flow_tracking_matches_tracker(smoke_run):
     flows = np.load(next((out / "cache" / "eval_flow" / flow_sha[:16]).glob(f"{seq.name}_*.npy")))
     ours = kltnet_track(model, params, med, seq.frames, flows, seq.gt[0])
     # The runner scores the paper's recurrence: the tracker without its half-resolution LK level.
-    ref = Tracker(FlowPredictor(flow.model, flow.params), model, params, med,
-                  TrackerConfig(coarse_lk=False)).track(seq.frames, seq.gt[0])
+    ref = Tracker(FlowPredictor(flow.model, flow.params), model, params, med, TrackerConfig(coarse_lk=False)).track(
+        seq.frames, seq.gt[0]
+    )
     np.testing.assert_array_equal(ours.valid, ref.valid)
     np.testing.assert_allclose(ours.tracks, ref.tracks, atol=1e-3)
     np.testing.assert_allclose(ours.weights, ref.weights, rtol=1e-3, atol=1e-6)
@@ -195,10 +201,19 @@ def test_rows_are_variants_of_the_base():
     assert tuple(rows) == configs.ROW_NAMES
     assert all(n in rows for names in configs.TABLES.values() for n in names)
     expect = {
-        "R2": {"strategy"}, "R3": {"strategy"}, "R4": {"strategy"},
-        "R3-nll0.005": {"strategy", "lambda_nll"}, "R4-nll0.005": {"strategy", "lambda_nll"}, "R5": {"strategy"}, "R6": set(),
-        "P-two": {"refiner"}, "S-implicit": {"adjoint"}, "S-gn1": {"tri_iterations"},
-        "S-gn5": {"tri_iterations"}, "S-damp0.01": {"damping"}, "S-damp1": {"damping"},
+        "R2": {"strategy"},
+        "R3": {"strategy"},
+        "R4": {"strategy"},
+        "R3-nll0.005": {"strategy", "lambda_nll"},
+        "R4-nll0.005": {"strategy", "lambda_nll"},
+        "R5": {"strategy"},
+        "R6": set(),
+        "P-two": {"refiner"},
+        "S-implicit": {"adjoint"},
+        "S-gn1": {"tri_iterations"},
+        "S-gn5": {"tri_iterations"},
+        "S-damp0.01": {"damping"},
+        "S-damp1": {"damping"},
     }
     for name, fields in expect.items():
         t = rows[name].train
@@ -208,7 +223,13 @@ def test_rows_are_variants_of_the_base():
     for n in ("N150", "N100", "N50", "N25"):
         assert configs.config_hash(rows[n].train) == configs.config_hash(rows["R6"].train)
     # The readout rows train nothing of their own: R6's / R2's training, a different readout.
-    for n, trained in (("R6-lk", "R6"), ("R6-lk-prev", "R6"), ("R6-lk-ref", "R6"), ("R6-lk-seq", "R6"), ("R2-lk", "R2")):
+    for n, trained in (
+        ("R6-lk", "R6"),
+        ("R6-lk-prev", "R6"),
+        ("R6-lk-ref", "R6"),
+        ("R6-lk-seq", "R6"),
+        ("R2-lk", "R2"),
+    ):
         assert configs.config_hash(rows[n].train) == configs.config_hash(rows[trained].train)
         assert dict(rows[n].readout)["lk_iterations"] > 0 and not rows[trained].readout
         assert configs.config_hash(rows[n]) != configs.config_hash(rows[trained])

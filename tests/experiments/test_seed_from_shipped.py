@@ -15,8 +15,9 @@ from kltnet_jax.pretrained import SHIPPED
 
 
 def _rows(out: Path):
-    cfg = configs.make_experiment("cpu", out, train_data=out / "no_train_data", eval_data=Path("unused"),
-                                  flow_weights=SHIPPED["coarse_flow"])
+    cfg = configs.make_experiment(
+        "cpu", out, train_data=out / "no_train_data", eval_data=Path("unused"), flow_weights=SHIPPED["coarse_flow"]
+    )
     return cfg, configs.make_rows(cfg.base)
 
 
@@ -24,8 +25,9 @@ def test_seeded_export_is_evaluated_not_retrained(tmp_path):
     out = tmp_path / "run"
     # Any export stands in for a campaign checkpoint: R2's file in R6's place, so the row's
     # parameters can only have come from it (training would fail: there are no training data).
-    made = seed_from_shipped.seed(seed_from_shipped.Args(out=out, train_data=out / "no_train_data",
-                                                         r6=SHIPPED["refiner_fixed"]))
+    made = seed_from_shipped.seed(
+        seed_from_shipped.Args(out=out, train_data=out / "no_train_data", r6=SHIPPED["refiner_fixed"])
+    )
     r6_dir = next(d for d in made if d.name.startswith("tri_aniso"))
     record = json.loads((r6_dir / SEEDED_RECORD).read_text())
     assert record["sha256"] == read_params_metadata(SHIPPED["refiner_fixed"])["sha256"]
@@ -42,8 +44,9 @@ def test_unfinished_unseeded_training_is_trained(tmp_path, monkeypatch):
     import kltnet_jax.train.refiner as refiner_training
 
     out = tmp_path / "run"
-    made = seed_from_shipped.seed(seed_from_shipped.Args(out=out, train_data=out / "no_train_data",
-                                                         r6=SHIPPED["refiner_fixed"]))
+    made = seed_from_shipped.seed(
+        seed_from_shipped.Args(out=out, train_data=out / "no_train_data", r6=SHIPPED["refiner_fixed"])
+    )
     r6_dir = next(d for d in made if d.name.startswith("tri_aniso"))
     (r6_dir / SEEDED_RECORD).unlink()
     side = r6_dir / "refiner.json"

@@ -66,13 +66,16 @@ def test_sequences_of_one_dataset_are_rows_of_their_own(tmp_path):
     ate = [res[k]["KLT"]["stats"]["keyframes/ate_se3_rmse_m"]["mean"] for k in sorted(res)]
     assert ate[0] != ate[1]
     md = (tmp_path / "out" / "vio_ablation.md").read_text()
-    assert (f"| KLT | {100 * np.mean(ate):.2f} | {100 * np.median(ate):.2f} | {100 * max(ate):.2f} | 2 of 2 |"
-            in md), md
+    assert f"| KLT | {100 * np.mean(ate):.2f} | {100 * np.median(ate):.2f} | {100 * max(ate):.2f} | 2 of 2 |" in md, md
     # Alone, a sequence is labelled by its dataset: seq_00001 would land in seq_00000's folder.
     assert vio_ablation.main(["--out", str(tmp_path / "one"), "--data", seqs[0], "--seeds", "0", "--only", "KLT"]) == 0
     with pytest.raises(ValueError, match="holds the results of .*seq_00000, not of .*seq_00001"):
         vio_ablation.main(["--out", str(tmp_path / "one"), "--data", seqs[1], "--seeds", "0", "--only", "KLT"])
-    assert vio_ablation.sequence_labels([Path("a/seq_00003"), Path("b/seq_00003"), Path("euroc/MH_01")]) == ["a", "b", "MH_01"]
+    assert vio_ablation.sequence_labels([Path("a/seq_00003"), Path("b/seq_00003"), Path("euroc/MH_01")]) == [
+        "a",
+        "b",
+        "MH_01",
+    ]
     with pytest.raises(ValueError, match="same label"):
         vio_ablation.sequence_labels([Path("a/seq_00003"), Path("a/seq_00003")])
 
@@ -104,7 +107,9 @@ def test_runner_rows_resolve_to_the_runner_trainings(tmp_path):
     from kltnet_jax.pretrained import SHIPPED
 
     runner, train_data = tmp_path / "runner", tmp_path / "train"
-    cfg = configs.make_experiment("cpu", runner, train_data=train_data, eval_data=tmp_path, flow_weights=SHIPPED["coarse_flow"])
+    cfg = configs.make_experiment(
+        "cpu", runner, train_data=train_data, eval_data=tmp_path, flow_weights=SHIPPED["coarse_flow"]
+    )
     rows = configs.make_rows(cfg.base)
     dirs = {}
     for name in vio_ablation.RUNNER_ROWS:
@@ -148,8 +153,11 @@ def test_summary_counts_the_lowest_row_per_sequence():
     def rec(x):
         return {"stats": {"keyframes/ate_se3_rmse_m": {"mean": x}}}
 
-    results = {"a": {"KLT": rec(0.02), "R6": rec(0.01)}, "b": {"KLT": rec(0.03), "R6": rec(0.05)},
-               "c": {"KLT": rec(0.04), "R6": rec(0.02)}}
+    results = {
+        "a": {"KLT": rec(0.02), "R6": rec(0.01)},
+        "b": {"KLT": rec(0.03), "R6": rec(0.05)},
+        "c": {"KLT": rec(0.04), "R6": rec(0.02)},
+    }
     summ = vio_ablation.summary(results, ["KLT", "R6"])
     assert summ["KLT"] == {"mean": pytest.approx(0.03), "median": 0.03, "max": 0.04, "lowest_on": 1, "sequences": 3}
     assert summ["R6"] == {"mean": pytest.approx(0.08 / 3), "median": 0.02, "max": 0.05, "lowest_on": 2, "sequences": 3}

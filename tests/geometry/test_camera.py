@@ -72,11 +72,7 @@ def test_invert_and_compose_poses(rng):
 
 def test_rodrigues_matches_scipy(rng):
     w = rng.normal(size=(200, 3)) * rng.uniform(0, 3, size=(200, 1))
-    np.testing.assert_allclose(
-        rotation_from_axis_angle(w), Rotation.from_rotvec(w).as_matrix(), atol=1e-12
-    )
+    np.testing.assert_allclose(rotation_from_axis_angle(w), Rotation.from_rotvec(w).as_matrix(), atol=1e-12)
     w_small = rng.normal(size=(20, 3)) * 1e-8
-    np.testing.assert_allclose(
-        rotation_from_axis_angle(w_small), Rotation.from_rotvec(w_small).as_matrix(), atol=1e-15
-    )
+    np.testing.assert_allclose(rotation_from_axis_angle(w_small), Rotation.from_rotvec(w_small).as_matrix(), atol=1e-15)
     np.testing.assert_allclose(rotation_from_axis_angle(np.zeros(3)), np.eye(3))

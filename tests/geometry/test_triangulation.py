@@ -28,8 +28,8 @@ from kltnet_jax.geometry import (
     triangulation_loss,
     whitened_residuals,
 )
-from kltnet_jax.geometry import triangulation_loss as _triangulation_loss
 from kltnet_jax.geometry import _triangulation as tri_mod
+from kltnet_jax.geometry import triangulation_loss as _triangulation_loss
 
 
 def _reference(x, R, t, W, mask=None, *, iterations, damping=0.1):
@@ -94,15 +94,18 @@ def test_step_counting_and_damping_parameterisation(x64, rng, scenes):
 
     def solve(solver, max_steps):
         return optx.least_squares(
-            whitened_residuals, solver, P0, args, max_steps=max_steps, throw=False,
+            whitened_residuals,
+            solver,
+            P0,
+            args,
+            max_steps=max_steps,
+            throw=False,
             adjoint=optx.RecursiveCheckpointAdjoint(),
         )
 
     for k in (3,):
         sol = solve(FixedDampedGaussNewton(0.1), k)
-        np.testing.assert_allclose(
-            sol.value, ref(x, R, t, W, iterations=k - 1), rtol=1e-10, atol=1e-12
-        )
+        np.testing.assert_allclose(sol.value, ref(x, R, t, W, iterations=k - 1), rtol=1e-10, atol=1e-12)
         assert int(sol.stats["num_steps"]) == k  # never stopped early by the tolerances
     unit_step = _UnitStepGaussNewton()
     np.testing.assert_allclose(
@@ -132,7 +135,7 @@ def test_converges_to_scipy_least_squares(x64, rng, scenes):
     S = np.asarray(sqrtm_psd_2x2(jnp.asarray(W)))
     for b in range(8):
 
-        def res(P):
+        def res(P, b=b):
             Xc = np.einsum("nij,j->ni", R[b], P) + t[b]
             return np.einsum("nij,nj->ni", S[b], x[b] - Xc[:, :2] / Xc[:, 2:]).ravel()
 
@@ -164,7 +167,9 @@ def test_batch_dims_and_iterations_zero(x64, rng, scenes):
     x, R, t, _, _ = scenes.make(rng, 16, 5, noise=2e-3)
     W = scenes.weights(rng, x.shape[:-1], scale=10.0)
     flat = np.asarray(triangulate(x, R, t, W))
-    nested = triangulate(x.reshape(2, 8, 5, 2), R.reshape(2, 8, 5, 3, 3), t.reshape(2, 8, 5, 3), W.reshape(2, 8, 5, 2, 2))
+    nested = triangulate(
+        x.reshape(2, 8, 5, 2), R.reshape(2, 8, 5, 3, 3), t.reshape(2, 8, 5, 3), W.reshape(2, 8, 5, 2, 2)
+    )
     assert nested.shape == (2, 8, 3)
     np.testing.assert_allclose(np.asarray(nested).reshape(16, 3), flat, rtol=1e-12)
     single = triangulate(x[0], R[0], t[0], W[0])
@@ -267,7 +272,7 @@ def test_unrolled_gradients_match_finite_differences(x64, rng, scenes, dlt_gradi
             # With the DLT gradient stopped, the x-gradient is that of the updates from a frozen
             # DLT point: differentiate exactly that with the hand-written loop.
             P0 = np.asarray(triangulate(x, R, t, W, m, iterations=0))
-            fd = _directional_fd(lambda a: _frozen_loss(a, W, R, t, m, target, P0), x, vx)
+            fd = _directional_fd(lambda a, P0=P0: _frozen_loss(a, W, R, t, m, target, P0), x, vx)
         np.testing.assert_allclose(np.sum(gx * vx), fd, rtol=1e-6)
 
 
@@ -364,9 +369,7 @@ def _degenerate_tracks(rng, scenes):
     return names, (x, W, np.float64(0.1), R, t, m, P + 0.05)
 
 
-@pytest.mark.parametrize(
-    "adjoint,dlt_gradient", [("unrolled", False), ("unrolled", True), ("implicit", False)]
-)
+@pytest.mark.parametrize("adjoint,dlt_gradient", [("unrolled", False), ("unrolled", True), ("implicit", False)])
 def test_degenerate_inputs_finite_values_and_grads(x64, rng, scenes, adjoint, dlt_gradient):
     names, args = _degenerate_tracks(rng, scenes)
     x, W, d, R, t, m, _ = args
@@ -419,11 +422,13 @@ def _bad_cases():
         def f(a):
             a[name] = a[name].copy()
             a[name].flat[0] = val
+
         return f
 
     def set_(name, fn):
         def f(a):
             a[name] = fn(a)
+
         return f
 
     return {
@@ -459,8 +464,14 @@ def test_bad_input_raises_naming_argument(rng, scenes, monkeypatch, case):
     # parameter too; without it our own check raises ValueError.
     with pytest.raises((ValueError, jaxtyping.TypeCheckError), match=rf"\b{name}\b"):
         triangulate(
-            args["x"], args["R"], args["t"], args["W"], args["mask"],
-            iterations=args["iterations"], damping=args["damping"], adjoint=args["adjoint"],
+            args["x"],
+            args["R"],
+            args["t"],
+            args["W"],
+            args["mask"],
+            iterations=args["iterations"],
+            damping=args["damping"],
+            adjoint=args["adjoint"],
         )
 
 

@@ -72,7 +72,7 @@ def test_sqrtm_finite_grads_at_zero(x64, fn):
 def test_weight_grads_finite(x64, rng):
     raw = jnp.asarray(_raw(rng, 50))
     for f in (weight_matrix, weight_matrix_sqrt):
-        g = jax.grad(lambda r: jnp.sum(f(r) ** 2))(raw)
+        g = jax.grad(lambda r, f=f: jnp.sum(f(r) ** 2))(raw)
         assert np.all(np.isfinite(g))
     # Scale map is C^1 at s~ = 0 (slope 1 from both sides).
     g = jax.vmap(jax.grad(weight_scale))(jnp.array([-1e-9, 0.0, 1e-9]))

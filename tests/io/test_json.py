@@ -34,7 +34,9 @@ def test_a_record_read_back_from_json_rebuilds_the_config():
 
 
 def test_missing_fields_take_their_defaults_and_unknown_ones_are_refused():
-    assert dataclass_from_record(_Outer, {"rate": 1.0, "inner": {"name": "c"}}) == _Outer(rate=1.0, inner=_Inner(name="c"))
+    assert dataclass_from_record(_Outer, {"rate": 1.0, "inner": {"name": "c"}}) == _Outer(
+        rate=1.0, inner=_Inner(name="c")
+    )
     with pytest.raises(ValueError, match="inner.*no field colour"):
         dataclass_from_record(_Outer, {"inner": {"colour": 1}})
     with pytest.raises(ValueError, match="expected a record of _Inner"):
@@ -63,4 +65,6 @@ def test_a_record_without_a_field_stands_for_its_default_or_its_unrecorded_value
     old = {}  # written before either field existed
     assert config_differences(old, jsonable(Cfg(changed=1e-5)), field_defaults(Cfg())) == []
     assert config_differences(old, jsonable(Cfg()), field_defaults(Cfg())) == ["changed: (not recorded) -> 0.1"]
-    assert config_differences(old, jsonable(Cfg(added=4, changed=1e-5)), field_defaults(Cfg())) == ["added: (not recorded) -> 4"]
+    assert config_differences(old, jsonable(Cfg(added=4, changed=1e-5)), field_defaults(Cfg())) == [
+        "added: (not recorded) -> 4"
+    ]

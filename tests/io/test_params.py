@@ -16,8 +16,10 @@ from kltnet_jax.pretrained import read_weights
 
 
 def _params():
-    return {"dense": {"kernel": jnp.arange(6.0).reshape(2, 3), "bias": jnp.array([1.5, -2.0])},
-            "scale": jnp.asarray(3, jnp.int32)}
+    return {
+        "dense": {"kernel": jnp.arange(6.0).reshape(2, 3), "bias": jnp.array([1.5, -2.0])},
+        "scale": jnp.asarray(3, jnp.int32),
+    }
 
 
 def test_save_and_load_roundtrip_with_sidecar(tmp_path):

@@ -282,7 +282,7 @@ def test_canonical_conv_gradients_equal_xla_transpose_rules(rng, x64):
 
     def loss(m, p):
         u = refine_sequence(lambda *a: m.apply(p, *a), frames, flows, p0)
-        return jnp.sum(u.positions ** 2) + jnp.sum(u.raw ** 2)
+        return jnp.sum(u.positions**2) + jnp.sum(u.raw**2)
 
     (la, ga), (lb, gb) = (jax.jit(jax.value_and_grad(lambda p, m=m: loss(m, p)))(params) for m in (model, xla))
     assert ga["params"]["FeatEnc"]["conv0"]["kernel"].dtype == jnp.float64
@@ -373,11 +373,15 @@ def test_hessian_weights_readout(rng):
     assert np.all(np.linalg.eigvalsh(W) > 0)
     np.testing.assert_allclose(np.asarray(out.scale), np.trace(W, axis1=-2, axis2=-1), rtol=1e-6)
     moved = jax.tree_util.tree_map_with_path(
-        lambda p, a: a + 1.0 if "ConfDec" in jax.tree_util.keystr(p) else a, params)
+        lambda p, a: a + 1.0 if "ConfDec" in jax.tree_util.keystr(p) else a, params
+    )
     np.testing.assert_array_equal(np.asarray(hess.apply(moved, t, t, t, z, z).W), W)
     # Three flat patches, each with its own faint noise: the template's gradients are noise, which
     # the noise term removes (left in, W would be ~4% of a textured patch's here).
-    flat = [jnp.full((8, R, R), 0.5, jnp.float32) + 1e-3 * jnp.asarray(rng.normal(size=(8, R, R)), jnp.float32) for _ in range(3)]
+    flat = [
+        jnp.full((8, R, R), 0.5, jnp.float32) + 1e-3 * jnp.asarray(rng.normal(size=(8, R, R)), jnp.float32)
+        for _ in range(3)
+    ]
     z8 = jnp.zeros((8, 2), jnp.float32)
     assert np.median(np.asarray(hess.apply(params, *flat, z8, z8).scale)) < 1e-2 * np.median(np.asarray(out.scale))
     double = type(model)(dataclasses.replace(cfg, lk_weight_gain=2.0))
@@ -391,14 +395,19 @@ def test_hessian_weights_with_the_learned_scale(rng):
     gives), so a tracker drops the same observations; an unknown value is refused."""
     model, params, _ = _model("triplet", "anisotropic")
     params = jax.tree_util.tree_map_with_path(  # a ConfDec whose scale varies between tracks
-        lambda p, a: a + 0.05 * jnp.asarray(rng.normal(size=a.shape), a.dtype) if "ConfDec" in jax.tree_util.keystr(p) else a,
-        params)
+        lambda p, a: (
+            a + 0.05 * jnp.asarray(rng.normal(size=a.shape), a.dtype) if "ConfDec" in jax.tree_util.keystr(p) else a
+        ),
+        params,
+    )
     base = RefinerConfig(lk_iterations=5, lk_template="joint")
     t, _ = _photo_patches((0.3, -0.2))
     z = jnp.zeros((len(t), 2), jnp.float32)
     learned = type(model)(base).apply(params, t, t, t, z, z)
     hess = type(model)(dataclasses.replace(base, lk_weights="hessian")).apply(params, t, t, t, z, z)
-    mixed = type(model)(dataclasses.replace(base, lk_weights="hessian", lk_scale="learned")).apply(params, t, t, t, z, z)
+    mixed = type(model)(dataclasses.replace(base, lk_weights="hessian", lk_scale="learned")).apply(
+        params, t, t, t, z, z
+    )
     assert np.ptp(np.asarray(learned.scale)) > 0
     np.testing.assert_array_equal(np.asarray(mixed.scale), np.asarray(learned.scale))
     np.testing.assert_array_equal(np.asarray(mixed.W), np.asarray(hess.W))

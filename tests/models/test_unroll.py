@@ -80,8 +80,13 @@ def test_reference_hook_gives_the_same_recurrence_and_gradients(rng, refiner):
     frames, flows, p0 = _inputs(rng)
 
     def run(p, hoist):
-        u = refine_sequences(lambda *a: model.apply(p, *a), frames[None], flows[None], p0[None],
-                             reference=(lambda x0: reference_patch(model, p, x0)) if hoist else None)
+        u = refine_sequences(
+            lambda *a: model.apply(p, *a),
+            frames[None],
+            flows[None],
+            p0[None],
+            reference=(lambda x0: reference_patch(model, p, x0)) if hoist else None,
+        )
         return jnp.sum(u.positions) + jnp.sum(u.W), u
 
     (la, ua), ga = jax.jit(jax.value_and_grad(lambda p: run(p, False), has_aux=True))(params)

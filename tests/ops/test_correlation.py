@@ -17,7 +17,6 @@ from kltnet_jax.ops import (
     lookup_pyramid,
 )
 
-
 # --- NumPy oracles (float64, nothing from kltnet_jax) -------------------------------------------
 
 

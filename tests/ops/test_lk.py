@@ -56,12 +56,20 @@ def test_agrees_with_opencv_lk_on_a_photograph(rng):
     img = skimage.data.camera()
     s = np.array([0.6, -0.35])
     M = np.float32([[1, 0, -s[0]], [0, 1, -s[1]]])  # frame1(x) = frame0(x + s): points move by -s
-    img1 = cv2.warpAffine(img.astype(np.float32), M, img.shape[::-1], flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    img1 = cv2.warpAffine(
+        img.astype(np.float32), M, img.shape[::-1], flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT
+    )
     pts = cv2.goodFeaturesToTrack(img, 60, 0.01, 15, mask=_margin_mask(img.shape, 40)).reshape(-1, 2)
     ours, _ = _align_all(img.astype(np.float32) / 255, img1 / 255, pts)
-    cv, st, _ = cv2.calcOpticalFlowPyrLK(img, np.clip(np.rint(img1), 0, 255).astype(np.uint8), pts.reshape(-1, 1, 2), None,
-                                         winSize=(21, 21), maxLevel=0,
-                                         criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.001))
+    cv, st, _ = cv2.calcOpticalFlowPyrLK(
+        img,
+        np.clip(np.rint(img1), 0, 255).astype(np.uint8),
+        pts.reshape(-1, 1, 2),
+        None,
+        winSize=(21, 21),
+        maxLevel=0,
+        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.001),
+    )
     truth = pts - s
     ok = st.reshape(-1).astype(bool)
     e_ours = np.linalg.norm(ours - truth, axis=1)
@@ -92,7 +100,9 @@ def test_joint_templates_meet_between_their_optima(x64):
     left = jnp.asarray(analytic_patch((-0.6, 0.0)))
     right = jnp.asarray(analytic_patch((0.6, 0.0)))
     for t, want in ((left, -0.6), (right, 0.6)):
-        np.testing.assert_allclose(np.asarray(lk_align(t, x, jnp.zeros(2), iterations=10).offset), [want, 0.0], atol=0.01)
+        np.testing.assert_allclose(
+            np.asarray(lk_align(t, x, jnp.zeros(2), iterations=10).offset), [want, 0.0], atol=0.01
+        )
     joint = lk_align(jnp.stack([left, right]), x, jnp.asarray([0.3, 0.1]), iterations=10)
     assert abs(float(joint.offset[0])) < 0.1 and abs(float(joint.offset[1])) < 0.01
 
@@ -153,14 +163,19 @@ def test_shifted_window_is_bilinear_sampling(rng):
     r, w = 31, 21
     lo = (r - w) // 2
     patches = jnp.asarray(rng.uniform(size=(9, r, r)).astype(np.float32))
-    offsets = jnp.asarray(np.concatenate([
-        rng.uniform(-lo, lo, size=(5, 2)), [[lo, lo], [-lo, -lo], [lo, -lo], [0.0, 0.0]],
-    ]).astype(np.float32))
+    offsets = jnp.asarray(
+        np.concatenate(
+            [
+                rng.uniform(-lo, lo, size=(5, 2)),
+                [[lo, lo], [-lo, -lo], [lo, -lo], [0.0, 0.0]],
+            ]
+        ).astype(np.float32)
+    )
     got = shifted_window(patches, offsets, w)
     grid = patch_offsets(w) + (r - 1) // 2
     want = jnp.stack([bilinear_sample(p, grid + o[None, None], mode="edge")[0] for p, o in zip(patches, offsets)])
     np.testing.assert_allclose(got, want, atol=2e-6)
-    np.testing.assert_array_equal(got[-1], patches[-1][lo:lo + w, lo:lo + w])  # zero shift: the window itself
+    np.testing.assert_array_equal(got[-1], patches[-1][lo : lo + w, lo : lo + w])  # zero shift: the window itself
 
 
 def test_masks_keep_the_alignment_to_real_pixels_at_the_border():
@@ -174,8 +189,12 @@ def test_masks_keep_the_alignment_to_real_pixels_at_the_border():
 
     def scene(dx, dy):
         x, y = xx - dx, yy - dy
-        return (0.5 + 0.2 * np.sin(0.45 * x + 0.2 * y) + 0.15 * np.cos(0.3 * y - 0.25 * x)
-                + 0.1 * np.sin(0.8 * x * 0.5 + 0.55 * y)).astype(np.float32)
+        return (
+            0.5
+            + 0.2 * np.sin(0.45 * x + 0.2 * y)
+            + 0.15 * np.cos(0.3 * y - 0.25 * x)
+            + 0.1 * np.sin(0.8 * x * 0.5 + 0.55 * y)
+        ).astype(np.float32)
 
     shift = np.array([0.6, -0.3])
     p = np.array([[3.0, 30.0]], np.float32)
@@ -183,8 +202,9 @@ def test_masks_keep_the_alignment_to_real_pixels_at_the_border():
     template, _ = extract_patches(t_img, jnp.asarray(p))
     patch, _ = extract_patches(c_img, jnp.asarray(p))
     tm, pm = patch_mask(jnp.asarray(p), H, W), patch_mask(jnp.asarray(p), H, W)
-    masked = lk_align_batch(template[:, None], patch, jnp.zeros((1, 2)), template_mask=tm[:, None], patch_mask=pm,
-                            iterations=10)
+    masked = lk_align_batch(
+        template[:, None], patch, jnp.zeros((1, 2)), template_mask=tm[:, None], patch_mask=pm, iterations=10
+    )
     plain = lk_align_batch(template[:, None], patch, jnp.zeros((1, 2)), iterations=10)
     err_masked = np.linalg.norm(np.asarray(masked.offset[0]) - shift)
     err_plain = np.linalg.norm(np.asarray(plain.offset[0]) - shift)

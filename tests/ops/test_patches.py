@@ -35,16 +35,25 @@ def test_far_outside_and_nonfinite_centres_match_per_tap_sampling(rng, size):
     gives a NaN patch either way."""
     image = rng.random((40, 30)).astype(np.float32)
     far = np.stack([rng.uniform(-300, 330, 300), rng.uniform(-300, 340, 300)], -1)
-    edges = np.array([[-size - 0.5, 10.3], [29 + size + 0.5, 10.3], [12.7, -size - 3.2], [12.7, 39 + size + 3.2],
-                      [-1e6, 1e6], [1e6, -1e6]])
+    edges = np.array(
+        [
+            [-size - 0.5, 10.3],
+            [29 + size + 0.5, 10.3],
+            [12.7, -size - 3.2],
+            [12.7, 39 + size + 3.2],
+            [-1e6, 1e6],
+            [1e6, -1e6],
+        ]
+    )
     centres = jnp.asarray(np.concatenate([far, edges]), jnp.float32)
     patches, _ = extract_patches(jnp.asarray(image), centres, size=size, method="block")
     points = centres[:, None, None, :] + patch_offsets(size)[None]
     expected, _ = bilinear_sample(jnp.asarray(image), points, mode="edge")
     np.testing.assert_allclose(np.asarray(patches), np.asarray(expected), atol=1e-5, rtol=0)
     for method in ("block", "taps"):
-        nan_patch, nan_valid = extract_patches(jnp.asarray(image), jnp.asarray([[np.nan, 5.0]], jnp.float32), size=size,
-                                               method=method)
+        nan_patch, nan_valid = extract_patches(
+            jnp.asarray(image), jnp.asarray([[np.nan, 5.0]], jnp.float32), size=size, method=method
+        )
         assert np.all(np.isnan(np.asarray(nan_patch))) and not bool(nan_valid[0])
 
 
@@ -66,9 +75,11 @@ def test_gradient_in_the_centre_matches_per_tap_sampling(rng):
 def test_auto_cuts_blocks_only_when_the_taps_outnumber_the_padded_image():
     """The tracker's 150 patches in a 640x480 frame are cut as blocks (one padded image), a
     training step's 32 per image as taps (the pad would cost more than the gather)."""
+
     def pads(P):
         jaxpr = jax.make_jaxpr(lambda i, c: extract_patches(i, c))(jnp.zeros((480, 640)), jnp.zeros((P, 2)))
         return "pad" in str(jaxpr)
+
     assert pads(150) and not pads(32)
 
 
@@ -137,8 +148,10 @@ def test_in_border_is_vins_monos_rule(rng):
     np.testing.assert_array_equal(np.asarray(in_border(jnp.asarray(p, jnp.float32), H, W)), want)
     assert not in_border(np.array([[np.nan, 10.0]]), H, W)[0]
     # A corner 1 px inside is kept, one at the edge pixel is not.
-    np.testing.assert_array_equal(in_border(np.array([[1.0, 1.0], [0.0, 5.0], [W - 2.0, H - 2.0], [W - 1.0, 5.0]]), H, W),
-                                  [True, False, True, False])
+    np.testing.assert_array_equal(
+        in_border(np.array([[1.0, 1.0], [0.0, 5.0], [W - 2.0, H - 2.0], [W - 1.0, 5.0]]), H, W),
+        [True, False, True, False],
+    )
 
 
 def test_patch_mask_marks_the_samples_read_from_the_replicated_border(rng):
@@ -157,7 +170,7 @@ def test_patch_mask_marks_the_samples_read_from_the_replicated_border(rng):
     zero = _cv_patches(padded, centres + 2 * r, r)
     for k, (cx, cy) in enumerate(centres):
         xs, ys = cx + np.arange(-h, h + 1), cy + np.arange(-h, h + 1)
-        want = ((ys[:, None] >= 0) & (ys[:, None] <= H - 1) & (xs[None] >= 0) & (xs[None] <= W - 1))
+        want = (ys[:, None] >= 0) & (ys[:, None] <= H - 1) & (xs[None] >= 0) & (xs[None] <= W - 1)
         np.testing.assert_array_equal(m[k] == 1, want)
         np.testing.assert_allclose(ref[k][want], zero[k][want], atol=1e-5)
         assert np.all(np.abs(ref[k][~want] - zero[k][~want]) > 0) or want.all()

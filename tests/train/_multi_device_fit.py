@@ -55,8 +55,15 @@ _loop.shard_batch = _recording_shard_batch
 flow_training.fit = refiner_training.fit = _recording_fit
 
 TINY_FLOW = CoarseFlowConfig(
-    feature_dim=16, encoder_channels=(8, 16), context_channels=(8, 16), hidden_dim=16, context_dim=16,
-    motion_dim=16, head_dim=16, iterations=2, dw_kernel=3,
+    feature_dim=16,
+    encoder_channels=(8, 16),
+    context_channels=(8, 16),
+    hidden_dim=16,
+    context_dim=16,
+    motion_dim=16,
+    head_dim=16,
+    iterations=2,
+    dw_kernel=3,
 )
 
 
@@ -91,15 +98,25 @@ def main(root: Path) -> None:
     for n in (1, jax.device_count()):
         loop = LoopConfig(num_devices=n, progress=False, checkpoint_every=steps)
         flow = FlowTrainConfig(
-            data=data, workdir=root / f"flow_{n}", model=TINY_FLOW, batch_size=4,
+            data=data,
+            workdir=root / f"flow_{n}",
+            model=TINY_FLOW,
+            batch_size=4,
             augment=dataclasses.replace(FlowTrainConfig().augment, crop_size=(64, 96)),
-            optim=optim, loop=loop,
+            optim=optim,
+            loop=loop,
         )
         out[f"flow_{n}"] = summary(train_flow(flow), flow.workdir)
         ref = RefinerTrainConfig(
-            data=data, workdir=root / f"refiner_{n}", seq_len=8, tracks_per_sequence=8, sequences_per_step=4,
-            min_parallax_deg=0.3, median_sequences=0,  # the median-scale pass is not what is compared
-            optim=optim, loop=loop,
+            data=data,
+            workdir=root / f"refiner_{n}",
+            seq_len=8,
+            tracks_per_sequence=8,
+            sequences_per_step=4,
+            min_parallax_deg=0.3,
+            median_sequences=0,  # the median-scale pass is not what is compared
+            optim=optim,
+            loop=loop,
         )
         out[f"refiner_{n}"] = summary(train_refiner(ref, flow_fn=zero_flow, flow_id="zero"), ref.workdir)
     print("RESULT " + json.dumps(out))

@@ -19,10 +19,25 @@ from kltnet_jax.train import LoopConfig, OptimConfig, fit  # noqa: E402
 from tests.train.conftest import TinyProblem  # noqa: E402
 
 tp = TinyProblem()
-res = fit(tp.loss_fn, tp.init_params(), tp.batch_fn, Path(sys.argv[1]),
-          optim=OptimConfig(total_steps=6, lr=3e-2, warmup_steps=0), loop=LoopConfig(seed=7, progress=False, checkpoint_every=3))
+res = fit(
+    tp.loss_fn,
+    tp.init_params(),
+    tp.batch_fn,
+    Path(sys.argv[1]),
+    optim=OptimConfig(total_steps=6, lr=3e-2, warmup_steps=0),
+    loop=LoopConfig(seed=7, progress=False, checkpoint_every=3),
+)
 leaves = [jax.experimental.multihost_utils.process_allgather(x, tiled=True) for x in jax.tree.leaves(res.params)]
-print("RESULT " + json.dumps({
-    "process": jax.process_index(), "processes": jax.process_count(), "devices": jax.device_count(),
-    "num_compiles": res.num_compiles, "params": [x.ravel().tolist() for x in leaves],
-}), flush=True)
+print(
+    "RESULT "
+    + json.dumps(
+        {
+            "process": jax.process_index(),
+            "processes": jax.process_count(),
+            "devices": jax.device_count(),
+            "num_compiles": res.num_compiles,
+            "params": [x.ravel().tolist() for x in leaves],
+        }
+    ),
+    flush=True,
+)

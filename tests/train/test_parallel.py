@@ -27,17 +27,25 @@ REPO = Path(__file__).resolve().parents[2]
 @pytest.fixture(scope="module")
 def multi_device_runs(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("multi_device")
-    env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
-               PYTHONPATH=str(REPO))
+    env = dict(
+        os.environ,
+        XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4",
+        JAX_PLATFORMS="cpu",
+        PYTHONPATH=str(REPO),
+    )
     # subprocess.run kills the child on its timeout and on any exception while waiting (an
     # interrupt, pytest-timeout's), before re-raising.
     proc = subprocess.run(
         [sys.executable, str(Path(__file__).with_name("_multi_device_fit.py")), str(root)],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=800,
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=800,
     )
     assert proc.returncode == 0, proc.stderr[-4000:]
     line = next(l for l in proc.stdout.splitlines() if l.startswith("RESULT "))
-    return json.loads(line[len("RESULT "):])
+    return json.loads(line[len("RESULT ") :])
 
 
 @pytest.mark.parametrize("stage", ["flow", "refiner"])
@@ -128,16 +136,28 @@ def test_two_processes_match_one_device(tiny, tmp_path):
     procs, logs = [], []
     try:
         for pid in range(2):
-            env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu",
-                       PYTHONPATH=str(REPO), JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2",
-                       JAX_PROCESS_ID=str(pid))
+            env = dict(
+                os.environ,
+                XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2",
+                JAX_PLATFORMS="cpu",
+                PYTHONPATH=str(REPO),
+                JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
+                JAX_NUM_PROCESSES="2",
+                JAX_PROCESS_ID=str(pid),
+            )
             # Output to files, not pipes: the processes are polled together below, and a pipe
             # nobody reads can fill up and stall its writer.
             logs.append((open(tmp_path / f"p{pid}.out", "w+"), open(tmp_path / f"p{pid}.err", "w+")))
-            procs.append(subprocess.Popen(
-                [sys.executable, str(Path(__file__).with_name("_multi_process_fit.py")), str(tmp_path / "multi")],
-                cwd=REPO, env=env, stdout=logs[-1][0], stderr=logs[-1][1], text=True,
-            ))
+            procs.append(
+                subprocess.Popen(
+                    [sys.executable, str(Path(__file__).with_name("_multi_process_fit.py")), str(tmp_path / "multi")],
+                    cwd=REPO,
+                    env=env,
+                    stdout=logs[-1][0],
+                    stderr=logs[-1][1],
+                    text=True,
+                )
+            )
         # Until both have exited or one has failed (its peer would then wait on the coordinator
         # for minutes), at most `timeout_s`.
         timeout_s = 600
@@ -159,13 +179,18 @@ def test_two_processes_match_one_device(tiny, tmp_path):
     for pid, p in enumerate(procs):
         out, err = ((tmp_path / f"p{pid}.{ext}").read_text() for ext in ("out", "err"))
         assert p.returncode == 0, f"process {pid} exited with {p.returncode}:\n{err[-4000:]}"
-        outs.append(json.loads(next(l for l in out.splitlines() if l.startswith("RESULT "))[len("RESULT "):]))
+        outs.append(json.loads(next(l for l in out.splitlines() if l.startswith("RESULT "))[len("RESULT ") :]))
     assert sorted(o["process"] for o in outs) == [0, 1]
     assert all(o["processes"] == 2 and o["devices"] == 4 and o["num_compiles"] == 1 for o in outs)
 
-    ref = fit(tiny.loss_fn, tiny.init_params(), tiny.batch_fn, tmp_path / "single",
-              optim=OptimConfig(total_steps=6, lr=3e-2, warmup_steps=0),
-              loop=LoopConfig(seed=7, progress=False, checkpoint_every=3, num_devices=1))
+    ref = fit(
+        tiny.loss_fn,
+        tiny.init_params(),
+        tiny.batch_fn,
+        tmp_path / "single",
+        optim=OptimConfig(total_steps=6, lr=3e-2, warmup_steps=0),
+        loop=LoopConfig(seed=7, progress=False, checkpoint_every=3, num_devices=1),
+    )
     multi, single = read_metrics(tmp_path / "multi"), read_metrics(tmp_path / "single")
     assert [m["step"] for m in multi] == list(range(1, 7))  # process 1 wrote nothing
     for a, b in zip(multi, single):

@@ -20,8 +20,15 @@ from kltnet_jax.train.refiner import RefinerTrainConfig, SequenceSource
 from kltnet_jax.train.refiner import make_loss_fn as refiner_loss_fn
 
 TINY_FLOW = CoarseFlowConfig(
-    feature_dim=16, encoder_channels=(8, 16), context_channels=(8, 16), hidden_dim=16, context_dim=16,
-    motion_dim=16, head_dim=16, iterations=2, dw_kernel=3,
+    feature_dim=16,
+    encoder_channels=(8, 16),
+    context_channels=(8, 16),
+    hidden_dim=16,
+    context_dim=16,
+    motion_dim=16,
+    head_dim=16,
+    iterations=2,
+    dw_kernel=3,
 )
 
 
@@ -80,8 +87,15 @@ def test_refiner_trains_in_bfloat16(dataset, tmp_path):
 
     results = {}
     for dtype in ("float32", "bfloat16"):
-        cfg = RefinerTrainConfig(data=dataset, workdir=tmp_path / dtype, seq_len=8, tracks_per_sequence=16,
-                                 sequences_per_step=2, min_parallax_deg=0.3, compute_dtype=dtype)
+        cfg = RefinerTrainConfig(
+            data=dataset,
+            workdir=tmp_path / dtype,
+            seq_len=8,
+            tracks_per_sequence=16,
+            sequences_per_step=2,
+            min_parallax_deg=0.3,
+            compute_dtype=dtype,
+        )
         src = SequenceSource(cfg, zero_flow, "zero")
         batch = jax.tree.map(jnp.asarray, src.batch(0))
         model, params = init_refiner(jax.random.key(0), cfg.model_config)
@@ -103,8 +117,13 @@ def test_refiner_trains_in_bfloat16(dataset, tmp_path):
 def test_flow_trains_in_bfloat16(dataset):
     results = {}
     for dtype in ("float32", "bfloat16"):
-        cfg = FlowTrainConfig(data=dataset, model=TINY_FLOW, batch_size=2, compute_dtype=dtype,
-                              augment=dataclasses.replace(FlowTrainConfig().augment, crop_size=(64, 96)))
+        cfg = FlowTrainConfig(
+            data=dataset,
+            model=TINY_FLOW,
+            batch_size=2,
+            compute_dtype=dtype,
+            augment=dataclasses.replace(FlowTrainConfig().augment, crop_size=(64, 96)),
+        )
         batch = jax.tree.map(jnp.asarray, PairSource(cfg).batch(0))
         model, params = init_coarse_flow(jax.random.key(0), TINY_FLOW, (64, 96))
         losses, step = _overfit(flow_loss_fn(model, cfg), params, batch, STEPS, 3e-3)
@@ -130,10 +149,16 @@ def test_flow_fine_tuning_starts_from_the_given_export(dataset, tmp_path):
     _, params = init_coarse_flow(jax.random.key(7), TINY_FLOW, (64, 96))
     start = tmp_path / "start.msgpack"
     save_params(start, params, {"kind": "coarse_flow"})
-    cfg = FlowTrainConfig(data=dataset, workdir=tmp_path / "ft", model=TINY_FLOW, batch_size=2, init_weights=start,
-                          augment=dataclasses.replace(FlowTrainConfig().augment, crop_size=(64, 96)),
-                          optim=OptimConfig(total_steps=1, warmup_steps=0, lr=0.0),
-                          loop=LoopConfig(checkpoint_every=1, progress=False))
+    cfg = FlowTrainConfig(
+        data=dataset,
+        workdir=tmp_path / "ft",
+        model=TINY_FLOW,
+        batch_size=2,
+        init_weights=start,
+        augment=dataclasses.replace(FlowTrainConfig().augment, crop_size=(64, 96)),
+        optim=OptimConfig(total_steps=1, warmup_steps=0, lr=0.0),
+        loop=LoopConfig(checkpoint_every=1, progress=False),
+    )
     train_flow(cfg)
     out = load_exported_params(tmp_path / "ft" / "coarse_flow.msgpack")
     for x, y in zip(jax.tree.leaves(load_exported_params(start)), jax.tree.leaves(out)):

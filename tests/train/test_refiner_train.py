@@ -16,7 +16,6 @@ from kltnet_jax.models import init_refiner
 from kltnet_jax.train import LoopConfig, OptimConfig, read_metrics, read_params_metadata
 from kltnet_jax.train.refiner import RefinerTrainConfig, SequenceSource, make_loss_fn, train_refiner
 
-
 # One xdist worker for the module: its module fixtures (the dataset, the probed training run)
 # run once per worker that uses them.
 pytestmark = pytest.mark.xdist_group("refiner_train")
@@ -35,9 +34,15 @@ def dataset(tmp_path_factory) -> Path:
 
 def _cfg(dataset, workdir, **kw):
     base = RefinerTrainConfig(
-        data=dataset, workdir=workdir, seq_len=8, tracks_per_sequence=16, sequences_per_step=2,
-        min_parallax_deg=0.3, median_sequences=2,
-        optim=OptimConfig(total_steps=2, warmup_steps=1), loop=LoopConfig(checkpoint_every=1, progress=False),
+        data=dataset,
+        workdir=workdir,
+        seq_len=8,
+        tracks_per_sequence=16,
+        sequences_per_step=2,
+        min_parallax_deg=0.3,
+        median_sequences=2,
+        optim=OptimConfig(total_steps=2, warmup_steps=1),
+        loop=LoopConfig(checkpoint_every=1, progress=False),
     )
     return dataclasses.replace(base, **kw)
 
@@ -64,9 +69,13 @@ def probed_run(dataset, tmp_path_factory):
     from kltnet_jax.eval.probes import load_probe_sequences, training_probe
 
     seqs = load_probe_sequences(dataset, zero_flow, sequences=2, frames=8)
-    cfg = _cfg(dataset, tmp_path_factory.mktemp("probed") / "tri_aniso", strategy="tri_aniso",
-               optim=OptimConfig(total_steps=4, warmup_steps=1, lr=3e-3),
-               loop=LoopConfig(checkpoint_every=2, log_every=1, eval_every=2, progress=False))
+    cfg = _cfg(
+        dataset,
+        tmp_path_factory.mktemp("probed") / "tri_aniso",
+        strategy="tri_aniso",
+        optim=OptimConfig(total_steps=4, warmup_steps=1, lr=3e-3),
+        loop=LoopConfig(checkpoint_every=2, log_every=1, eval_every=2, progress=False),
+    )
     res = train_refiner(cfg, flow_fn=zero_flow, flow_id="zero", eval_fn_for=lambda m: training_probe(m, seqs))
     return cfg, res
 
@@ -100,7 +109,10 @@ def test_training_probe_is_logged_every_eval_step(probed_run):
     ev = [ln for ln in read_metrics(cfg.workdir) if "eval/one_step_refined" in ln]
     assert [ln["step"] for ln in ev] == [2, 4]
     for ln in ev:
-        assert all(np.isfinite(ln[f"eval/{k}"]) for k in ("identical_median", "identical_std", "one_step_coarse", "one_step_klt"))
+        assert all(
+            np.isfinite(ln[f"eval/{k}"])
+            for k in ("identical_median", "identical_std", "one_step_coarse", "one_step_klt")
+        )
     assert ev[0]["eval/one_step_coarse"] == ev[1]["eval/one_step_coarse"]
     assert ev[0]["eval/one_step_refined"] != ev[1]["eval/one_step_refined"]
     assert ev[1]["eval/identical_median"] > 0
@@ -166,8 +178,10 @@ def test_export_checkpoint_writes_any_saved_step_as_weights(probed_run, tmp_path
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     early = export_checkpoint(cfg.workdir, tmp_path / "early.msgpack", step=2, flow_fn=zero_flow, flow_id="zero")
     assert read_params_metadata(early)["steps"] == 2
-    assert any(not np.array_equal(np.asarray(a), np.asarray(b))
-               for a, b in zip(jax.tree.leaves(load_exported_params(early)), jax.tree.leaves(final)))
+    assert any(
+        not np.array_equal(np.asarray(a), np.asarray(b))
+        for a, b in zip(jax.tree.leaves(load_exported_params(early)), jax.tree.leaves(final))
+    )
     with pytest.raises(ValueError, match=r"no checkpoint at step 3 \(on disk: \[2, 4\]\)"):
         export_checkpoint(cfg.workdir, tmp_path / "x.msgpack", step=3, flow_fn=zero_flow, flow_id="zero")
     with pytest.raises(FileNotFoundError, match="no config.json"):

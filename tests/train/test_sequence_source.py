@@ -16,16 +16,23 @@ def _zero_flow(a, b):
 def test_gray_cache_round_trip_and_torn_file(tmp_path):
     data = tmp_path / "data"
     dg.write_dataset(data, dg.preset("debug", sequences=2, frames=8), "debug")
-    cfg = RefinerTrainConfig(data=data, workdir=tmp_path / "run", seq_len=6, tracks_per_sequence=8,
-                             sequences_per_step=2, min_parallax_deg=0.3)
+    cfg = RefinerTrainConfig(
+        data=data,
+        workdir=tmp_path / "run",
+        seq_len=6,
+        tracks_per_sequence=8,
+        sequences_per_step=2,
+        min_parallax_deg=0.3,
+    )
     first = SequenceSource(cfg, _zero_flow, "zero")
     ref = first.batch(3)
     cached = sorted((cfg.workdir / "gray_cache").glob("*.npy"))
     assert len(cached) == len({first.ds.names[i] for i in first.indices})
     ds = dg.Dataset(data)
     rgb, K, T = ds.frames(first.indices[0])
-    np.testing.assert_array_equal(np.load(cfg.workdir / "gray_cache" / f"{ds.names[first.indices[0]]}_6.npy"),
-                                  to_gray(rgb[:6]))
+    np.testing.assert_array_equal(
+        np.load(cfg.workdir / "gray_cache" / f"{ds.names[first.indices[0]]}_6.npy"), to_gray(rgb[:6])
+    )
     np.testing.assert_array_equal(ds.calibration(first.indices[0])[0], K)
     np.testing.assert_array_equal(ds.calibration(first.indices[0])[1], T)
 

@@ -259,7 +259,6 @@ def test_resume_accepts_fields_added_with_their_defaults(tiny, optim, loop, tmp_
     assert json.loads(path.read_text())["experiment"]["inner"]["readout"] == "paper"  # rewritten in full
 
 
-
 @dataclasses.dataclass(frozen=True)
 class _Located:
     workdir: str
@@ -283,6 +282,7 @@ def test_resume_from_a_moved_workdir(tiny, optim, loop, tmp_path):
     assert res.resumed_from == 4 and res.steps_run == 0 and int(res.state.step) == 4
     assert json.loads((moved / "config.json").read_text())["experiment"]["workdir"] == str(moved)
 
+
 def test_schedule_shapes():
     for decay in ("cosine", "linear"):
         cfg = OptimConfig(total_steps=100, lr=1.0, warmup_steps=10, decay=decay, final_lr_factor=0.1)
@@ -298,14 +298,24 @@ def test_schedule_shapes():
 
 def test_configs_make_a_flat_command_line():
     """Stage configs embed these; tyro must turn them into plain flags (no subcommands)."""
+
     @dataclasses.dataclass(frozen=True)
     class StageConfig:
         optim: OptimConfig = OptimConfig(total_steps=100)
         loop: LoopConfig = LoopConfig()
         augment: AugmentConfig = AugmentConfig(crop_size=(64, 96), flow_stride=4)
 
-    argv = ["--optim.lr", "1e-3", "--optim.clip-norm", "None", "--loop.no-progress",
-            "--augment.crop-size", "32", "48", "--augment.photometric.no-enabled"]
+    argv = [
+        "--optim.lr",
+        "1e-3",
+        "--optim.clip-norm",
+        "None",
+        "--loop.no-progress",
+        "--augment.crop-size",
+        "32",
+        "48",
+        "--augment.photometric.no-enabled",
+    ]
     cfg = tyro.cli(StageConfig, args=argv)
     assert cfg.optim.lr == 1e-3 and cfg.optim.clip_norm is None and not cfg.loop.progress
     assert cfg.augment.crop_size == (32, 48) and not cfg.augment.photometric.enabled
@@ -328,7 +338,6 @@ def test_prefetch_changes_nothing_and_keeps_errors_in_order(tiny, optim, loop, t
     with pytest.raises(OSError, match="bad file"):
         _run(tiny, tmp_path / "fail", optim, dataclasses.replace(loop, prefetch=3), batch_fn=failing)
     assert [r["step"] for r in read_metrics(tmp_path / "fail")] == [1, 2, 3, 4, 5]
-
 
 
 def test_rank_promotion_guard_reaches_the_prefetch_thread():

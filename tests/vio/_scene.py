@@ -57,10 +57,16 @@ class Motion:
         """``(R_world_imu, p, v, a_world, gyro_body)`` at time ``t``."""
         r, w = self.radius, self.omega
         p = np.array([r * np.cos(w * t), r * np.sin(w * t), self.z0 + self.z_amp * np.sin(self.z_freq * t)])
-        v = np.array([-r * w * np.sin(w * t), r * w * np.cos(w * t),
-                      self.z_amp * self.z_freq * np.cos(self.z_freq * t)])
-        a = np.array([-r * w * w * np.cos(w * t), -r * w * w * np.sin(w * t),
-                      -self.z_amp * self.z_freq**2 * np.sin(self.z_freq * t)])
+        v = np.array(
+            [-r * w * np.sin(w * t), r * w * np.cos(w * t), self.z_amp * self.z_freq * np.cos(self.z_freq * t)]
+        )
+        a = np.array(
+            [
+                -r * w * w * np.cos(w * t),
+                -r * w * w * np.sin(w * t),
+                -self.z_amp * self.z_freq**2 * np.sin(self.z_freq * t),
+            ]
+        )
         psi, dpsi = w * t + np.pi / 2, w
         th = self.pitch_amp * np.sin(self.pitch_freq * t + 0.3)
         dth = self.pitch_amp * self.pitch_freq * np.cos(self.pitch_freq * t + 0.3)
@@ -153,10 +159,26 @@ def make_scene(
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = np.einsum("ij,fmj->fmi", K[:2, :2], Xc[..., :2] / z[..., None]) + K[:2, 2]
     margin = 5.0
-    visible = (z > 0.5) & (uv[..., 0] > margin) & (uv[..., 0] < W_img - 1 - margin) \
-        & (uv[..., 1] > margin) & (uv[..., 1] < H_img - 1 - margin)
+    visible = (
+        (z > 0.5)
+        & (uv[..., 0] > margin)
+        & (uv[..., 0] < W_img - 1 - margin)
+        & (uv[..., 1] > margin)
+        & (uv[..., 1] < H_img - 1 - margin)
+    )
     track_ids = segment_track_ids(visible)
     init = VioState(0.0, T_wi[0], vel[0])
     # EuRoC's densities; the data themselves are noise-free.
-    return Scene(frame_t, T_wi, vel, imu, Calibration(K, T_imu_cam), ImuNoise(), init, points,
-                 np.where(visible[..., None], uv, 0.0), visible, track_ids)
+    return Scene(
+        frame_t,
+        T_wi,
+        vel,
+        imu,
+        Calibration(K, T_imu_cam),
+        ImuNoise(),
+        init,
+        points,
+        np.where(visible[..., None], uv, 0.0),
+        visible,
+        track_ids,
+    )

@@ -19,8 +19,13 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
 
 import numpy as np  # noqa: E402
 
-from kltnet_jax.vio import ImuData, VioConfig, ate, run_vio  # noqa: E402
-from kltnet_jax.vio import _backend  # noqa: E402
+from kltnet_jax.vio import (  # noqa: E402
+    ImuData,
+    VioConfig,
+    _backend,  # noqa: E402
+    ate,
+    run_vio,
+)
 from tests.vio._scene import make_scene  # noqa: E402
 
 

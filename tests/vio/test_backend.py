@@ -14,8 +14,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from kltnet_jax.vio import Calibration, VioConfig, VioState, ate, run_vio
-from kltnet_jax.vio import _backend
+from kltnet_jax.vio import Calibration, VioConfig, VioState, _backend, ate, run_vio
 from kltnet_jax.vio._imu import integrate, preintegration_params
 from tests.vio._scene import rot_x
 
@@ -55,8 +54,9 @@ def test_perfect_data_recovers_ground_truth(scene, perfect_run):
 
 def test_incremental_smoother_agrees(scene, perfect_run):
     """iSAM2's fixed-lag smoother reaches the same estimate on exact data (< 0.1 mm apart)."""
-    res = run_vio(scene.observations(), scene.imu, scene.calib, scene.noise, scene.init,
-                  VioConfig(smoother="incremental"))
+    res = run_vio(
+        scene.observations(), scene.imu, scene.calib, scene.noise, scene.init, VioConfig(smoother="incremental")
+    )
     assert _ate(res, scene, "none") < 1e-4
     assert np.abs(res.T_world_imu[:, :3, 3] - perfect_run.T_world_imu[:, :3, 3]).max() < 1e-4
 
@@ -146,8 +146,9 @@ def test_projection_factor_uses_W_as_information_and_the_extrinsic(scene):
     np.testing.assert_allclose(f.unwhitenedError(values), -e, atol=1e-9)
     assert f.error(values) == pytest.approx(0.5 * e @ W @ e, rel=1e-9)
     for k, quadratic in ((1e-3, True), (1e3, False)):
-        cauchy = _backend._Estimator(scene.imu, scene.calib, scene.noise,
-                                     VioConfig(robust_kernel="cauchy", robust_threshold_px=1.5))
+        cauchy = _backend._Estimator(
+            scene.imu, scene.calib, scene.noise, VioConfig(robust_kernel="cauchy", robust_threshold_px=1.5)
+        )
         g = gtsam.NonlinearFactorGraph()
         cauchy._add_projection(g, [], 0, 0, uv_true + k * e, W)
         plain = 0.5 * k**2 * e @ W @ e
@@ -346,14 +347,17 @@ def test_stream_rejects_a_bad_frame_and_keeps_going(scene):
     stream.push(obs[6])
     assert stream.frames == 7
     keep = (scene.imu.t_s <= 1.0) | (scene.imu.t_s > 1.2)
-    gap = VioStream(ImuData(scene.imu.t_s[keep], scene.imu.gyro[keep], scene.imu.accel[keep]),
-                    scene.calib, scene.noise, scene.init)
+    gap = VioStream(
+        ImuData(scene.imu.t_s[keep], scene.imu.gyro[keep], scene.imu.accel[keep]), scene.calib, scene.noise, scene.init
+    )
     for o in obs[:21]:
         gap.push(o)
     with pytest.raises(ValueError, match="frame 21: empty IMU"):
         gap.push(obs[21])
     with pytest.raises(ValueError, match="init_state.t_s"):
-        VioStream(scene.imu, scene.calib, scene.noise, VioState(0.5, scene.init.T_world_imu, scene.init.v_world)).push(obs[0])
+        VioStream(scene.imu, scene.calib, scene.noise, VioState(0.5, scene.init.T_world_imu, scene.init.v_world)).push(
+            obs[0]
+        )
     with pytest.raises(ValueError, match="no frame pushed"):
         VioStream(scene.imu, scene.calib, scene.noise, scene.init).result()
 

@@ -35,8 +35,14 @@ def _still_sequence(seconds: float = 3.0, seed: int = 0):
         uv = K[:2, :2] @ (Xc[:, :2] / Xc[:, 2:]).T + K[:2, 2:3]
         uv = uv.T + rng.normal(0, 0.3, (120, 2))
         frames.append(FrameObservations(float(t), np.arange(120), uv, np.broadcast_to(np.eye(2) / 1.5**2, (120, 2, 2))))
-    return (frames, ImuData(imu_t, gyro, accel), Calibration(K, T_imu_cam), ImuNoise(1.7e-4, 2e-3, 1.9e-5, 3e-3),
-            VioState(0.0, T_world_imu, np.zeros(3)), T_world_imu)
+    return (
+        frames,
+        ImuData(imu_t, gyro, accel),
+        Calibration(K, T_imu_cam),
+        ImuNoise(1.7e-4, 2e-3, 1.9e-5, 3e-3),
+        VioState(0.0, T_world_imu, np.zeros(3)),
+        T_world_imu,
+    )
 
 
 @pytest.mark.parametrize("seed", [0, 1])

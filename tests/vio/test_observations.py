@@ -76,8 +76,9 @@ def test_triangulate_tracks_exact_and_cheirality():
     W = np.broadcast_to(np.eye(2), (2, 4, 2, 2))
     mask = np.ones((2, 4), bool)
     mask[1, 3] = False
-    res = triangulate_tracks(uv, W, np.broadcast_to(T_cw, (2, 4, 4, 4)), mask, K,
-                             iterations=2, damping=0.1, min_depth=0.1, max_depth=100.0)
+    res = triangulate_tracks(
+        uv, W, np.broadcast_to(T_cw, (2, 4, 4, 4)), mask, K, iterations=2, damping=0.1, min_depth=0.1, max_depth=100.0
+    )
     assert res.ok.all()
     np.testing.assert_allclose(res.points, points, rtol=1e-4)
     assert np.all(res.reprojection_px[mask] < 1e-2) and np.all(np.isinf(res.reprojection_px[~mask]))
@@ -86,8 +87,9 @@ def test_triangulate_tracks_exact_and_cheirality():
     behind = points * [1.0, 1.0, -1.0]
     Xc = behind[:, None, :] - centres[None]
     uv = np.einsum("ij,bnj->bni", K[:2, :2], Xc[..., :2] / Xc[..., 2:3]) + K[:2, 2]
-    res = triangulate_tracks(uv, W, np.broadcast_to(T_cw, (2, 4, 4, 4)), mask, K,
-                             iterations=2, damping=0.1, min_depth=0.1, max_depth=100.0)
+    res = triangulate_tracks(
+        uv, W, np.broadcast_to(T_cw, (2, 4, 4, 4)), mask, K, iterations=2, damping=0.1, min_depth=0.1, max_depth=100.0
+    )
     assert not res.ok.any()
     assert np.all(np.isinf(res.reprojection_px))
 

@@ -25,10 +25,9 @@ def _pose(R, t):
 def reference():
     """A non-planar 3D path with turning orientation, 10 Hz for 6 s."""
     t = np.arange(60) / 10.0
-    T = np.array([
-        _pose(rot_z(0.4 * s) @ rot_y(0.1 * np.sin(s)), [2 * np.cos(0.5 * s), np.sin(0.7 * s), 0.3 * s])
-        for s in t
-    ])
+    T = np.array(
+        [_pose(rot_z(0.4 * s) @ rot_y(0.1 * np.sin(s)), [2 * np.cos(0.5 * s), np.sin(0.7 * s), 0.3 * s]) for s in t]
+    )
     return t, T
 
 
@@ -97,8 +96,14 @@ def test_association_by_timestamp(reference):
     res = ate(est_t, est, t, T, alignment="se3", max_time_diff_s=0.01)
     assert res.num_poses == 30 and res.rmse_m < 1e-9
     m = trajectory_metrics(est_t, est, t, T)
-    assert set(m) == {"ate_se3_rmse_m", "ate_4dof_rmse_m", "ate_unaligned_rmse_m", "rpe_trans_rmse_m",
-                      "num_poses", "path_length_m"}
+    assert set(m) == {
+        "ate_se3_rmse_m",
+        "ate_4dof_rmse_m",
+        "ate_unaligned_rmse_m",
+        "rpe_trans_rmse_m",
+        "num_poses",
+        "path_length_m",
+    }
     assert m["ate_4dof_rmse_m"] < 1e-9 and m["ate_unaligned_rmse_m"] > 0.1 and m["num_poses"] == 30
 
 

@@ -49,8 +49,16 @@ def test_full_recording_round_trip(tmp_path, rng):
     """Every layer of the layout (module docstring) is in the file, frame by frame."""
     frames, tracks, gt, gt_visible, T_world_cam, points = _inputs(rng)
     path = viz_rec.write_recording(
-        tmp_path / "rec" / "seq.rrd", frames, tracks, gt=gt, gt_visible=gt_visible, K=K,
-        T_world_cam=T_world_cam, points_world=points, name="kltnet", trail=3,
+        tmp_path / "rec" / "seq.rrd",
+        frames,
+        tracks,
+        gt=gt,
+        gt_visible=gt_visible,
+        K=K,
+        T_world_cam=T_world_cam,
+        points_world=points,
+        name="kltnet",
+        trail=3,
     )
     ents = viz_rec.logged_entities(path)
     expect = {
@@ -104,7 +112,9 @@ def test_minimal_recording_has_only_2d_layers(tmp_path, rng):
     frames, tracks, *_ = _inputs(rng)
     path = viz_rec.write_recording(tmp_path / "min.rrd", frames[..., 0], tracks, name="run")
     assert set(viz_rec.logged_entities(path)) == {
-        "/run/camera/image/rgb", "/run/camera/image/tracks", "/run/camera/image/trails",
+        "/run/camera/image/rgb",
+        "/run/camera/image/tracks",
+        "/run/camera/image/trails",
         "/run/camera/image/weights",
     }
 
@@ -115,14 +125,14 @@ def test_all_tracks_lost_and_jpeg_frames(tmp_path, rng):
     valid = tracks.valid.copy()
     valid[4] = False
     tracks = TrackResult(tracks.tracks, valid, tracks.weights)
-    path = viz_rec.write_recording(
-        tmp_path / "lost.rrd", frames, tracks, gt=gt, gt_visible=gt_visible, jpeg_quality=80
-    )
+    path = viz_rec.write_recording(tmp_path / "lost.rrd", frames, tracks, gt=gt, gt_visible=gt_visible, jpeg_quality=80)
     ents = viz_rec.logged_entities(path)
     assert "EncodedImage:blob" in ents["/kltnet/camera/image/rgb"]
     for entity, column in [
-        ("tracks", "Points2D:positions"), ("trails", "LineStrips2D:strips"),
-        ("weights", "LineStrips2D:strips"), ("errors", "LineStrips2D:strips"),
+        ("tracks", "Points2D:positions"),
+        ("trails", "LineStrips2D:strips"),
+        ("weights", "LineStrips2D:strips"),
+        ("errors", "LineStrips2D:strips"),
     ]:
         rows = _rows(path, f"/kltnet/camera/image/{entity}", column)
         assert rows[4] == [] and len(rows[3]) > 0, entity

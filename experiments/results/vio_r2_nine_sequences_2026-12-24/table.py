@@ -35,9 +35,14 @@ print("| row | mean cm | median cm | worst cm | mean on vio / vio_fast / vio_low
 print("|---|---:|---:|---:|---|")
 for r in ROWS:
     v = [table[s][r] for s in seqs]
-    by = [statistics.mean(table[s][r] for s in seqs if s.split("3_")[0] == p) for p in ("vio", "vio_fast", "vio_lowtex")]
-    print(f"| {r} | {statistics.mean(v):.2f} | {statistics.median(v):.2f} | {max(v):.2f} | "
-          + " / ".join(f"{x:.2f}" for x in by) + " |")
+    by = [
+        statistics.mean(table[s][r] for s in seqs if s.split("3_")[0] == p) for p in ("vio", "vio_fast", "vio_lowtex")
+    ]
+    print(
+        f"| {r} | {statistics.mean(v):.2f} | {statistics.median(v):.2f} | {max(v):.2f} | "
+        + " / ".join(f"{x:.2f}" for x in by)
+        + " |"
+    )
 print()
 for a, b in (("R6mix-lk", "R2mix-lk"), ("R6mix-lkH", "R2mix-lkH")):
     wins = sum(table[s][a] < table[s][b] for s in seqs)

@@ -34,8 +34,12 @@ def gftt_corners(gray: UInt8[np.ndarray, "H W"], cfg: CornerConfig = CornerConfi
     m = cfg.margin
     mask[m : H - m, m : W - m] = 1
     pts = cv2.goodFeaturesToTrack(
-        np.ascontiguousarray(gray), maxCorners=cfg.max_corners, qualityLevel=cfg.quality,
-        minDistance=cfg.min_distance, mask=mask, blockSize=cfg.block_size,
+        np.ascontiguousarray(gray),
+        maxCorners=cfg.max_corners,
+        qualityLevel=cfg.quality,
+        minDistance=cfg.min_distance,
+        mask=mask,
+        blockSize=cfg.block_size,
     )
     return np.zeros((0, 2), np.float32) if pts is None else pts.reshape(-1, 2).astype(np.float32)
 
@@ -53,8 +57,16 @@ def farneback_flow(
 ) -> Float[np.ndarray, "H W 2"]:
     """OpenCV Farneback flow from ``gray0`` to ``gray1``, full-resolution pixels."""
     return cv2.calcOpticalFlowFarneback(
-        np.ascontiguousarray(gray0), np.ascontiguousarray(gray1), None,
-        cfg.pyr_scale, cfg.levels, cfg.winsize, cfg.iterations, cfg.poly_n, cfg.poly_sigma, 0,
+        np.ascontiguousarray(gray0),
+        np.ascontiguousarray(gray1),
+        None,
+        cfg.pyr_scale,
+        cfg.levels,
+        cfg.winsize,
+        cfg.iterations,
+        cfg.poly_n,
+        cfg.poly_sigma,
+        0,
     )
 
 

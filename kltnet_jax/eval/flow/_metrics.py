@@ -20,7 +20,9 @@ def endpoint_errors(
 
 
 def grid_endpoint_errors(
-    flow: Float[np.ndarray, "h w 2"], flow_gt: Float[np.ndarray, "h w 2"], valid: Bool[np.ndarray, "h w"],
+    flow: Float[np.ndarray, "h w 2"],
+    flow_gt: Float[np.ndarray, "h w 2"],
+    valid: Bool[np.ndarray, "h w"],
     scale: int,
 ) -> Float[np.ndarray, " N"]:
     """End-point errors of flows on a 1/``scale`` grid (in 1/``scale`` pixels), reported in
@@ -36,7 +38,9 @@ def corners_with_valid_gt(valid: Bool[np.ndarray, "H W"], corners: Float[np.ndar
 
 
 def corner_errors(
-    flow: Float[np.ndarray, "H W 2"], flow_gt: Float[np.ndarray, "H W 2"], valid: Bool[np.ndarray, "H W"],
+    flow: Float[np.ndarray, "H W 2"],
+    flow_gt: Float[np.ndarray, "H W 2"],
+    valid: Bool[np.ndarray, "H W"],
     corners: Float[np.ndarray, "P 2"],
 ) -> Float[np.ndarray, " Q"]:
     """EPE at the corners whose GT is valid, in corner order (corners sit at pixel centres, so

@@ -33,7 +33,9 @@ def load_flow_predictor(weights: Path | None) -> tuple[Any, dict[str, Any]]:
         raise FileNotFoundError(f"{run} is a directory but has no config.json: not a train-flow run directory")
     model_cfg = json.loads(cfg_path.read_text())["experiment"]["model"]
     fields = {f.name for f in dataclasses.fields(CoarseFlowConfig)}
-    config = CoarseFlowConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in model_cfg.items() if k in fields})
+    config = CoarseFlowConfig(
+        **{k: tuple(v) if isinstance(v, list) else v for k, v in model_cfg.items() if k in fields}
+    )
     # Pin the step so that the description names the checkpoint actually loaded while training
     # may be writing newer ones.
     with RunCheckpoints(run, read_only=True) as ckpts:

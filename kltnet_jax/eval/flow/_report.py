@@ -26,7 +26,9 @@ def _columns(grid: int) -> list[tuple[str, str]]:
 
 def _labels(grid: int) -> dict[str, str]:
     return {
-        "kltnet": "CoarseFlowNet", "dis": "OpenCV DIS", "farneback": "Farneback",
+        "kltnet": "CoarseFlowNet",
+        "dis": "OpenCV DIS",
+        "farneback": "Farneback",
         "gt_quarter": f"GT block means at 1/{grid} res., upsampled",
     }
 
@@ -64,8 +66,7 @@ def format_markdown(result: dict[str, Any]) -> str:
             f"{r['corners']} corners, GT flow mean {r['mean_gt_flow']:.2f} px (= EPE of zero flow), "
             f"largest {r['max_gt_flow']:.1f} px"
         )
-    lines += ["", "| data | method | " + " | ".join(c[1] for c in columns) + " |",
-              "|---|---|" + "---:|" * len(columns)]
+    lines += ["", "| data | method | " + " | ".join(c[1] for c in columns) + " |", "|---|---|" + "---:|" * len(columns)]
     for key, _, label in _DATA:
         if key not in result:
             continue

@@ -47,7 +47,6 @@ import numpy as np
 
 from kltnet_jax.io import config_differences, field_defaults, jsonable
 from kltnet_jax.vio import VioConfig
-from kltnet_jax.vio_cmd import VioArgs, run_vio_command
 
 ROWS: dict[str, dict] = {
     "KLT": dict(tracker="klt"),
@@ -68,13 +67,14 @@ ROWS: dict[str, dict] = {
     "N50": dict(refiner="refiner", max_features=50),
     "N25": dict(refiner="refiner", max_features=25),
 }
-"""Row name -> ``VioArgs`` overrides."""
+"""Row name -> front end and observation settings (the options of ``kltnet vio``: ``tracker``,
+``refiner``, ``max_features``, ``min_distance``, ``sigma_px``)."""
 RUNNER_ROWS = ("R3", "R4", "R5", "P-two")
 """Rows whose weights come from a runner directory (``--runner-out``)."""
 
 
 def runner_rows(runner_out: Path, train_data: Path) -> dict[str, dict]:
-    """``VioArgs`` overrides for :data:`RUNNER_ROWS`: the refiner each trained in ``runner_out``;
+    """Row settings for :data:`RUNNER_ROWS`: the refiner each trained in ``runner_out``;
     raises ``FileNotFoundError`` naming the row whose training has not finished there."""
     from experiments import configs
     from experiments.run import training_dir
@@ -95,7 +95,7 @@ def runner_rows(runner_out: Path, train_data: Path) -> dict[str, dict]:
 
 
 def runner_weight_files(folder: Path) -> dict[str, dict]:
-    """``VioArgs`` overrides for :data:`RUNNER_ROWS` from exported refiners ``folder/<row>.msgpack``
+    """Row settings for :data:`RUNNER_ROWS` from exported refiners ``folder/<row>.msgpack``
     (each with its JSON sidecar); raises ``FileNotFoundError`` naming the first row without them."""
     from kltnet_jax.io import metadata_path
 
@@ -136,12 +136,36 @@ def run_row(
             stored, jsonable(vio), field_defaults(vio)
         ):
             return m
-    m = run_vio_command(
-        VioArgs(
-            sequence=seq, out=out, imu_noise_seeds=seeds, vio=vio, **(ROWS[row] if overrides is None else overrides)
-        )
-    )
+    m = _run(seq, out, seeds, vio, ROWS[row] if overrides is None else overrides)
     return m if seeds else _one_run_summary(m)
+
+
+ROW_DEFAULTS = {"tracker": "kltnet", "refiner": "refiner", "max_features": 150, "min_distance": 30, "sigma_px": 1.5}
+"""The settings a row does not override (``kltnet vio``'s defaults)."""
+
+
+def _run(seq: Path, out: Path, seeds: tuple[int, ...], vio_config: VioConfig, settings: dict) -> dict:
+    """One row on one sequence through the library (``kltnet_jax.vio.run_sequence``); writes what
+    ``kltnet vio`` writes into ``out`` and returns its metrics."""
+    from data_gen import resimulate_imu
+    from data_gen.euroc import read_euroc
+    from kltnet_jax import vio
+    from kltnet_jax.frontends import make_frontend
+
+    unknown = set(settings) - set(ROW_DEFAULTS)
+    if unknown:
+        raise ValueError(f"unknown row settings {sorted(unknown)}; known: {sorted(ROW_DEFAULTS)}")
+    o = {**ROW_DEFAULTS, **settings}
+    sequence = read_euroc(seq)
+    imus = None
+    if seeds:
+        imus = [vio.ImuInput.from_simulation(resimulate_imu(seq, k), k) for k in seeds]
+    frontend = make_frontend(o["tracker"], o["refiner"], o["max_features"], o["min_distance"])
+    config = vio.SequenceRunConfig(vio=vio_config, sigma_px=o["sigma_px"], frontend_weights=o["tracker"] != "klt")
+    label = "klt" if o["tracker"] == "klt" else f"kltnet:{o['refiner']}"
+    run = vio.run_sequence(sequence, frontend, config, imus=imus, label=label)
+    args = {"sequence": str(seq), "imu_noise_seeds": list(seeds), **o, "vio": jsonable(vio_config)}
+    return vio.write_sequence_run(out, sequence, run, {"sequence": str(seq), "args": args}, title=Path(seq).name)
 
 
 def real_imu(seq: Path) -> bool:
@@ -155,7 +179,7 @@ def real_imu(seq: Path) -> bool:
 
 def _one_run_summary(m: dict) -> dict:
     """A single run's metrics in the shape of a seeds summary (the recorded IMU; spread 0)."""
-    from kltnet_jax.vio_cmd import _SUMMARISED
+    from kltnet_jax.vio import SUMMARISED as _SUMMARISED
 
     stats = {
         f"{part}/{key}": {

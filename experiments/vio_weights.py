@@ -19,8 +19,8 @@ import numpy as np
 import data_gen as dg
 from data_gen.euroc import read_euroc
 from data_gen.euroc_write import write_euroc_sequence
+from kltnet_jax import vio
 from kltnet_jax.tracker import TrackerOutput
-from kltnet_jax.vio_cmd import VioArgs, run_vio_command
 
 
 class NoisyGroundTruth:
@@ -74,9 +74,9 @@ def main(argv=None) -> int:
         for name, weighted in (("W = Sigma^-1", True), ("W = I (same trace)", False)):
             fe = NoisyGroundTruth(seq, s, a.major, a.minor, weighted)
             # sigma_px = 1: W is already the pixel information.
-            m = run_vio_command(
-                VioArgs(sequence=seq, out=a.out / f"{'w' if weighted else 'i'}_{s}", sigma_px=1.0), frontend=fe
-            )
+            sequence = read_euroc(seq)
+            run = vio.run_sequence(sequence, fe, vio.SequenceRunConfig(sigma_px=1.0), label=name)
+            m = vio.write_sequence_run(a.out / f"{'w' if weighted else 'i'}_{s}", sequence, run, {"sequence": str(seq)})
             rows[name].append(m["keyframes"]["ate_se3_rmse_m"])
     result = {
         "args": {k: str(v) for k, v in vars(a).items()},

@@ -94,7 +94,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
 
 
 def _vio_main(argv: list[str]) -> None:
-    from kltnet_jax.vio_cmd import VioArgs, run_vio_command
+    from kltnet_jax.commands.vio import VioArgs, run_vio_command
 
     # SEQUENCE is positional for convenience: `kltnet vio seq/ --out DIR`.
     if argv and not argv[0].startswith("-"):
@@ -106,19 +106,19 @@ def _vio_main(argv: list[str]) -> None:
 
 
 def _probe_main(argv: list[str]) -> None:
-    from kltnet_jax.probe_cmd import ProbeConfig, probe_main
+    from kltnet_jax.commands.probe import ProbeConfig, probe_main
 
     probe_main(tyro.cli(ProbeConfig, args=argv, prog="kltnet probe-refiner"))
 
 
 def _demo_main(argv: list[str]) -> None:
-    from kltnet_jax.demo import DemoConfig, run_demo
+    from kltnet_jax.commands.demo import DemoConfig, run_demo
 
     run_demo(tyro.cli(DemoConfig, args=argv, prog="kltnet demo"))
 
 
 def _track_main(argv: list[str]) -> None:
-    from kltnet_jax.track_cmd import TrackArgs, run_track
+    from kltnet_jax.commands.track import TrackArgs, run_track
 
     # INPUT is positional for convenience: `kltnet track frames/ --out DIR`.
     if argv and not argv[0].startswith("-"):
@@ -138,7 +138,7 @@ def _train_flow_main(argv: list[str]) -> None:
 
 
 def _train_refiner_main(argv: list[str]) -> None:
-    from kltnet_jax.train_refiner_cmd import TrainRefinerArgs, run_train_refiner
+    from kltnet_jax.commands.train_refiner import TrainRefinerArgs, run_train_refiner
 
     run_train_refiner(tyro.cli(TrainRefinerArgs, args=argv, prog="kltnet train-refiner"))
 

@@ -2,10 +2,10 @@
 
 One freshly generated ``vio``-preset sequence (EuRoC layout, 20 Hz camera; 640x480 and 200 frames,
 10 s, in full; 160x128 and 24 frames with ``--quick``) goes through the command's own path
-(``vio_cmd.run_vio_command``: front end, GTSAM fixed-lag back end, evo) twice per front end, 150
+(``vio.run_sequence``: front end, GTSAM fixed-lag back end, evo) twice per front end, 150
 track slots (40 in quick): once one end after the other (``pipeline=False``), for each end's
 milliseconds per frame alone and ``realtime_factor_serial`` (the sequence's duration over the two
-added), and once with ``VioArgs.pipeline``, the back end in a process of its own taking
+added), and once with ``SequenceRunConfig.pipeline``, the back end in a process of its own taking
 each frame as it comes: ``realtime_factor`` is the duration over the wall time of both together.  Per-frame times
 are warm: the first two frames, where the step is
 compiled or loaded, are left out, and the back end's triangulation is compiled before the first
@@ -29,10 +29,12 @@ SECTION = "vio"
 
 def run(quick: bool = False) -> list[Row]:
     import data_gen as dg
+    from data_gen.euroc import read_euroc
     from data_gen.euroc_write import write_euroc_sequence
-    from kltnet_jax.vio_cmd import VioArgs, run_vio_command
+    from kltnet_jax import vio
+    from kltnet_jax.frontends import make_frontend
 
-    # The quick sizes are tests/test_vio_cmd.py's, so a test session compiles the tracker once.
+    # The quick sizes are tests/commands/test_vio.py's, so a test session compiles the tracker once.
     width, height, frames, slots, min_dist = (160, 128, 24, 40, 12) if quick else (640, 480, 200, 150, 30)
     root = Path(tempfile.mkdtemp(prefix="kltnet-bench-vio-"))
     try:
@@ -42,16 +44,12 @@ def run(quick: bool = False) -> list[Row]:
         rows: list[Row] = []
         for tracker in ("klt", "kltnet"):
             runs = {
-                pipe: run_vio_command(
-                    VioArgs(
-                        sequence=seq,
-                        out=root / f"{tracker}_{pipe}",
-                        tracker=tracker,
-                        max_features=slots,
-                        min_distance=min_dist,
-                        pipeline=pipe,
-                    )
-                )
+                pipe: vio.run_sequence(
+                    read_euroc(seq),
+                    make_frontend(tracker, max_features=slots, min_distance=min_dist),
+                    vio.SequenceRunConfig(frontend_weights=tracker != "klt", pipeline=pipe),
+                    label=tracker,
+                ).metrics[0]
                 for pipe in (False, True)
             }
             m, p = runs[False], runs[True]

@@ -4,6 +4,8 @@ Feed it :class:`FrameObservations` (pixels + 2x2 pixel information per observati
 tracker -- :func:`observations_from_tracks` makes them from ``tracks / valid / weights`` arrays --
 with IMU samples, calibration and an initial state; :func:`run_vio` returns the estimated
 trajectory.  The metrics compare it with ground truth (ATE after SE(3) or 4-DoF alignment, RPE).
+:func:`run_sequence` does it all for a recorded sequence and any front end (track, estimate,
+score; ``kltnet vio`` is it plus :func:`write_sequence_run`).
 
 This layer imports numpy, gtsam, evo, ``kltnet_jax.geometry`` (landmark triangulation) and, for
 the plot only, matplotlib; nothing of the tracker, models or training.
@@ -30,6 +32,16 @@ from ._observations import observations_from_tracks as observations_from_tracks
 from ._observations import pixel_information as pixel_information
 from ._observations import segment_track_ids as segment_track_ids
 from ._plot import plot_top_view as plot_top_view
+from ._sequence import SUMMARISED as SUMMARISED
+from ._sequence import ImuInput as ImuInput
+from ._sequence import SequenceRun as SequenceRun
+from ._sequence import SequenceRunConfig as SequenceRunConfig
+from ._sequence import differenced_velocity as differenced_velocity
+from ._sequence import metrics_table as metrics_table
+from ._sequence import run_sequence as run_sequence
+from ._sequence import summarise_runs as summarise_runs
+from ._sequence import summary_table as summary_table
+from ._sequence import write_sequence_run as write_sequence_run
 from ._types import Calibration as Calibration
 from ._types import FrameObservations as FrameObservations
 from ._types import ImuData as ImuData

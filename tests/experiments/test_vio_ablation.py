@@ -30,7 +30,7 @@ def test_klt_row_table_and_resume(tmp_path, monkeypatch):
     def fail(*a, **k):
         raise AssertionError("a finished row must not run again")
 
-    monkeypatch.setattr(vio_ablation, "run_vio_command", fail)
+    monkeypatch.setattr(vio_ablation, "_run", fail)
     assert vio_ablation.main(argv) == 0
     with pytest.raises(AssertionError):  # other seeds are another run
         vio_ablation.main([*argv[:5], "1", "--only", "KLT"])
@@ -180,5 +180,5 @@ def test_a_recorded_imu_runs_once_and_resumes(tmp_path, monkeypatch):
     assert vio_ablation.main(argv) == 0
     m = json.loads((tmp_path / "out" / "vio_ablation.json").read_text())["v102"]["KLT"]
     assert m["imu_noise_seeds"] == [] and len(m["stats"]["keyframes/ate_se3_rmse_m"]["values"]) == 1
-    monkeypatch.setattr(vio_ablation, "run_vio_command", lambda *a, **k: (_ for _ in ()).throw(AssertionError("rerun")))
+    monkeypatch.setattr(vio_ablation, "_run", lambda *a, **k: (_ for _ in ()).throw(AssertionError("rerun")))
     assert vio_ablation.main(argv) == 0

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 import data_gen as dg
+from kltnet_jax.commands.track import TrackArgs, iter_frames, run_track
 from kltnet_jax.models import CoarseFlowConfig, RefinerConfig, init_coarse_flow, init_refiner
 from kltnet_jax.pretrained import FlowPredictor
-from kltnet_jax.track_cmd import TrackArgs, iter_frames, run_track
 from kltnet_jax.tracker import Tracker, TrackerConfig
 from kltnet_jax.viz import logged_entities
 
@@ -90,8 +90,8 @@ def test_real_image_folders_as_they_come(tmp_path):
     a float image is refused in one line naming the file."""
     import cv2
 
+    from kltnet_jax.commands.track import iter_frames
     from kltnet_jax.io import read_image
-    from kltnet_jax.track_cmd import iter_frames
 
     rng = np.random.default_rng(0)
     grey8 = rng.integers(0, 256, (24, 32), dtype=np.uint8)

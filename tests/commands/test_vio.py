@@ -13,7 +13,7 @@ import data_gen as dg
 from data_gen.euroc import read_euroc
 from data_gen.euroc_write import write_euroc_sequence
 from kltnet_jax.cli import main
-from kltnet_jax.vio_cmd import VioArgs, run_vio_command
+from kltnet_jax.commands.vio import VioArgs, run_vio_command
 
 # One xdist worker for the whole module: the rendered sequence is made once, on one worker.
 pytestmark = pytest.mark.xdist_group("vio_cmd_sequence")
@@ -204,19 +204,19 @@ def test_a_back_end_error_in_the_pipeline_process_reaches_the_caller(sequence, t
     chained, and stops the front end early."""
     import dataclasses
 
-    from kltnet_jax import vio_cmd
+    from kltnet_jax import vio
+    from kltnet_jax.vio import _sequence
 
     seq = read_euroc(sequence)
-    args = VioArgs(sequence=sequence, out=tmp_path / "x", pipeline=True)
-    imu = (seq.imu_t_ns, seq.gyro, seq.accel, seq.gt_bias_gyro[0], seq.gt_bias_accel[0])
+    config = vio.SequenceRunConfig(pipeline=True)
     frames = list(range(len(seq.cam_t_ns)))
-    inputs = vio_cmd._backend_inputs(args, seq, frames, 0, int(seq.cam_t_ns[0]), imu)
+    t0_ns = int(seq.cam_t_ns[0])
+    inputs = _sequence._backend_inputs(config, seq, frames, 0, t0_ns, _sequence.recorded_imu(seq))
     inputs = inputs[:3] + (dataclasses.replace(inputs[3], t_s=0.5),) + inputs[4:]
-    fe = _oracle(sequence)
-    track = vio_cmd._track_frames(args, seq, frames, int(seq.cam_t_ns[0]), fe)
+    track = _sequence._track_frames(config, seq, frames, t0_ns, _oracle(sequence))
     observations, front_s = [], []
     with pytest.raises(ValueError, match="init_state.t_s") as info:
-        vio_cmd._pipelined(inputs, len(frames), track, observations, front_s)
+        _sequence._pipelined(inputs, len(frames), track, observations, front_s)
     assert "VIO back-end process" in str(info.value.__cause__)
     assert len(observations) < len(frames), "the front end stops once the back end has failed"
 
@@ -224,7 +224,7 @@ def test_a_back_end_error_in_the_pipeline_process_reaches_the_caller(sequence, t
 def test_differenced_velocity_recovers_a_linear_motion_through_noise():
     """Pose-only ground truth: a line through 200 Hz positions with 1 mm of noise gives the
     velocity to a few mm/s (a two-sample difference would be ~0.3 m/s off)."""
-    from kltnet_jax.vio_cmd import differenced_velocity
+    from kltnet_jax.vio import differenced_velocity
 
     rng = np.random.default_rng(0)
     t_ns = np.arange(400, dtype=np.int64) * 5_000_000

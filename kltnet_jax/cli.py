@@ -147,7 +147,12 @@ def _eval_flow_main(argv: list[str]) -> None:
     from kltnet_jax.eval.flow import FlowEvalConfig, evaluate_flow, write_report
 
     cfg = tyro.cli(FlowEvalConfig, args=argv, prog="kltnet eval-flow")
-    print(write_report(evaluate_flow(cfg), cfg.out))
+    predictor = desc = None
+    if cfg.weights is not None and Path(cfg.weights).is_dir():
+        from kltnet_jax.train.flow import load_run_flow_predictor
+
+        predictor, desc = load_run_flow_predictor(cfg.weights)
+    print(write_report(evaluate_flow(cfg, predictor=predictor, weights_description=desc), cfg.out))
     print(f"wrote {cfg.out} and {cfg.out.with_suffix('.md')}")
 
 

@@ -10,14 +10,14 @@ from __future__ import annotations
 import dataclasses
 import functools
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from kltnet_jax.io import load_exported_params, read_params_metadata
-from kltnet_jax.models import CoarseFlowConfig, CoarseFlowNet, RefinerConfig, TriPatchRefiner
+from kltnet_jax.models import CoarseFlowConfig, CoarseFlowNet, CoarseFlowOutput, RefinerConfig, TriPatchRefiner
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 SHIPPED = {
@@ -209,8 +209,12 @@ class FlowPredictor:
 
     def encode(self, gray: jax.Array) -> jax.Array:
         """FEN features of one padded frame (for reuse across the two pairs it belongs to)."""
-        return self.model.apply(
-            self.params, pad_to_multiple(gray, self.model.config.stride)[None], method=CoarseFlowNet.encode
+        # No mutable collections: apply returns CoarseFlowNet.encode's array alone.
+        return cast(
+            jax.Array,
+            self.model.apply(
+                self.params, pad_to_multiple(gray, self.model.config.stride)[None], method=CoarseFlowNet.encode
+            ),
         )
 
     def context(self, gray: jax.Array):
@@ -219,5 +223,9 @@ class FlowPredictor:
         )
 
     def decode(self, feat1, feat2, hidden, ctx) -> jax.Array:
-        out = self.model.apply(self.params, feat1, feat2, hidden, ctx, upsample="last", method=CoarseFlowNet.decode)
+        # No mutable collections: apply returns CoarseFlowNet.decode's output alone.
+        out = cast(
+            CoarseFlowOutput,
+            self.model.apply(self.params, feat1, feat2, hidden, ctx, upsample="last", method=CoarseFlowNet.decode),
+        )
         return out.flows[-1, 0]

@@ -138,6 +138,12 @@ class TrackerState(NamedTuple):
         """The fields the compiled per-frame step reads (all but the host-side counters)."""
         return tuple(self[:10])
 
+    @classmethod
+    def from_device_arrays(cls, arrays: tuple[jax.Array, ...], next_id: int, frame_index: int) -> TrackerState:
+        """The state whose :attr:`device_arrays` are ``arrays``, with the host-side counters."""
+        gray, feat, hidden, ctx, positions, prev_positions, x0, origin, alive, ids = arrays
+        return cls(gray, feat, hidden, ctx, positions, prev_positions, x0, origin, alive, ids, next_id, frame_index)
+
 
 class TrackerOutput(NamedTuple):
     """Per-slot outputs of one frame (``C`` = capacity)."""
@@ -155,7 +161,7 @@ class Tracker:
     def __init__(
         self,
         flow: FlowPredictor,
-        refiner: TriPatchRefiner,
+        refiner: TriPatchRefiner | CoarseOnlyRefiner,
         refiner_params: Any,
         median_scale: float = 1.0,
         config: TrackerConfig = TrackerConfig(),
@@ -258,7 +264,7 @@ class Tracker:
             # The one per-frame step of both APIs: ``track`` runs it in a loop without redetection,
             # so online and offline tracking are the same computation, compiled once per
             # (image size, capacity) for any sequence length.
-            state = TrackerState(*arrays, next_id=0, frame_index=0)
+            state = TrackerState.from_device_arrays(arrays, next_id=0, frame_index=0)
             gray = to_gray(frame_u8)
             f1, h1, c1 = encode_ctx(fp, gray)
             out = fmodel.apply(fp, state.feat, f1, state.hidden, state.ctx, upsample="last", method=type(fmodel).decode)
@@ -364,7 +370,7 @@ class Tracker:
             outs = []
             for frame in frames[1:]:  # dispatched asynchronously: one fetch at the end
                 arrays, Wn = self._step(self._fparams, self.refiner_params, arrays, jax.device_put(frame), self._scales)
-                st = TrackerState(*arrays, next_id=0, frame_index=0)
+                st = TrackerState.from_device_arrays(arrays, next_id=0, frame_index=0)
                 outs.append((st.positions, st.alive, Wn))
             pos, ok, Wn = (np.stack(x)[:, :P] for x in zip(*jax.device_get(outs)))
             tracks[1:], valid[1:], weights[1:] = pos, ok, Wn
@@ -457,7 +463,7 @@ class Tracker:
         arrays, W = self._step(
             self._fparams, self.refiner_params, state.device_arrays, jax.device_put(frame), self._scales
         )
-        state = TrackerState(*arrays, next_id=state.next_id, frame_index=state.frame_index + 1)
+        state = TrackerState.from_device_arrays(arrays, next_id=state.next_id, frame_index=state.frame_index + 1)
         alive, positions, ids, W = jax.device_get((state.alive, state.positions, state.ids, W))
         host = {"alive": alive, "positions": positions, "ids": ids}
         new = np.zeros(self.config.capacity, bool)

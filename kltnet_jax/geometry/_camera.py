@@ -15,7 +15,7 @@ from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import ArrayLike, Float
+from jaxtyping import Array, Float
 
 
 def _xp(*arrays: Any):
@@ -25,7 +25,9 @@ def _xp(*arrays: Any):
     return jnp
 
 
-def pixel_to_normalized(p: Float[ArrayLike, "... 2"], K: Float[ArrayLike, "3 3"]) -> Float[ArrayLike, "... 2"]:
+def pixel_to_normalized(
+    p: Float[Array | np.ndarray, "... 2"], K: Float[Array | np.ndarray, "3 3"]
+) -> Float[Array | np.ndarray, "... 2"]:
     """``x_n = K^-1 [u, v, 1]`` (first two entries) for pixels ``p = (u, v)``."""
     xp = _xp(p, K)
     fx, fy, cx, cy, skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
@@ -34,7 +36,9 @@ def pixel_to_normalized(p: Float[ArrayLike, "... 2"], K: Float[ArrayLike, "3 3"]
     return xp.stack([x, y], axis=-1)
 
 
-def normalized_to_pixel(x: Float[ArrayLike, "... 2"], K: Float[ArrayLike, "3 3"]) -> Float[ArrayLike, "... 2"]:
+def normalized_to_pixel(
+    x: Float[Array | np.ndarray, "... 2"], K: Float[Array | np.ndarray, "3 3"]
+) -> Float[Array | np.ndarray, "... 2"]:
     """Inverse of :func:`pixel_to_normalized`: ``K [x, y, 1]`` (first two entries)."""
     xp = _xp(x, K)
     u = K[0, 0] * x[..., 0] + K[0, 1] * x[..., 1] + K[0, 2]
@@ -42,13 +46,15 @@ def normalized_to_pixel(x: Float[ArrayLike, "... 2"], K: Float[ArrayLike, "3 3"]
     return xp.stack([u, v], axis=-1)
 
 
-def normalized_jacobian_scale(K: Float[ArrayLike, "3 3"]) -> Float[ArrayLike, "2"]:
+def normalized_jacobian_scale(K: Float[Array | np.ndarray, "3 3"]) -> Float[Array | np.ndarray, "2"]:
     """Pixels per normalised unit along x and y (``fx, fy``) for converting error magnitudes."""
     xp = _xp(K)
     return xp.stack([K[0, 0], K[1, 1]])
 
 
-def transform_points(T: Float[ArrayLike, "*pose 4 4"], P: Float[ArrayLike, "... 3"]) -> Float[ArrayLike, "... 3"]:
+def transform_points(
+    T: Float[Array | np.ndarray, "*pose 4 4"], P: Float[Array | np.ndarray, "... 3"]
+) -> Float[Array | np.ndarray, "... 3"]:
     """Apply a rigid transform ``T = [R t; 0 1]`` to points: ``R P + t``."""
     xp = _xp(T, P)
     R, t = T[..., :3, :3], T[..., :3, 3]
@@ -56,8 +62,10 @@ def transform_points(T: Float[ArrayLike, "*pose 4 4"], P: Float[ArrayLike, "... 
 
 
 def project(
-    P: Float[ArrayLike, "... 3"], R: Float[ArrayLike, "... 3 3"], t: Float[ArrayLike, "... 3"]
-) -> tuple[Float[ArrayLike, "... 2"], Float[ArrayLike, "..."]]:
+    P: Float[Array | np.ndarray, "... 3"],
+    R: Float[Array | np.ndarray, "... 3 3"],
+    t: Float[Array | np.ndarray, "... 3"],
+) -> tuple[Float[Array | np.ndarray, "... 2"], Float[Array | np.ndarray, "..."]]:
     """Project world points with a world-to-camera pose ``(R, t)``.
 
     Returns the normalised coordinates ``X_c[:2] / X_c[2]`` and the depth ``X_c[2]``.  No guard is
@@ -69,16 +77,18 @@ def project(
 
 
 def project_to_pixels(
-    P: Float[ArrayLike, "... 3"], K: Float[ArrayLike, "3 3"], T_cam_world: Float[ArrayLike, "... 4 4"]
-) -> tuple[Float[ArrayLike, "... 2"], Float[ArrayLike, "..."]]:
+    P: Float[Array | np.ndarray, "... 3"],
+    K: Float[Array | np.ndarray, "3 3"],
+    T_cam_world: Float[Array | np.ndarray, "... 4 4"],
+) -> tuple[Float[Array | np.ndarray, "... 2"], Float[Array | np.ndarray, "..."]]:
     """World points to pixels ``(u, v)`` and z-depth in the camera of ``T_cam_world``."""
     x, z = project(P, T_cam_world[..., :3, :3], T_cam_world[..., :3, 3])
     return normalized_to_pixel(x, K), z
 
 
 def backproject(
-    p: Float[ArrayLike, "... 2"], depth: Float[ArrayLike, "..."], K: Float[ArrayLike, "3 3"]
-) -> Float[ArrayLike, "... 3"]:
+    p: Float[Array | np.ndarray, "... 2"], depth: Float[Array | np.ndarray, "..."], K: Float[Array | np.ndarray, "3 3"]
+) -> Float[Array | np.ndarray, "... 3"]:
     """Pixels with z-depth to camera-frame points ``depth * [x_n, y_n, 1]``."""
     xp = _xp(p, depth, K)
     x = pixel_to_normalized(p, K)
@@ -86,7 +96,7 @@ def backproject(
     return xp.concatenate([x, ones], axis=-1) * depth[..., None]
 
 
-def invert_pose(T_a_b: Float[ArrayLike, "... 4 4"]) -> Float[ArrayLike, "... 4 4"]:
+def invert_pose(T_a_b: Float[Array | np.ndarray, "... 4 4"]) -> Float[Array | np.ndarray, "... 4 4"]:
     """``T_b_a`` from ``T_a_b`` for rigid transforms (uses ``R^T``, not a general inverse)."""
     xp = _xp(T_a_b)
     R, t = T_a_b[..., :3, :3], T_a_b[..., :3, 3]
@@ -96,13 +106,15 @@ def invert_pose(T_a_b: Float[ArrayLike, "... 4 4"]) -> Float[ArrayLike, "... 4 4
 
 
 def compose_poses(
-    T_a_b: Float[ArrayLike, "... 4 4"], T_b_c: Float[ArrayLike, "... 4 4"]
-) -> Float[ArrayLike, "... 4 4"]:
+    T_a_b: Float[Array | np.ndarray, "... 4 4"], T_b_c: Float[Array | np.ndarray, "... 4 4"]
+) -> Float[Array | np.ndarray, "... 4 4"]:
     """``T_a_c = T_a_b @ T_b_c``."""
     return T_a_b @ T_b_c
 
 
-def make_pose(R: Float[ArrayLike, "... 3 3"], t: Float[ArrayLike, "... 3"]) -> Float[ArrayLike, "... 4 4"]:
+def make_pose(
+    R: Float[Array | np.ndarray, "... 3 3"], t: Float[Array | np.ndarray, "... 3"]
+) -> Float[Array | np.ndarray, "... 4 4"]:
     """Stack a rotation and a translation into a homogeneous ``4 x 4`` transform."""
     xp = _xp(R, t)
     top = xp.concatenate([R, t[..., :, None]], axis=-1)
@@ -111,8 +123,8 @@ def make_pose(R: Float[ArrayLike, "... 3 3"], t: Float[ArrayLike, "... 3"]) -> F
 
 
 def pose_to_Rt(
-    T_cam_world: Float[ArrayLike, "... 4 4"],
-) -> tuple[Float[ArrayLike, "... 3 3"], Float[ArrayLike, "... 3"]]:
+    T_cam_world: Float[Array | np.ndarray, "... 4 4"],
+) -> tuple[Float[Array | np.ndarray, "... 3 3"], Float[Array | np.ndarray, "... 3"]]:
     """Split a world-to-camera transform into the ``(R, t)`` that :func:`project` takes."""
     return T_cam_world[..., :3, :3], T_cam_world[..., :3, 3]
 
@@ -122,7 +134,7 @@ def intrinsics(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
-def rotation_from_axis_angle(w: Float[ArrayLike, "... 3"]) -> Float[ArrayLike, "... 3 3"]:
+def rotation_from_axis_angle(w: Float[Array | np.ndarray, "... 3"]) -> Float[Array | np.ndarray, "... 3 3"]:
     """Rodrigues' formula, stable at zero angle."""
     xp = _xp(w)
     theta2 = xp.sum(w * w, axis=-1)[..., None, None]

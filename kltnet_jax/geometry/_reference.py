@@ -53,11 +53,11 @@ def triangulate_reference(
     dlt_gradient: bool = False,
 ) -> Float[ArrayLike, "3"]:
     """One track: DLT, then ``iterations`` damped Gauss-Newton steps (a Python-unrolled loop)."""
+    x, R, t = jnp.asarray(x), jnp.asarray(R), jnp.asarray(t)
     n = x.shape[0]
     if W is None:
         W = jnp.broadcast_to(jnp.eye(2, dtype=x.dtype), (n, 2, 2))
-    if mask is None:
-        mask = jnp.ones((n,), bool)
+    mask = jnp.ones((n,), bool) if mask is None else jnp.asarray(mask)
     x = jnp.where(mask[:, None], x, 0.0)
     W = jnp.where(mask[:, None, None], W, 0.0)
     W = 0.5 * (W + jnp.swapaxes(W, -1, -2))

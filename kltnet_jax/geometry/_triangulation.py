@@ -278,7 +278,7 @@ def _solve_one(
         adj = _make_adjoint(adjoint, iterations)
         # The minimiser does not depend on the damping; the implicit adjoint cannot see it.
         solver_damping = jax.lax.stop_gradient(damping) if adjoint == "implicit" else damping
-        sol = optx.least_squares(
+        sol: optx.Solution[Float[Array, "3"], None] = optx.least_squares(
             whitened_residuals,
             FixedDampedGaussNewton(solver_damping, linear_solver),
             P0,
@@ -490,8 +490,7 @@ def triangulation_loss(
     unmasked view the loss is 0.
     """
     x = jnp.asarray(x)
-    if mask is None:
-        mask = jnp.ones(x.shape[:-1], bool)
+    mask = jnp.ones(x.shape[:-1], bool) if mask is None else jnp.asarray(mask)
     Xc = jnp.einsum("...nij,...j->...ni", R, P) + t
     z = jnp.maximum(Xc[..., 2], MIN_DEPTH)
     proj = Xc[..., :2] / z[..., None]

@@ -12,20 +12,21 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import ArrayLike, Float
+from jaxtyping import Array, ArrayLike, Float
 
 
-def weight_scale(s_raw: Float[ArrayLike, "..."]) -> Float[ArrayLike, "..."]:
+def weight_scale(s_raw: Float[ArrayLike, "..."]) -> Float[Array, "..."]:
     """``s = (1 + |s~|)^sign(s~)``, written branch-wise so it is smooth at ``s~ = 0``.
 
     For ``s~ >= 0`` this is ``1 + s~``; for ``s~ < 0`` it is ``1 / (1 - s~)``.  Both branches have
     value 1 and slope 1 at zero, so the map is C^1 and strictly increasing onto ``(0, inf)``.
     """
+    s_raw = jnp.asarray(s_raw)
     pos = 1.0 + jnp.abs(s_raw)
     return jnp.where(s_raw >= 0, pos, 1.0 / pos)
 
 
-def _rotation_2d(alpha: Float[ArrayLike, "..."]) -> Float[ArrayLike, "... 2 2"]:
+def _rotation_2d(alpha: Float[ArrayLike, "..."]) -> Float[Array, "... 2 2"]:
     c, s = jnp.cos(alpha), jnp.sin(alpha)
     return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
 
@@ -36,7 +37,7 @@ def _compose(scale, alpha, d0, d1):
     return scale[..., None, None] * (R @ D @ jnp.swapaxes(R, -1, -2))
 
 
-def weight_matrix(raw: Float[ArrayLike, "... 3"]) -> Float[ArrayLike, "... 2 2"]:
+def weight_matrix(raw: Float[ArrayLike, "... 3"]) -> Float[Array, "... 2 2"]:
     """Anisotropic PD weight from raw network outputs ``raw = (s~, alpha~, beta~)``."""
     raw = jnp.asarray(raw)
     if raw.shape[-1:] != (3,):
@@ -46,7 +47,7 @@ def weight_matrix(raw: Float[ArrayLike, "... 3"]) -> Float[ArrayLike, "... 2 2"]
     return _compose(s, raw[..., 1], beta, 1.0 - beta)
 
 
-def weight_matrix_sqrt(raw: Float[ArrayLike, "... 3"]) -> Float[ArrayLike, "... 2 2"]:
+def weight_matrix_sqrt(raw: Float[ArrayLike, "... 3"]) -> Float[Array, "... 2 2"]:
     """``W^1/2 = sqrt(s) R diag(sqrt(beta), sqrt(1 - beta)) R^T`` (symmetric square root)."""
     raw = jnp.asarray(raw)
     if raw.shape[-1:] != (3,):
@@ -58,14 +59,14 @@ def weight_matrix_sqrt(raw: Float[ArrayLike, "... 3"]) -> Float[ArrayLike, "... 
     )
 
 
-def isotropic_weight_matrix(s_raw: Float[ArrayLike, "..."]) -> Float[ArrayLike, "... 2 2"]:
+def isotropic_weight_matrix(s_raw: Float[ArrayLike, "..."]) -> Float[Array, "... 2 2"]:
     """Isotropic variant ``W = s I`` with the same scale map as :func:`weight_matrix`."""
     s = weight_scale(jnp.asarray(s_raw))
     # Broadcast explicitly: the project runs with rank promotion set to "raise".
     return s[..., None, None] * jnp.broadcast_to(jnp.eye(2, dtype=s.dtype), s.shape + (2, 2))
 
 
-def sqrtm_psd_2x2(W: Float[ArrayLike, "... 2 2"]) -> Float[ArrayLike, "... 2 2"]:
+def sqrtm_psd_2x2(W: Float[ArrayLike, "... 2 2"]) -> Float[Array, "... 2 2"]:
     """Symmetric square root of a symmetric PSD 2x2 matrix, closed form and NaN-free.
 
     For PSD ``W`` with ``d = sqrt(det W)`` and ``tau = sqrt(tr W + 2 d)``,

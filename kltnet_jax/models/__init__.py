@@ -6,6 +6,7 @@ from ._coarse_flow import count_params as count_params
 from ._coarse_flow import init_coarse_flow as init_coarse_flow
 from ._coarse_flow import sparse_flow as sparse_flow
 from ._coarse_only import CoarseOnlyRefiner as CoarseOnlyRefiner
+from ._flow_target import quarter_flow as quarter_flow
 from ._refiner import ReferencePatch as ReferencePatch
 from ._refiner import RefinerConfig as RefinerConfig
 from ._refiner import RefinerOutput as RefinerOutput

@@ -20,7 +20,7 @@ weight ablations replace ``W`` by ``s I`` or ``I``.  All units are full-resoluti
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal, NamedTuple
+from typing import Literal, NamedTuple, cast
 
 import flax.linen as nn
 import jax
@@ -179,7 +179,8 @@ def reference_patch(model: nn.Module, params, x0: Float[Array, "*batch r r"]) ->
         raise ValueError(f"reference_patch: x0 must be (*batch, {r}, {r}), got {x0.shape}")
     flat = normalise_patch(x0.reshape((-1, r, r)), cfg.norm_eps)[..., None]
     stack = _ConvStack(cfg.feat_channels, conv_grad=cfg.conv_grad)
-    feats = stack.apply({"params": params["params"]["FeatEnc"]}, flat)
+    # No mutable collections, so apply returns the module's output alone (not an (out, state) pair).
+    feats = cast(Array, stack.apply({"params": params["params"]["FeatEnc"]}, flat))
     return ReferencePatch(x0, feats.reshape(x0.shape[:-2] + feats.shape[1:]))
 
 
@@ -328,7 +329,7 @@ class TriPatchRefiner(nn.Module):
         x_cur: Float[Array, "*batch r r"],
         f_coarse: Float[Array, "*batch 2"],
         f_prev: Float[Array, "*batch 2"],
-        masks: tuple[Float[Array, "*batch r r"], ...] | None = None,
+        masks: tuple[Float[Array, "*batch r r"], Float[Array, "*batch r r"], Float[Array, "*batch r r"]] | None = None,
     ) -> RefinerOutput:
         cfg = self.config
         r = cfg.patch_size
@@ -350,7 +351,8 @@ class TriPatchRefiner(nn.Module):
         if masks is not None:
             if len(masks) != 3 or any(m.shape != batch + (r, r) for m in masks):
                 raise ValueError(f"TriPatchRefiner: masks must be three (*batch, {r}, {r}) arrays (X0, X_j-1, X_j)")
-            masks = tuple(m.reshape((-1, r, r)) for m in masks)
+            m0, m_prev, m_cur = (m.reshape((-1, r, r)) for m in masks)
+            masks = (m0, m_prev, m_cur)
         B = x_cur.shape[0]
 
         # FeatEnc is shared: one pass over the stacked patches (one conv call, better batching).
@@ -361,6 +363,7 @@ class TriPatchRefiner(nn.Module):
         feats = _recomputed(_ConvStack, cfg)(cfg.feat_channels, conv_grad=cfg.conv_grad, name="FeatEnc")(xs)
         feats = jnp.split(feats, len(stack), axis=0)
         if given:
+            assert f0_given is not None  # given implies it
             f0 = f0_given.reshape((B,) + f0_given.shape[-3:])
             if f0.shape[1:] != feats[0].shape[1:]:
                 raise ValueError(

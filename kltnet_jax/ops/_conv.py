@@ -35,6 +35,7 @@ def depthwise_conv2d(
         for j in range(kw):
             term = xp[..., i : i + H, j : j + W, :] * kernel[i, j].reshape(lead + (-1,))
             out = term if out is None else out + term
+    assert out is not None  # kh, kw are odd, so at least one term
     if bias is not None:
         out = out + bias.reshape(lead + (-1,))
     return out

@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from kltnet_jax import losses
-from kltnet_jax.models import CoarseFlowConfig, init_coarse_flow
+from kltnet_jax.models import CoarseFlowConfig, init_coarse_flow, quarter_flow
 from kltnet_jax.train._augment import AugmentConfig, augment_pair
 from kltnet_jax.train._config import LoopConfig, OptimConfig
 from kltnet_jax.train._init import initial_params
@@ -64,18 +65,6 @@ class FlowTrainConfig:
     initialisation; ``model`` must be their architecture."""
     optim: OptimConfig = OptimConfig(total_steps=2500, lr=1e-3, warmup_steps=50, weight_decay=1e-5)
     loop: LoopConfig = LoopConfig(checkpoint_every=100, log_every=10)
-
-
-def quarter_flow(flow: np.ndarray, valid: np.ndarray, factor: int = 4) -> tuple[np.ndarray, np.ndarray]:
-    """Full-resolution GT flow ``(H, W, 2)`` + validity to the 1/``factor`` grid (block mean, in
-    1/``factor``-resolution pixels); a block is valid only when every pixel in it is."""
-    H, W = valid.shape
-    h, w = H // factor, W // factor
-    f = flow[: h * factor, : w * factor].reshape(h, factor, w, factor, 2)
-    v = valid[: h * factor, : w * factor].reshape(h, factor, w, factor)
-    ok = v.all(axis=(1, 3))
-    q = np.where(ok[..., None], f.mean(axis=(1, 3)) / factor, 0.0).astype(np.float32)
-    return q, ok
 
 
 class PairSource:
@@ -177,3 +166,33 @@ def train_flow(cfg: FlowTrainConfig):
     if is_primary():
         save_params(Path(cfg.workdir) / "coarse_flow.msgpack", result.params, meta)
     return result
+
+
+def load_run_flow_predictor(run: Path) -> tuple[Any, dict[str, Any]]:
+    """The CoarseFlowNet of a ``train-flow`` run directory (model config from its
+    ``config.json``, parameters from its latest checkpoint) as a
+    :class:`~kltnet_jax.pretrained.FlowPredictor`, with a description (``source``
+    "checkpoint", ``path``, ``step``)."""
+    import json
+
+    from kltnet_jax.models import CoarseFlowNet
+    from kltnet_jax.pretrained import FlowPredictor
+    from kltnet_jax.train._checkpoint import RunCheckpoints, load_params
+
+    run = Path(run)
+    cfg_path = run / "config.json"
+    if not cfg_path.exists():
+        raise FileNotFoundError(f"{run} is a directory but has no config.json: not a train-flow run directory")
+    model_cfg = json.loads(cfg_path.read_text())["experiment"]["model"]
+    fields = {f.name for f in dataclasses.fields(CoarseFlowConfig)}
+    config = CoarseFlowConfig(
+        **{k: tuple(v) if isinstance(v, list) else v for k, v in model_cfg.items() if k in fields}
+    )
+    # Pin the step so that the description names the checkpoint actually loaded while training
+    # may be writing newer ones.
+    with RunCheckpoints(run, read_only=True) as ckpts:
+        step = ckpts.latest_step()
+    if step is None:
+        raise FileNotFoundError(f"no checkpoints in run directory {run}")
+    params = load_params(run, step=step)
+    return FlowPredictor(CoarseFlowNet(config), params), {"source": "checkpoint", "path": str(run), "step": int(step)}

@@ -407,7 +407,8 @@ class _Estimator:
     def start(self, kf: int, state: VioState, obs: FrameObservations) -> None:
         """First keyframe of a window: priors at ``state``, observations wait for more views."""
         self.kf, self.t_s = kf, state.t_s
-        graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        stamps: dict[int, float] = {}
         self._add_priors(graph, values, stamps, kf, state)
         self.states[kf] = (state.T_world_imu, state.v_world, state.bias_gyro, state.bias_accel)
         self.alive_kfs = {kf}
@@ -421,7 +422,9 @@ class _Estimator:
         T_prev, v_prev, bg_prev, ba_prev = self.states[kf - 1]
         bias_prev = gtsam.imuBias.ConstantBias(ba_prev, bg_prev)
         pred = pim.predict(gtsam.NavState(gtsam.Pose3(T_prev), v_prev), bias_prev)
-        graph, values, stamps, new = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, []
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        stamps: dict[int, float] = {}
+        new: list[tuple[int, _Projection]] = []
         values.insert(X(kf), pred.pose())
         values.insert(V(kf), pred.velocity())
         values.insert(B(kf), bias_prev)
@@ -504,7 +507,7 @@ class VioStream:
         self._online: list[np.ndarray] = []
         self._active: list[int] = []
         self._last_obs: dict[int, FrameObservations] = {}
-        self._pim = None
+        self._pim: gtsam.PreintegratedCombinedMeasurements | None = None
 
     def warm_up(self) -> None:
         """Trace and compile the landmark triangulation (JAX) for every batch shape a sequence
@@ -520,7 +523,7 @@ class VioStream:
         """Frames pushed so far."""
         return len(self._frame_t)
 
-    def _new_pim(self, kf: int):
+    def _new_pim(self, kf: int) -> gtsam.PreintegratedCombinedMeasurements:
         _, _, bg, ba = self._est.states[kf]
         return gtsam.PreintegratedCombinedMeasurements(self._est.params, gtsam.imuBias.ConstantBias(ba, bg))
 
@@ -565,6 +568,7 @@ class VioStream:
             self._frame_time.append(time.perf_counter() - t0)
             return
         pim = self._pim
+        assert pim is not None  # set when frame 0 was pushed
         integrate(pim, self._imu, self._frame_t[-2], o.t_s)
         kf = len(self._kf_frames) - 1
         # Camera rotation since the last keyframe, from the gyro alone.

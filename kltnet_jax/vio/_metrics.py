@@ -233,9 +233,10 @@ def trajectory_metrics(
     alignment), ``rpe_trans_rmse_m`` (RPE over ``rpe_delta_s`` seconds), ``num_poses``
     (associated), ``path_length_m`` (of the associated reference).
     """
+    alignments: tuple[tuple[str, Alignment], ...] = (("se3", "se3"), ("4dof", "4dof"), ("unaligned", "none"))
     out = {
         f"ate_{name}_rmse_m": ate(t_est, T_est, t_ref, T_ref, alignment=a, max_time_diff_s=max_time_diff_s).rmse_m
-        for name, a in (("se3", "se3"), ("4dof", "4dof"), ("unaligned", "none"))
+        for name, a in alignments
     }
     out["rpe_trans_rmse_m"] = rpe(
         t_est, T_est, t_ref, T_ref, delta=rpe_delta_s, delta_unit="s", max_time_diff_s=max_time_diff_s

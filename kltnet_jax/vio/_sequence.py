@@ -18,7 +18,7 @@ import queue
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -409,7 +409,7 @@ def _pipelined(
         target=_backend_worker,
         name="kltnet-vio-backend",
         daemon=True,
-        args=(inputs, frames_in, messages, jax.config.jax_compilation_cache_dir),
+        args=(inputs, frames_in, messages, cast(Any, jax.config).jax_compilation_cache_dir),
     )
     process.start()
     finished = False

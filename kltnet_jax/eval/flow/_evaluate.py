@@ -91,7 +91,9 @@ def evaluate_pairs(
     }
 
 
-def evaluate_flow(cfg: FlowEvalConfig, *, predictor=None) -> dict[str, Any]:
+def evaluate_flow(
+    cfg: FlowEvalConfig, *, predictor: Any = None, weights_description: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """Evaluate CoarseFlowNet, DIS and Farneback on ``cfg.data`` (and the motorcycle pair).
 
     Returns plain Python values (``kltnet_jax.io.jsonable``; NaN where nothing was measured):
@@ -99,12 +101,14 @@ def evaluate_flow(cfg: FlowEvalConfig, *, predictor=None) -> dict[str, Any]:
     describes the CoarseFlowNet (``source``, ``path``, ..., ``iterations``); ``grid`` is its
     output downsample (``epe_quarter`` / ``gt_quarter`` are on the 1/``grid`` grid); each data
     entry is :func:`evaluate_pairs`'s result, the synthetic one with ``pair_indices`` first.
-    ``predictor`` overrides ``cfg.weights`` (tests pass a randomly initialised model).
+    ``predictor`` overrides ``cfg.weights`` (a run directory's checkpoint, which ``kltnet
+    eval-flow`` loads through the training layer; tests pass a randomly initialised model), and
+    ``weights_description`` says where it came from.
     """
     if predictor is None:
         predictor, wdesc = load_flow_predictor(cfg.weights)
     else:
-        wdesc = {"source": "given", "path": "<FlowPredictor passed in>"}
+        wdesc = dict(weights_description or {"source": "given", "path": "<FlowPredictor passed in>"})
     if cfg.iterations is not None:
         predictor = predictor.with_iterations(cfg.iterations)
     wdesc["iterations"] = predictor.model.config.iterations

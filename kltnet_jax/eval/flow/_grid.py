@@ -33,7 +33,7 @@ def block_flow(
     """Full-resolution flow to the 1/``scale`` grid as in training (block means in 1/``scale``
     pixels over the ``floor(H / scale) x floor(W / scale)`` whole blocks; a block is valid only
     when all its pixels are)."""
-    from kltnet_jax.train.flow import quarter_flow
+    from kltnet_jax.models import quarter_flow
 
     return quarter_flow(flow, valid, scale)
 

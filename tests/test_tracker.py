@@ -67,12 +67,14 @@ def test_offline_track_compiles_once_for_every_length(long_sequence):
     assert _compiled() == before
 
 
-@pytest.mark.parametrize("coarse_lk, atol", [(False, 1e-4), (True, 1e-2)])
-def test_online_without_redetection_equals_offline(long_sequence, coarse_lk, atol):
-    """One recurrence: ``init``/``step`` with redetection off give ``track``'s tracks (the two differ
-    only in their slot counts: capacity 24 online, 32 padded slots offline, so XLA sums in another
-    order).  With the half-resolution LK level its eight Gauss-Newton steps amplify that float32
-    rounding over 48 frames (measured: at most 6e-3 px, on 19% of the coordinates)."""
+@pytest.mark.parametrize("capacity, coarse_lk, atol", [(32, False, 0.0), (32, True, 0.0), (24, False, 1e-4)])
+def test_online_without_redetection_equals_offline(long_sequence, capacity, coarse_lk, atol):
+    """One recurrence: ``init``/``step`` with redetection off give ``track``'s tracks.  With as many
+    slots online as ``track`` pads to (32), the two run the same compiled step on the same inputs:
+    equal to the bit.  With 24 slots online XLA vectorises the step differently, and the float32
+    rounding differs (1e-5 px here without the half-resolution LK level; with it, its Gauss-Newton
+    steps amplify the rounding over 48 frames to 6e-3 .. 6e-2 px depending on the CPU, so that
+    case is not compared)."""
     frames = long_sequence.frames
     # Random networks move little, so no patch leaves the image: set the median scale so that
     # the min-scale test drops tracks at various frames (trace W = s / median for anisotropic W).
@@ -81,7 +83,10 @@ def test_online_without_redetection_equals_offline(long_sequence, coarse_lk, ato
     )
     s = np.trace(probe.weights[1:], axis1=-2, axis2=-1)
     tracker = _random_tracker(
-        median_scale=float(np.quantile(s, 0.02)) / TrackerConfig().min_scale, redetect=False, coarse_lk=coarse_lk
+        median_scale=float(np.quantile(s, 0.02)) / TrackerConfig().min_scale,
+        redetect=False,
+        coarse_lk=coarse_lk,
+        capacity=capacity,
     )
     state, out = tracker.init(frames[0])
     ids = out.ids[out.valid]
@@ -101,7 +106,7 @@ def test_online_without_redetection_equals_offline(long_sequence, coarse_lk, ato
     v = res.valid
     np.testing.assert_allclose(np.stack(online_pos)[v], res.tracks[v], atol=atol)
     # W follows the positions: its entries (~1e-3 .. 1) then differ by up to 2e-5.
-    np.testing.assert_allclose(np.stack(online_W)[v], res.weights[v], rtol=1e-4, atol=1e-6 if not coarse_lk else 5e-5)
+    np.testing.assert_allclose(np.stack(online_W)[v], res.weights[v], rtol=1e-4 if atol else 0.0, atol=min(atol, 1e-6))
     # Refinement is visible: the refined positions are not the coarse flow's alone (non-zero heads).
     assert np.abs(res.tracks[1] - res.tracks[0]).max() > 0
 

@@ -5,6 +5,11 @@ OpenCV KLT on data_gen datasets, from the ground-truth features of each sequence
 [--flow-weights PATH] [--refiner NAME|PATH]`` writes ``results.json`` and ``results.md``: per
 dataset, the mean over its sequences of ``kltnet_jax.eval.metrics.summarize`` (within 1 / 3 px,
 last-interval median error, survival), every GT track scored while visible, a lost track a miss.
+
+Expected (shipped tracker; ``python -m data_gen --out data/heldout_<set> --preset <set> --sequences 4
+--frames 40 --seed 0`` for ``eval``, ``eval_fast``, ``lowtex``; 2026-12-24,
+``experiments/results/heldout_border_2026-12-24/default_coarse_lk/``): within 1 px KLTNet
+93.3 / 58.8 / 54.5%, OpenCV KLT 69.0 / 43.6 / 32.6%.
 """
 
 from __future__ import annotations

@@ -19,6 +19,11 @@ Corners: up to 300 GFTT corners (quality 0.01, 7 px apart) to 1 px of the border
 front ends detect them; a corner whose true position leaves the image (1 px inside) is not
 counted.  Expected with the shipped weights (2026-12-24, 2-core AMD EPYC): see
 ``docs/RESULTS.md`` ("Real image pairs").
+
+Expected (shipped tracker, 2-core x86-64 CPU, 2026-12-24,
+``experiments/results/real_pairs_2026-12-24/default_coarse_lk/``): motorcycle within 1 / 3 px
+KLTNet 61.4 / 73.0%, OpenCV KLT 60.6 / 71.0%; the fifteen photograph sets within 1 px, mean
+KLTNet 99.7%, KLT 80.2% (KLT loses the illumination changes: 0-11%).
 """
 
 from __future__ import annotations

@@ -35,6 +35,12 @@ are given (``sequence_labels``); its results live in ``--out/<label>/<row>/``.  
 recorded IMU (real data, or semi-real from ``python -m data_gen --trajectory``) runs once, with
 that IMU (spread 0).  Writes
 ``vio_ablation.json`` and ``vio_ablation.md`` in ``--out``.
+
+Expected (``python -m data_gen --out data/<p> --preset <p> --sequences 3 --seed 0 --format euroc``
+for ``vio``, ``vio_fast``, ``vio_lowtex``, seeds 0 1 2; library of 2026-12-24, ``docs/RESULTS.md``,
+"Real data"): mean ATE SE(3) over the nine sequences ``R6-lk`` 2.65 cm, ``KLT`` 80.5 cm (KLT
+diverges on ``vio_lowtex`` 2; 2.63 cm over the other eight). Semi-real V1_02 (``--trajectory``,
+one run on the recorded IMU): ``R6-lk`` 3.69 cm, ``KLT`` 4.54 cm.
 """
 
 from __future__ import annotations

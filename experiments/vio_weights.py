@@ -6,6 +6,9 @@ and once with W = I (scaled to the same mean information); mean ATE over noise s
 
 Writes ``vio_weights.json`` and ``vio_weights.md`` in ``--out``.  The sequence is data_gen's
 ``vio`` preset (seed 0), written once to ``--out/seq``.
+
+Expected (2026-12-16, ``experiments/results/vio_2026-12-16/``): mean ATE SE(3) 3.2 cm with
+W = Sigma^-1 against 8.6 cm with the isotropic W of the same trace (4 seeds).
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 XLA:CPU allocates each executable's temporaries on every call (32.2 MiB for the tracker's step at
 640x480 and 150 tracks).  glibc ``malloc`` serves a block above its ``mmap`` threshold with a fresh
 ``mmap`` and returns it with ``munmap`` on free, so every call touches ~8,200 new pages: ~8,500
-page faults and 23-31 ms of kernel time per frame here (docs/BENCHMARKS.md, sixteenth session).
+page faults and 23-31 ms of kernel time per frame on a 2-core x86-64 machine (docs/log/benchmarks.md).
 glibc raises the threshold by itself after such frees, but never above 32 MiB, and whether a
 process reaches that state depended on its allocation history (a bimodal 27 vs 55 ms per frame
 between processes).  :func:`tune_malloc` fixes the threshold at 512 MiB and keeps up to 1 GiB of

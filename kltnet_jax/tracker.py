@@ -167,7 +167,7 @@ class Tracker:
         config: TrackerConfig = TrackerConfig(),
     ):
         # Per-frame temporaries from glibc's heap, not fresh pages (kltnet_jax._malloc): online at
-        # 150 tracks 16.5-24.3 -> 11.8-16.6 ms/frame on the dev VM.
+        # 150 tracks 16.5-24.3 -> 11.8-16.6 ms/frame on a 2-core AVX-512 machine.
         tune_malloc()
         self.flow = flow
         self.refiner = refiner

@@ -132,8 +132,8 @@ def _first_call(frames: np.ndarray, capacity: int, cache_dir: str) -> dict:
 
 ROUNDS = 3
 """Timing rounds: every variant is timed once per round, the order reversed every other round,
-and the rows report the median.  This project's VM changes speed by up to 2x within minutes
-(docs/BENCHMARKS.md, sixteenth session), so variants timed one after the other at different
+and the rows report the median.  A shared 2-core machine can change speed by up to 2x within
+minutes (docs/log/benchmarks.md), so variants timed one after the other at different
 moments are not comparable; interleaved rounds put the drift on all of them."""
 
 

@@ -121,9 +121,9 @@ def _mb(b: int | None) -> float:
 
 STAGE2_ROUNDS = 15
 """Rounds of the stage-2 timing (every program once per round).  Seven rounds gave the current
-step's ratio to the original program as 4.55x, 4.61x, 5.40x and 6.37x in four runs on one idle VM
-(2026-12-24), where 21 rounds of the two programs alone gave 5.92-6.06x three times: the shared
-VM's slow spells need more rounds than that to average out."""
+step's ratio to the original program as 4.55x, 4.61x, 5.40x and 6.37x in four runs on one idle
+2-core machine, where 21 rounds of the two programs alone gave 5.92-6.06x three times: a shared
+machine's slow spells need more rounds than that to average out."""
 
 
 def run(quick: bool = False) -> list[Row]:
@@ -222,7 +222,7 @@ def run(quick: bool = False) -> list[Row]:
             runs[tag], _ = _prepare_step(refiner_loss(model, cfg), params, optim, batch)
             notes[tag] = f"{what}, conv_grad={conv_grad}, unroll={unroll}"
         # Every program compiled first, then timed in rounds: the machine's drift (+-25% within
-        # minutes on the shared VM) would otherwise land on one program and not the other.
+        # minutes on a shared machine) would otherwise land on one program and not the other.
         times = _rounds(runs, repeats if quick else STAGE2_ROUNDS)
         sec = _medians(times)
         for dtype in dtypes:

@@ -19,7 +19,7 @@ it) runs ~1.7x slower than float32 there (1200 x 1200 x 128: 5.2 vs 3.0 ms on an
 them in float32 there instead: a product of two bfloat16 numbers is exact in float32 and both
 accumulate in float32, so the result is the same up to the order of the float32 sums
 (``tests/ops/test_correlation.py``).  That order is chaotic along a few tracks (one of 134 moved
-by up to 8.9e-3 px in 24 frames, docs/BENCHMARKS.md), above the tracker's 1e-3 px bound for
+by up to 8.9e-3 px in 24 frames, docs/log/benchmarks.md), above the tracker's 1e-3 px bound for
 "tracks unchanged", so the default stays XLA's bfloat16 matmul: the speed (3-16% of the
 tracker's step on an AVX2 CPU) is opt-in.
 """
@@ -59,7 +59,7 @@ def _bf16_inputs_f32_matmul() -> bool:
     docstring).  ``KLTNET_JAX_BF16_MATMUL``: ``xla`` (default: XLA's bfloat16 matmul, the reference
     numbers), ``auto`` (the float32 one on the CPU backend of a CPU without bfloat16 instructions),
     ``rounded`` (always the float32 one).  The two agree to float32 summation order (~1e-6
-    relative), which moves tracks by up to ~1e-2 px (docs/BENCHMARKS.md).  Read at trace time."""
+    relative), which moves tracks by up to ~1e-2 px (docs/log/benchmarks.md).  Read at trace time."""
     mode = os.environ.get(BF16_MATMUL_ENV, "xla").strip().lower() or "xla"
     if mode not in ("auto", "xla", "rounded"):
         raise ValueError(f"{BF16_MATMUL_ENV} must be 'auto', 'xla' or 'rounded', got {mode!r}")

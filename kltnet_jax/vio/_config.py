@@ -58,7 +58,7 @@ class VioConfig:
     indeterminant systems and fewer updates need the QR re-solve (each ~25x a normal update).
     Measured 2026-12-17 with the shipped tracker (R6-lk), 3 IMU seeds: 0.1 instead of 1e-5 took
     the re-solves 60 -> 6 / 10 -> 0 / 0 -> 0 on ``vio_fast`` / ``vio_lowtex`` / ``vio`` and, on
-    ``kltnet bench vio``'s sequence, the back end 212 -> 53 ms/frame (docs/BENCHMARKS.md); every
+    ``kltnet bench vio``'s sequence, the back end 212 -> 53 ms/frame (docs/log/benchmarks.md); every
     row of the VIO ablation (13 rows x 3 sequences x 3 seeds) then moved within its seed spread
     (experiments/results/vio_ablation_2026-12-17/).  The default since then; VIO records written
     before this field existed ran at 1e-5 (the ``UNRECORDED`` metadata), so they count as

@@ -196,8 +196,11 @@ class Tracker:
         ``kltnet_jax.pretrained.PRETRAINED_REFINERS``): ``"refiner"`` (the paper's anisotropic,
         triangulation-supervised R6 weights with the Lucas-Kanade readout, the default),
         ``"refiner_paper"`` (the same weights with the paper's single-shot readout),
-        ``"refiner_fixed"`` / ``"refiner_fixed_paper"`` (R2, W = I, with either readout), and the
-        Hessian-W variants ``"refiner[_fixed]_hessian[_w]"``."""
+        ``"refiner_fixed"`` / ``"refiner_fixed_paper"`` (R2, W = I, with either readout), the
+        Hessian-W variants ``"refiner[_fixed]_hessian[_w]"``, and ``"coarse_lk"`` (no learned
+        part: the shipped readout on the coarse flow, :meth:`coarse_lk`)."""
+        if refiner == "coarse_lk":
+            return cls.coarse_lk(None, config)
         path, overrides = pretrained_refiner(refiner)
         return cls.from_files(None, path, config, refiner_overrides=overrides or None)
 
@@ -209,6 +212,18 @@ class Tracker:
         fmodel, fparams, _ = load_coarse_flow(flow_path)
         config = dataclasses.replace(config, coarse_lk=False)
         return cls(FlowPredictor(fmodel, fparams), CoarseOnlyRefiner(), {}, 1.0, config)
+
+    @classmethod
+    def coarse_lk(cls, flow_path=None, config: TrackerConfig = TrackerConfig()) -> "Tracker":
+        """The shipped tracker without its learned parts: CoarseFlowNet, the half-resolution LK
+        level (``config.coarse_lk`` as given) and the shipped Lucas-Kanade readout (the default
+        refiner's readout fields) from the coarse position, W = I.  ``Tracker.pretrained("coarse_lk")``."""
+        flow_path = Path(flow_path or SHIPPED["coarse_flow"])
+        fmodel, fparams, _ = load_coarse_flow(flow_path)
+        path, overrides = pretrained_refiner("refiner")
+        shipped, _, _ = load_refiner(path, overrides)
+        readout = dataclasses.replace(shipped.config, weights="none")
+        return cls(FlowPredictor(fmodel, fparams), CoarseOnlyRefiner(readout), {}, 1.0, config)
 
     @classmethod
     def from_files(

@@ -288,3 +288,32 @@ def test_coarse_only_tracker_chains_the_coarse_flow(sequence):
     assert moved > 0.1  # the perturbed flow net does move points, so equality is not trivial
     np.testing.assert_allclose(ours.tracks[both], ref.tracks[both], atol=1e-3)
     np.testing.assert_array_equal(ours.weights[ours.valid], np.broadcast_to(np.eye(2), (int(ours.valid.sum()), 2, 2)))
+
+
+def test_a_refiner_with_flowdec_zeroed_tracks_as_coarse_lk(sequence):
+    """``Tracker.pretrained("coarse_lk")`` is the shipped tracker without its learned offset: the
+    shipped refiner with FlowDec's output layer zeroed follows the same positions (its learned W
+    differs, so only the positions and the validity are compared while the scale test passes)."""
+    from kltnet_jax.pretrained import load_refiner, pretrained_refiner
+
+    coarse = Tracker.pretrained("coarse_lk", TrackerConfig(capacity=24, min_distance=10))
+    path, overrides = pretrained_refiner("refiner")
+    model, params, meta = load_refiner(path, overrides)
+    zeroed = jax.tree_util.tree_map_with_path(
+        lambda p, a: jnp.zeros_like(a) if "FlowDec_out" in jax.tree_util.keystr(p) else a, params
+    )
+    assert any("FlowDec_out" in jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(params)[0])
+    learned = Tracker(coarse.flow, model, zeroed, 1e-6, TrackerConfig(capacity=24, min_distance=10))
+    frames = sequence.frames
+    H, W = frames.shape[1:3]
+    pts = np.stack(np.meshgrid(np.linspace(20, W - 21, 4), np.linspace(20, H - 21, 3)), -1).reshape(-1, 2)
+    a, b = coarse.track(frames, pts.astype(np.float32)), learned.track(frames, pts.astype(np.float32))
+    np.testing.assert_array_equal(a.valid, b.valid)
+    assert a.valid[1:].sum() >= 0.5 * a.valid[1:].size
+    np.testing.assert_allclose(a.tracks[a.valid], b.tracks[a.valid], atol=1e-4)
+    # The readout does move points off the coarse flow: with no LK the tracks differ.
+    plain = Tracker(coarse.flow, type(coarse.refiner)(), {}, 1.0, TrackerConfig(capacity=24, min_distance=10))
+    c = plain.track(frames, pts.astype(np.float32))
+    both = a.valid & c.valid
+    assert np.abs(a.tracks[both] - c.tracks[both]).max() > 0.05
+    np.testing.assert_array_equal(a.weights[a.valid], np.broadcast_to(np.eye(2), (int(a.valid.sum()), 2, 2)))

@@ -42,7 +42,8 @@ class VioArgs:
     """Front end: KLTNet (online, redetection on) or OpenCV KLT with VINS-Mono's loop."""
     refiner: str = "refiner"
     """KLTNet refiner: a shipped name (``kltnet_jax.pretrained.PRETRAINED_REFINERS``), a
-    ``.msgpack`` export, or ``coarse`` (CoarseFlowNet alone, W = I: the paper's R1)."""
+    ``.msgpack`` export, ``coarse`` (CoarseFlowNet alone, W = I: the paper's R1), or ``coarse_lk`` (the
+    shipped readout on the coarse flow, no learned part)."""
     max_features: int = 150
     """Track slots (VINS-Mono's MAX_CNT)."""
     min_distance: int = 30

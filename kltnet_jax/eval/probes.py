@@ -1,7 +1,8 @@
 """Precision probes of a refiner and of a whole tracker: questions whose answer is known exactly.
 
 Every function returns a flat dict of plain floats (keys documented in its docstring); nothing
-here writes files or prints (``kltnet probe-refiner`` does, ``kltnet_jax.commands.probe``).
+here writes files or prints (``kltnet_jax.eval.probe_report`` gathers them into one report,
+which ``kltnet probe-refiner`` writes).
 
 - :func:`identical_triplets`: X0 = X_{j-1} = X_j, zero motion priors: the true offset is exactly 0.
 - :func:`shift_response`: X0 = X_{j-1} = patch(I, p), X_j = patch(I, p + s e_axis): the true offset

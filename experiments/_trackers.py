@@ -9,11 +9,14 @@ from pathlib import Path
 def make_tracker(
     refiner: str = "refiner", flow_weights: Path | None = None, coarse_lk: bool = True, lk_readout: bool = True
 ):
-    """A shipped refiner name or a ``.msgpack`` export (with the shipped LK readout fields when
-    ``lk_readout``), on the shipped or the given CoarseFlowNet, ``TrackerConfig.coarse_lk`` as given."""
+    """A shipped refiner name, ``coarse_lk`` (the shipped readout with no learned part) or a
+    ``.msgpack`` export (with the shipped LK readout fields when ``lk_readout``), on the shipped or
+    the given CoarseFlowNet, ``TrackerConfig.coarse_lk`` as given."""
     from kltnet_jax.pretrained import pretrained_refiner
     from kltnet_jax.tracker import Tracker, TrackerConfig
 
+    if refiner == "coarse_lk":
+        return Tracker.coarse_lk(flow_weights, TrackerConfig(coarse_lk=coarse_lk))
     if refiner.endswith(".msgpack"):
         path, overrides = refiner, (pretrained_refiner("refiner")[1] if lk_readout else None)
     else:

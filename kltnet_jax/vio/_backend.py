@@ -555,9 +555,10 @@ class VioStream:
         est, calib, config = self._est, self._calib, self._config
         f = len(self._frame_t)
         t0 = time.perf_counter()
-        self._frame_t.append(o.t_s)
         if f == 0:
             est.start(0, self._init, o)
+            # Recorded once the estimator has taken the frame: a frame it refused is not counted.
+            self._frame_t.append(o.t_s)
             self._kf_frames.append(0)
             self._online.append(est.states[0][0])
             self._active.append(len(est.points))
@@ -569,7 +570,7 @@ class VioStream:
             return
         pim = self._pim
         assert pim is not None  # set when frame 0 was pushed
-        integrate(pim, self._imu, self._frame_t[-2], o.t_s)
+        integrate(pim, self._imu, self._frame_t[-1], o.t_s)
         kf = len(self._kf_frames) - 1
         # Camera rotation since the last keyframe, from the gyro alone.
         R_ic = calib.T_imu_cam[:3, :3]
@@ -588,6 +589,7 @@ class VioStream:
             pred = pim.predict(gtsam.NavState(gtsam.Pose3(T_prev), v_prev), gtsam.imuBias.ConstantBias(ba, bg))
             self._frame_T.append(pred.pose().matrix())
             self._frame_kf.append(False)
+        self._frame_t.append(o.t_s)
         self._frame_time.append(time.perf_counter() - t0)
 
     def result(self) -> VioResult:

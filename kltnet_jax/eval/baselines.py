@@ -7,6 +7,9 @@
   at each feature and chained frame to frame, the stand-in for the paper's "RAFT-Sparse".
 - :func:`coarse_track`: CoarseFlowNet alone (the paper's ablation R1): its 1/4-resolution flow
   sampled at each feature and chained frame to frame, no refiner, W = I.
+- :func:`klt_lk_track`: KLT's frame-to-frame positions as the coarse stage, then the shipped
+  tracker's joint Lucas-Kanade readout against X_{j-1} and X0: the shipped readout with no
+  learned part and no CoarseFlowNet, the strongest classical peer of the shipped tracker.
 - :class:`KltFrontEnd`: KLT online with VINS-Mono's refill (stable ids, new features each frame),
   the interface of ``Tracker.init/step``: what a VIO back end consumes.
 """
@@ -172,6 +175,93 @@ def coarse_track(flow, frames: np.ndarray, points0: np.ndarray, *, border: float
         prev = cur
     weights = np.broadcast_to(np.eye(2, dtype=np.float32), (T, P, 2, 2)).copy()
     return TrackResult(tracks=tracks, valid=valid, weights=weights)
+
+
+def klt_lk_track(
+    frames: np.ndarray,
+    points0: np.ndarray,
+    *,
+    readout=None,
+    win_size: int = 21,
+    max_level: int = 3,
+    border: float = 1.0,
+) -> TrackResult:
+    """Track ``points0 (P, 2)`` through ``frames (T, H, W[, 3]) uint8``: each frame, OpenCV's
+    pyramidal LK moves every live track from its previous (refined) position, then the shipped
+    readout aligns the patch there to X_{j-1} (the previous frame's patch at the previous
+    position) and X0 (frame 0's patch at ``points0``) jointly, as the tracker's refiner does
+    (``models.lk_readout`` from offset 0, border masks included).  ``readout``: a
+    ``RefinerConfig`` holding the readout fields (default: the shipped tracker's).  A track is
+    lost when KLT reports failure or it leaves the image (``border`` px, VINS-Mono's
+    ``inBorder``); W = I."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from kltnet_jax.models import lk_readout
+    from kltnet_jax.ops import extract_patches, patch_mask
+    from kltnet_jax.pretrained import load_refiner, pretrained_refiner
+
+    frames, points0 = _check(frames, points0)
+    if readout is None:
+        path, overrides = pretrained_refiner("refiner")
+        readout = load_refiner(path, overrides)[0].config
+    cfg = dataclasses.replace(readout, weights="none")
+    if cfg.lk_iterations <= 0:
+        raise ValueError("klt_lk_track needs an LK readout (lk_iterations > 0)")
+    r = cfg.patch_size
+    T, H, W = frames.shape[:3]
+    P = len(points0)
+    grays = [np.asarray(to_gray(f)) for f in frames]
+    u8 = [_gray(f) for f in frames]
+    slots = max(32, -(-P // 32) * 32)  # one compiled program per 32-slot bucket
+
+    @jax.jit
+    def polish(g_prev, g_cur, g0, p_prev, p_cur, p0):
+        x_prev, _ = extract_patches(g_prev, p_prev, r)
+        x_cur, _ = extract_patches(g_cur, p_cur, r)
+        x0, _ = extract_patches(g0, p0, r)
+        masks = tuple(patch_mask(c, H, W, r) for c in (p0, p_prev, p_cur))
+        offset, _, _ = lk_readout(cfg, x0, x_prev, x_cur, jnp.zeros_like(p_cur), masks)
+        return p_cur + offset
+
+    def pad(a):
+        return np.concatenate([a, np.repeat(a[:1], slots - len(a), axis=0)]) if len(a) < slots else a
+
+    tracks = np.zeros((T, P, 2), np.float32)
+    valid = np.zeros((T, P), bool)
+    tracks[0], valid[0] = points0, True
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
+    lk = dict(winSize=(win_size, win_size), maxLevel=max_level, criteria=criteria)
+    g0 = jnp.asarray(grays[0])
+    for j in range(1, T):
+        alive = valid[j - 1]
+        tracks[j] = tracks[j - 1]
+        if not (alive.any() and P):
+            continue
+        idx = np.flatnonzero(alive)
+        p_prev = tracks[j - 1][idx]
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(u8[j - 1], u8[j], p_prev.reshape(-1, 1, 2), None, **lk)
+        p1 = p1.reshape(-1, 2)
+        ok = st.reshape(-1).astype(bool) & np.all(np.isfinite(p1), axis=1)
+        p1 = np.where(ok[:, None], p1, p_prev).astype(np.float32)
+        n = len(idx)
+        refined = np.asarray(
+            polish(
+                jnp.asarray(grays[j - 1]),
+                jnp.asarray(grays[j]),
+                g0,
+                jnp.asarray(pad(p_prev)),
+                jnp.asarray(pad(p1)),
+                jnp.asarray(pad(points0[idx])),
+            )
+        )[:n]
+        ok &= np.all(np.isfinite(refined), axis=1) & _inside(refined, H, W, border)
+        tracks[j, idx] = np.where(ok[:, None], refined, tracks[j - 1, idx])
+        valid[j, idx] = ok
+    weights = np.broadcast_to(np.eye(2, dtype=np.float32), (T, P, 2, 2)).copy()
+    return TrackResult(tracks, valid, weights)
 
 
 class KltFrontEnd:

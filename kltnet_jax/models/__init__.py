@@ -12,6 +12,7 @@ from ._refiner import RefinerConfig as RefinerConfig
 from ._refiner import RefinerOutput as RefinerOutput
 from ._refiner import TriPatchRefiner as TriPatchRefiner
 from ._refiner import init_refiner as init_refiner
+from ._refiner import lk_readout as lk_readout
 from ._refiner import reference_patch as reference_patch
 from ._unroll import Unrolled as Unrolled
 from ._unroll import half_resolution_lk as half_resolution_lk

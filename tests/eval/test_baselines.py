@@ -81,3 +81,22 @@ def test_klt_front_end_keeps_ids_tracks_motion_and_refills():
         born_later += int(new.sum())
     assert born_later > 0, "content left the image, yet nothing was redetected"
     assert int(out.ids[out.valid].max()) >= len(first), "new features must get new ids"
+
+
+def test_klt_lk_tracks_translation_and_follows_the_shipped_readout():
+    """KLT + the shipped LK readout on an exactly translating photograph: sub-pixel tracks (the
+    translation is the oracle), at least as close as KLT alone, and the readout moves KLT's
+    positions (the polish is applied, not skipped)."""
+    frames, offsets = _translating_sequence(T=8)
+    p0 = cv2.goodFeaturesToTrack(frames[0], 40, 0.01, 8).reshape(-1, 2)
+    p0 = p0[(p0[:, 0] > 20) & (p0[:, 0] < 140) & (p0[:, 1] > 20) & (p0[:, 1] < 100)]
+    ours, klt = baselines.klt_lk_track(frames, p0), baselines.klt_track(frames, p0)
+    gt = p0[None] + offsets[:, None, :]
+    both = ours.valid & klt.valid
+    assert ours.valid[-1].mean() > 0.8
+    e_ours = np.linalg.norm(ours.tracks - gt, axis=-1)[both]
+    e_klt = np.linalg.norm(klt.tracks - gt, axis=-1)[both]
+    assert np.median(e_ours) < 0.1, np.median(e_ours)
+    assert np.median(e_ours) <= np.median(e_klt) + 0.01
+    assert np.abs(ours.tracks[1:][both[1:]] - klt.tracks[1:][both[1:]]).max() > 1e-3
+    np.testing.assert_array_equal(ours.weights, np.broadcast_to(np.eye(2), ours.weights.shape))

@@ -14,6 +14,11 @@ Layout of a run directory::
 
 Rows that train the same refiner share one training run (R6 is also P-triplet, the solver
 reference and the source of the N* rows).  See ``experiments/README.md`` for wall times.
+
+Expected (``--preset cpu`` on 8 ``eval`` sequences x 200 frames, the shipped 20,000-step
+CoarseFlowNet, 2-core CPU, ``experiments/results/flow20k_2026-12-15/``): within 1 px OpenCV KLT
+53.5%, R1 4.3%, R2 45.7%, R6 48.8% (the paper's readout; with the shipped LK readout R6 80.1%,
+``experiments/results/readout_2026-12-16/``).
 """
 
 from __future__ import annotations

@@ -50,6 +50,10 @@ class VioArgs:
     """Minimum distance between features at (re)detection, pixels."""
     sigma_px: float = 1.5
     """Pixel standard deviation of a median observation: W_px = W / sigma_px^2 (KLT: W = I)."""
+    match_trace: bool = False
+    """Bring every front end's W to median trace 1 before ``sigma_px`` applies
+    (``vio.SequenceRunConfig.match_trace``), so W = I and the learned or Hessian W compare at
+    one scale."""
     max_frames: int | None = None
     """Use only the first frames (after the first one with ground truth)."""
     imu_noise_seeds: tuple[int, ...] = ()
@@ -90,6 +94,7 @@ def run_vio_command(args: VioArgs, frontend: Any = None) -> dict[str, Any]:
         vio=args.vio,
         sigma_px=args.sigma_px,
         frontend_weights=args.tracker != "klt",
+        match_trace=args.match_trace,
         max_frames=args.max_frames,
         pipeline=args.pipeline,
     )

@@ -61,6 +61,11 @@ class SequenceRunConfig:
     """Pixel standard deviation of a median observation: W_px = W / sigma_px^2."""
     frontend_weights: bool = True
     """Pass the front end's W to the back end; False uses W = I (OpenCV KLT has no weights)."""
+    match_trace: bool = False
+    """Divide every W by the median trace of all the front end's W so far (this frame's
+    included; causal), so that W = I, the learned W and the Hessian W all enter the back end at
+    median trace 1 and only their shapes and relative sizes differ.  Off: W as the front end
+    gives it (W = I has trace 2, the learned W median trace ~1)."""
     max_frames: int | None = None
     """Use only the first frames (after the first one with ground truth)."""
     pipeline: bool = False
@@ -264,6 +269,7 @@ def _track_frames(
     pixels, W in pixel information units) and the front end's seconds for it."""
     calib = sequence.calib
     distorted = calib.distortion_model != "none" and np.any(calib.distortion != 0)
+    traces = MedianTrace()
     state = None
     for i, j in enumerate(frames):
         frame = sequence.frame(j)
@@ -276,9 +282,31 @@ def _track_frames(
         uv = o.positions[live].astype(np.float64)
         if distorted:
             uv = calib.undistort(uv)
-        W = pixel_information(o.weights[live] if config.frontend_weights else None, (len(live),), config.sigma_px)
+        W_front = np.asarray(o.weights[live], np.float64) if config.frontend_weights else None
+        if config.match_trace:
+            W_front = traces.normalise(np.broadcast_to(np.eye(2), (len(live), 2, 2)) if W_front is None else W_front)
+        W = pixel_information(W_front, (len(live),), config.sigma_px)
         t_s = (int(sequence.cam_t_ns[j]) - t0_ns) * 1e-9
         yield FrameObservations(t_s, o.ids[live].astype(np.int64), uv, W), dt
+
+
+class MedianTrace:
+    """The running median of the traces of every W seen so far (``SequenceRunConfig.match_trace``)."""
+
+    def __init__(self) -> None:
+        self._traces: list[np.ndarray] = []
+
+    def normalise(self, W: np.ndarray) -> np.ndarray:
+        """``W (P, 2, 2)`` divided by the median trace over all W so far, these included."""
+        W = np.asarray(W, np.float64)
+        if len(W):
+            self._traces.append(np.trace(W, axis1=-2, axis2=-1))
+        if not self._traces:
+            return W
+        m = float(np.median(np.concatenate(self._traces)))
+        if not np.isfinite(m) or m <= 0:
+            raise ValueError(f"the front end's W have a median trace of {m}: cannot match their scale")
+        return W / m
 
 
 def _backend_inputs(

@@ -118,3 +118,38 @@ def test_keyframe_parallax_ignores_pure_rotation():
     few = FrameObservations(0.05, ids[:10], uv0[:10], W[:10])
     assert is_keyframe(1, 0, few, kf, np.eye(3), K, cfg)
     assert is_keyframe(100, 0, FrameObservations(5.0, ids, uv0, W), kf, np.eye(3), K, cfg)
+
+
+def test_matched_trace_gives_every_w_kind_the_same_median_trace():
+    """``SequenceRunConfig.match_trace``: W = I (trace 2), a learned-like anisotropic W and a
+    Hessian-like W of another scale all come out at median trace 1, frame after frame, and the
+    ratios within one kind are kept."""
+    from kltnet_jax.vio._sequence import MedianTrace
+
+    rng = np.random.default_rng(0)
+
+    def aniso(n, scale):
+        a = rng.uniform(0, np.pi, n)
+        R = np.stack([np.cos(a), -np.sin(a), np.sin(a), np.cos(a)], -1).reshape(n, 2, 2)
+        d = np.stack([rng.uniform(0.1, 1, n), rng.uniform(0.1, 1, n)], -1) * scale * rng.lognormal(0, 0.5, (n, 1))
+        return np.einsum("nij,nj,nkj->nik", R, d, R)
+
+    kinds = {
+        "identity": lambda n: np.broadcast_to(np.eye(2), (n, 2, 2)),
+        "learned": lambda n: aniso(n, 1.0),
+        "hessian": lambda n: aniso(n, 37.0),
+    }
+    for name, make in kinds.items():
+        m = MedianTrace()
+        out = [m.normalise(make(n)) for n in (40, 55, 60, 3)]
+        traces = np.concatenate([np.trace(w, axis1=-2, axis2=-1) for w in out[1:]])
+        # Each frame is divided by the running median: the later frames' pooled median is ~1.
+        assert abs(np.median(traces) - 1.0) < 0.15, (name, np.median(traces))
+        first = out[0]
+        t0 = np.trace(first, axis1=-2, axis2=-1)
+        assert np.median(t0) == pytest.approx(1.0), name
+    np.testing.assert_allclose(
+        MedianTrace().normalise(np.broadcast_to(np.eye(2), (5, 2, 2))), np.eye(2)[None] / 2 + 0 * np.ones((5, 1, 1))
+    )
+    with pytest.raises(ValueError, match="median trace"):
+        MedianTrace().normalise(np.zeros((4, 2, 2)))

@@ -33,15 +33,17 @@ from ._types import Calibration, FrameObservations, ImuData, ImuNoise, VioState
 @dataclasses.dataclass(frozen=True)
 class ImuInput:
     """IMU samples for one back-end run: ``t_ns (M,)`` int64 in the camera's clock, ``gyro`` and
-    ``accel (M, 3)``, and the true biases at every sample ``(M, 3)`` (the start state takes them
-    at the first ground-truth time; a simulation knows them).  ``seed`` labels a resimulated draw
-    (``data_gen.resimulate_imu``); None is the IMU recorded with the sequence."""
+    ``accel (M, 3)``, and, where a simulation knows them, the true biases at every sample
+    ``(M, 3)``: the start state takes them at the first ground-truth time, which must then be a
+    sample.  Without them the start biases are the ground truth's (zero for a pose-only one).
+    ``seed`` labels a resimulated draw (``data_gen.resimulate_imu``); None is the IMU recorded
+    with the sequence."""
 
     t_ns: np.ndarray
     gyro: np.ndarray
     accel: np.ndarray
-    bias_gyro: np.ndarray
-    bias_accel: np.ndarray
+    bias_gyro: np.ndarray | None = None
+    bias_accel: np.ndarray | None = None
     seed: int | None = None
 
     @classmethod
@@ -139,14 +141,8 @@ def initialisation_note(sequence: Any) -> str:
 
 
 def recorded_imu(sequence: Any) -> ImuInput:
-    """The sequence's own IMU, with its ground-truth biases (zeros for a pose-only ground truth)."""
-    n = len(sequence.imu_t_ns)
-    if sequence.has_full_state:
-        idx = np.clip(np.searchsorted(sequence.gt_t_ns, sequence.imu_t_ns), 0, len(sequence.gt_t_ns) - 1)
-        bg, ba = sequence.gt_bias_gyro[idx], sequence.gt_bias_accel[idx]
-    else:
-        bg = ba = np.zeros((n, 3))
-    return ImuInput(sequence.imu_t_ns, sequence.gyro, sequence.accel, bg, ba)
+    """The sequence's own IMU; the start biases come from its ground truth."""
+    return ImuInput(sequence.imu_t_ns, sequence.gyro, sequence.accel)
 
 
 def first_frame_with_groundtruth(cam_t_ns: np.ndarray, gt_t_ns: np.ndarray, tol_ns: int) -> tuple[int, int]:
@@ -314,29 +310,26 @@ def _backend_inputs(
 ) -> tuple[ImuData, Calibration, ImuNoise, VioState, VioConfig]:
     """:class:`VioStream`'s arguments: the IMU around the frames' span, the start state at ground
     truth row ``gt_row`` (velocity differenced and wide bias priors for a pose-only ground truth)."""
+    simulated = imu.bias_gyro is not None and imu.bias_accel is not None
     i0 = int(np.searchsorted(imu.t_ns, sequence.gt_t_ns[gt_row]))
-    if imu.seed is not None and (i0 >= len(imu.t_ns) or imu.t_ns[i0] != sequence.gt_t_ns[gt_row]):
+    if simulated and (i0 >= len(imu.t_ns) or imu.t_ns[i0] != sequence.gt_t_ns[gt_row]):
         raise ValueError("the resimulated IMU has no sample at the first ground-truth time")
-    i0 = min(i0, len(imu.t_ns) - 1)
     end_ns = int(sequence.cam_t_ns[frames[-1]])
     keep = (imu.t_ns >= t0_ns - 50_000_000) & (imu.t_ns <= end_ns + 50_000_000)
     imu_data = ImuData(_seconds(imu.t_ns[keep], t0_ns), imu.gyro[keep], imu.accel[keep])
     c = sequence.calib
     noise = ImuNoise(c.gyro_noise_density, c.accel_noise_density, c.gyro_random_walk, c.accel_random_walk)
     vio_config = config.vio
+    if imu.bias_gyro is not None and imu.bias_accel is not None:
+        bg0, ba0 = imu.bias_gyro[i0], imu.bias_accel[i0]
+    elif sequence.has_full_state:
+        bg0, ba0 = sequence.gt_bias_gyro[gt_row], sequence.gt_bias_accel[gt_row]
+    else:
+        bg0, ba0 = np.zeros(3), np.zeros(3)
     if sequence.has_full_state:
         v0 = sequence.gt_v_world[gt_row]
-        bg0, ba0 = (
-            (sequence.gt_bias_gyro[gt_row], sequence.gt_bias_accel[gt_row])
-            if imu.seed is None
-            else (
-                imu.bias_gyro[i0],
-                imu.bias_accel[i0],
-            )
-        )
     else:
         v0 = differenced_velocity(sequence.gt_t_ns, sequence.gt_T_world_imu[:, :3, 3], gt_row)
-        bg0, ba0 = (np.zeros(3), np.zeros(3)) if imu.seed is None else (imu.bias_gyro[i0], imu.bias_accel[i0])
         vio_config = dataclasses.replace(
             vio_config,
             prior_velocity_sigma_mps=vio_config.prior_unknown_velocity_sigma_mps,

@@ -32,6 +32,7 @@ READOUT_FIELDS = frozenset(
     {
         "lk_iterations",
         "lk_template",
+        "lk_adjoint",
         "lk_window",
         "lk_sigma",
         "lk_min_eig",

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from kltnet_jax.geometry import isotropic_weight_matrix, weight_matrix, weight_scale
+from kltnet_jax.geometry import isotropic_weight_matrix, sqrtm_psd_2x2, weight_matrix, weight_scale
 from kltnet_jax.ops import LKResult, conv2d_valid, conv2d_valid_1ch, lk_align_batch
 
 
@@ -104,7 +104,12 @@ class RefinerConfig:
     """Texture test (minimum Hessian eigenvalue per window pixel, normalised intensities):
     below it the learned offset is kept."""
 
-    lk_weights: Literal["learned", "hessian"] = "learned"
+    lk_adjoint: Literal["unrolled", "implicit"] = "unrolled"
+    """How gradients pass through the LK readout in training (``kltnet_jax.ops.lk_align_batch``):
+    through its iterations, or by the implicit function theorem at the converged alignment.
+    Same values; owns no parameters."""
+
+    lk_weights: Literal["learned", "hessian", "corrected_hessian"] = "learned"
     """Where W comes from.  ``learned``: ConfDec (per ``weights``; the paper).  ``hessian`` (needs
     ``lk_iterations > 0``): the information matrix of the LK estimate itself, ``W ~ lk_weight_gain *
     H / (cost + lk_cost_floor)``, ``H`` the Gauss-Newton Hessian of the last alignment (summed over
@@ -114,7 +119,18 @@ class RefinerConfig:
     constrains only its normal), small where the patch has little texture or the aligned patches
     still differ.  Owns no parameters; ConfDec is then unused.  ``scale`` is ``tr W``, as for the
     learned anisotropic W (so the tracker's min-scale test then reads the Hessian too; see
-    ``lk_scale``)."""
+    ``lk_scale``).  ``corrected_hessian``: that Hessian W with a learned correction,
+    ``W = W_H^1/2 C W_H^1/2``, ``C = 2 W(s, alpha, beta)`` from ConfDec (needs ``weights="anisotropic"``):
+    ConfDec's zero-initialised head gives ``C = I``, so training starts at the Hessian W and can
+    rescale and reshape it per observation; ``scale`` is ``tr W``."""
+
+    conf_lk: bool = False
+    """Condition ConfDec on the LK readout's result (needs ``lk_iterations > 0``): the normalised
+    Hessian, the residual cost at the start and at the answer, the LK's move away from FlowDec's
+    offset, acceptance, and the aligned residual pooled to 3x3 cells per template.  They enter
+    ConfDec's hidden layer through their own zero-initialised layer (``ConfDec_lk``), so a refiner
+    trained without them starts from its own outputs.  The features are detached: W is predicted
+    for the alignment, the alignment is not moved to look confident."""
 
     lk_scale: Literal["weights", "learned"] = "weights"
     """Where ``scale`` comes from with ``lk_weights="hessian"``.  ``weights``: ``tr W`` of the
@@ -152,6 +168,9 @@ class RefinerOutput(NamedTuple):
     """Symmetric positive-definite confidence weight (per ``RefinerConfig.weights``)."""
     scale: Float[Array, "*batch"]
     """s = (1 + |s~|)^sign(s~); 1 when ``weights="none"``.  The tracker thresholds s / median(s)."""
+    start: Float[Array, "*batch 2"] | None = None
+    """FlowDec's own offset, where the LK readout started (None without the LK readout): training
+    supervises it too, since the converged alignment barely depends on its start."""
 
 
 class ReferencePatch(NamedTuple):
@@ -405,15 +424,26 @@ class TriPatchRefiner(nn.Module):
         # Zero-initialised heads: an untrained refiner keeps the coarse position and predicts the
         # same W for every track (s = 1: I/2 anisotropic, I isotropic), a neutral start.
         offset = cfg.offset_scale * nn.Dense(2, kernel_init=nn.initializers.zeros, name="FlowDec_out")(hf)
-        if cfg.lk_weights not in ("learned", "hessian"):
-            raise ValueError(f"unknown lk_weights {cfg.lk_weights!r}; choose 'learned' or 'hessian'")
-        if cfg.lk_weights == "hessian" and cfg.lk_iterations <= 0:
-            raise ValueError("lk_weights='hessian' needs the LK readout (lk_iterations > 0)")
+        if cfg.lk_weights not in ("learned", "hessian", "corrected_hessian"):
+            raise ValueError(
+                f"unknown lk_weights {cfg.lk_weights!r}; choose 'learned', 'hessian' or 'corrected_hessian'"
+            )
+        if cfg.lk_weights != "learned" and cfg.lk_iterations <= 0:
+            raise ValueError(f"lk_weights={cfg.lk_weights!r} needs the LK readout (lk_iterations > 0)")
+        if cfg.lk_weights == "corrected_hessian" and cfg.weights != "anisotropic":
+            raise ValueError("lk_weights='corrected_hessian' needs weights='anisotropic' (its correction is a full W)")
+        if cfg.conf_lk and cfg.lk_iterations <= 0:
+            raise ValueError("conf_lk needs the LK readout (lk_iterations > 0)")
         if cfg.lk_scale not in ("weights", "learned"):
             raise ValueError(f"unknown lk_scale {cfg.lk_scale!r}; choose 'weights' or 'learned'")
         if cfg.lk_iterations > 0:
+            learned_offset = offset
             offset, lk, n_templates = lk_readout(cfg, x0, x_prev, x_cur, offset, masks)
-        hc = nn.relu(nn.Dense(cfg.hidden, name="ConfDec_hidden")(z))
+        h_conf = nn.Dense(cfg.hidden, name="ConfDec_hidden")(z)
+        if cfg.conf_lk:
+            feats = jax.lax.stop_gradient(lk_features(lk, n_templates, offset - learned_offset, cfg.prior_scale))
+            h_conf = h_conf + nn.Dense(cfg.hidden, kernel_init=nn.initializers.zeros, name="ConfDec_lk")(feats)
+        hc = nn.relu(h_conf)
         raw = nn.Dense(3, kernel_init=nn.initializers.zeros, name="ConfDec_out")(hc)
 
         if cfg.weights == "anisotropic":
@@ -429,9 +459,14 @@ class TriPatchRefiner(nn.Module):
             W = lk_information(lk, n_templates, cfg.lk_weight_gain, cfg.lk_cost_floor)
             if cfg.lk_scale == "weights":
                 scale = W[:, 0, 0] + W[:, 1, 1]
+        elif cfg.lk_weights == "corrected_hessian":
+            root = sqrtm_psd_2x2(lk_information(lk, n_templates, cfg.lk_weight_gain, cfg.lk_cost_floor))
+            W = root @ (2.0 * W) @ root
+            W = 0.5 * (W + jnp.swapaxes(W, -1, -2))
+            scale = W[:, 0, 0] + W[:, 1, 1]
 
-        out = RefinerOutput(offset, raw, W, scale)
-        return RefinerOutput(*(a.reshape(batch + a.shape[1:]) for a in out))
+        out = RefinerOutput(offset, raw, W, scale, learned_offset if cfg.lk_iterations > 0 else None)
+        return jax.tree.map(lambda a: a.reshape(batch + a.shape[1:]), out)
 
 
 def lk_readout(
@@ -459,6 +494,7 @@ def lk_readout(
             eps=cfg.norm_eps,
             template_mask=tm,
             patch_mask=pm,
+            adjoint=cfg.lk_adjoint,
         )
 
     m0, m_prev, m_cur = (None, None, None) if masks is None else masks
@@ -476,6 +512,28 @@ def lk_readout(
         res = align(t, x_cur, offset, tm, m_cur)
         offset = res.offset
     return offset, res, t.shape[1]
+
+
+def lk_features(lk: LKResult, templates: int, lk_move: Float[Array, "B 2"], prior_scale: float) -> Float[Array, "B F"]:
+    """What ConfDec sees of the LK readout (``RefinerConfig.conf_lk``), each O(1): log diagonal and
+    correlation of the per-template Hessian, log residual cost at the answer, its log drop from the
+    start, acceptance, the LK's move from FlowDec's offset (``lk_move``, in units of ``prior_scale``
+    px), and the log mean squared aligned residual in 3x3 cells of the window, per template."""
+    floor = 1e-4
+    H = lk.hessian / templates
+    hxx, hyy, hxy = H[:, 0, 0], H[:, 1, 1], H[:, 0, 1]
+    corr = hxy / jnp.sqrt(hxx * hyy + floor * floor)
+    log_cost = jnp.log(lk.cost + floor)
+    drop = jnp.log(lk.initial_cost + floor) - log_cost
+    B, k, w, _ = lk.residual.shape
+    cell = w // 3
+    sq = lk.residual[:, :, : 3 * cell, : 3 * cell] ** 2
+    pooled = sq.reshape(B, k, 3, cell, 3, cell).mean(axis=(3, 5)).reshape(B, 9 * k)
+    scalars = [jnp.log(hxx + floor), jnp.log(hyy + floor), corr, log_cost, drop, lk.accepted.astype(H.dtype)]
+    return jnp.concatenate(
+        [jnp.stack(scalars, -1), lk_move / prior_scale, jnp.log(pooled + floor)],
+        axis=-1,
+    )
 
 
 def lk_information(lk: LKResult, templates: int, gain: float, cost_floor: float) -> Float[Array, "B 2 2"]:

@@ -49,6 +49,8 @@ class Unrolled(NamedTuple):
     refined_inside: Bool[Array, "Nm1 P"]
     """The refined position p_j is at least 1 px inside frame j (else the track has left the
     image)."""
+    start: Float[Array, "Nm1 P 2"] | None = None
+    """The refiner's offset before its LK readout (``RefinerOutput.start``; None without one)."""
 
 
 def refine_sequence(
@@ -246,4 +248,4 @@ def refine_step(
     p = p_coarse + out.offset
     valid = in_border(p_prev, H, W) & in_border(pc, H, W)
     inside = in_border(jax.lax.stop_gradient(p), H, W)
-    return Unrolled(p, p_coarse, out.offset, out.W, out.scale, out.raw, valid, inside)
+    return Unrolled(p, p_coarse, out.offset, out.W, out.scale, out.raw, valid, inside, out.start)

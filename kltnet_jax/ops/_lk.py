@@ -20,7 +20,7 @@ is removed per window, as in normalised cross-correlation, since frames differ i
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -42,6 +42,10 @@ class LKResult(NamedTuple):
     accepted: Bool[Array, ""]
     """False where the initial offset was kept: too little texture (min eigenvalue of the mean
     Hessian below ``min_eig``), the start outside the patch, or a cost that did not decrease."""
+    initial_cost: Float[Array, ""]
+    """Weighted mean squared residual at the starting offset (``cost`` where not accepted)."""
+    residual: Float[Array, "k w w"]
+    """Normalised residual of the current window against each template at ``offset``."""
 
 
 def _window_weights(window: int, sigma: float, dtype) -> Float[Array, "w w"]:
@@ -107,6 +111,7 @@ def lk_align_batch(
     eps: float = 1e-2,
     template_mask: Float[Array, "B k r r"] | None = None,
     patch_mask: Float[Array, "B r r"] | None = None,
+    adjoint: Literal["unrolled", "implicit"] = "unrolled",
 ) -> LKResult:
     """Align each ``patch`` to its ``k`` templates by translation, starting from ``offset0``;
     every field of the result has the leading batch axis ``B``.
@@ -127,9 +132,21 @@ def lk_align_batch(
     gradient's four neighbours and, at the starting offset, in the current patch; each
     template's weights are renormalised over what is left.  Without them every pixel counts.
 
+    ``adjoint`` says how gradients reach the inputs (patches, templates, ``offset0``).
+    ``unrolled``: through every Gauss-Newton iteration, as written (exact for the program, and
+    what a few iterations from a learned start give).  ``implicit``: the implicit function theorem
+    at the answer, where the steepest-descent image of the residual vanishes (``b(o*) = 0``):
+    ``do*/dtheta = -(db/do)^-1 db/dtheta``, with ``db/do`` the exact 2x2 Jacobian at ``o*`` (not the
+    inverse-compositional Hessian).  That is the derivative of the converged alignment: it does not
+    depend on ``offset0`` (zero gradient there for accepted tracks), needs no stored iterations,
+    and is exact only where the iterations converged.  Rejected tracks pass ``offset0`` through.
+    Values are the same for both.
+
     Written on whole batches (no vmap of a per-patch loop): the per-patch form ran ~5x slower on
     XLA:CPU for the tracker's 150 tracks.
     """
+    if adjoint not in ("unrolled", "implicit"):
+        raise ValueError(f"lk_align_batch: adjoint must be 'unrolled' or 'implicit', got {adjoint!r}")
     if (
         patch.ndim != 3
         or template.ndim != 4
@@ -198,18 +215,26 @@ def lk_align_batch(
         return s - t
 
     cost_of = lambda res: wsum(res * res).sum(1) / k  # noqa: E731
+
+    def steepest(res):  # J^T r of the inverse-compositional form: zero at the answer
+        return jnp.stack([jnp.sum(wgx * res, axis=(1, 2, 3)), jnp.sum(wgy * res, axis=(1, 2, 3))], -1)
+
     offset, cost0 = start, None
     # A Python loop: a handful of iterations, and XLA fuses across them (a scan did not help).
     for _ in range(iterations):
         res = residual(offset)
         if cost0 is None:
             cost0 = cost_of(res)
-        bx, by = jnp.sum(wgx * res, axis=(1, 2, 3)), jnp.sum(wgy * res, axis=(1, 2, 3))
+        sd = steepest(res)
+        bx, by = sd[:, 0], sd[:, 1]
         # 2x2 solve in closed form (the Hessian is fixed: inverse compositional).
         dx = (hyy * bx - hxy * by) / safe_det
         dy = (hxx * by - hxy * bx) / safe_det
         offset = jnp.clip(offset - jnp.stack([dx, dy], -1), -limit, limit)
-    cost = cost_of(residual(offset))
+    if adjoint == "implicit" and iterations > 0:
+        offset = _implicit(lambda o: steepest(residual(o)), offset)
+    res = residual(offset)
+    cost = cost_of(res)
     if cost0 is None:
         cost0 = cost
     inside = jnp.all(jnp.abs(offset0) <= limit, axis=-1)
@@ -220,4 +245,23 @@ def lk_align_batch(
         hessian=hessian,
         cost=jnp.where(accepted, cost, cost0),
         accepted=accepted,
+        initial_cost=cost0,
+        residual=res,
     )
+
+
+def _implicit(b, o: Float[Array, "B 2"]) -> Float[Array, "B 2"]:
+    """``o`` in value, with the implicit-function gradient of the root of ``b`` (per track, 2 -> 2)
+    at ``o``: ``o* - A^-1 (b(o*) - sg(b(o*)))``, ``A = sg(db/do)``, whose value is ``o*`` exactly and
+    whose derivative is ``-A^-1 db/dtheta``."""
+    o = jax.lax.stop_gradient(o)
+    # Tracks are independent, so one tangent per axis for all tracks gives the per-track 2x2 Jacobian.
+    cols = [jax.jvp(b, (o,), (jnp.zeros_like(o).at[:, i].set(1.0),))[1] for i in range(2)]
+    A = jax.lax.stop_gradient(jnp.stack(cols, -1))  # (B, 2, 2): A[:, r, c] = db_r / do_c
+    det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
+    det = jnp.where(jnp.abs(det) > jnp.finfo(o.dtype).tiny, det, 1.0)
+    v = b(o)
+    v = v - jax.lax.stop_gradient(v)
+    dx = (A[:, 1, 1] * v[:, 0] - A[:, 0, 1] * v[:, 1]) / det
+    dy = (A[:, 0, 0] * v[:, 1] - A[:, 1, 0] * v[:, 0]) / det
+    return o - jnp.stack([dx, dy], -1)

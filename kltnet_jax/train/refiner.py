@@ -40,7 +40,6 @@ from kltnet_jax.models import (
     Unrolled,
     init_refiner,
     reference_patch,
-    refine_sequence,
     refine_sequences,
 )
 from kltnet_jax.ops import to_gray
@@ -93,6 +92,15 @@ class RefinerTrainConfig:
     """Weight of the triangulation loss (paper: 320)."""
     lambda_nll: float = 0.05
     """Weight of the reprojection-NLL loss of the NLL strategies."""
+    lambda_start: float = 1.0
+    """With the LK readout in the loop (``refiner.lk_iterations > 0``): weight of the same L1 offset
+    loss on FlowDec's own offset, where the LK starts.  The converged alignment hardly depends on
+    its start (not at all under ``lk_adjoint="implicit"``), so without it FlowDec would learn only
+    where the LK rejects a track."""
+    coarse_lk: bool = False
+    """Move each coarse position by the half-resolution LK before the refiner, as the shipped
+    tracker does (``Tracker(coarse_lk=True)``, ``kltnet_jax.models.half_resolution_lk``): the
+    refiner then trains on the coarse positions it sees at run time."""
     tri_iterations: int = 2
     """Damped Gauss-Newton updates after the DLT (paper: 2)."""
     damping: float = 0.1
@@ -138,8 +146,15 @@ def sequence_loss(
     ``gt (N, P, 2)``, ``track_mask (P,)``, ``K (3, 3)``, ``R (N, 3, 3)``, ``t (N, 3)``."""
     apply = mixed_apply(model.apply, cfg.compute_dtype)
     refine = lambda *a: apply(params, *a)  # noqa: E731
-    u = refine_sequence(refine, batch["frames"], batch["flows"], batch["gt"][0], patch_size=cfg.refiner.patch_size)
-    return unrolled_loss(u, batch, cfg)
+    u = refine_sequences(
+        refine,
+        batch["frames"][None],
+        batch["flows"][None],
+        batch["gt"][None, 0],
+        patch_size=cfg.refiner.patch_size,
+        coarse_lk=cfg.coarse_lk,
+    )
+    return unrolled_loss(jax.tree.map(lambda a: a[0], u), batch, cfg)
 
 
 def unrolled_loss(
@@ -163,6 +178,10 @@ def unrolled_loss(
         "obs": mf.sum(),
     }
     loss = l_off
+    if u.start is not None and cfg.lambda_start > 0:
+        l_start = losses.offset_l1(u.start, gt - u.coarse, m)
+        loss = loss + cfg.lambda_start * l_start
+        aux["l_start"] = l_start
     if cfg.strategy.startswith("tri"):
         x = geometry.pixel_to_normalized(u.positions, batch["K"])  # (N-1, P, 2)
         R, t = batch["R"][1:], batch["t"][1:]
@@ -219,6 +238,7 @@ def make_loss_fn(model: TriPatchRefiner, cfg: RefinerTrainConfig):
             batch["gt"][:, 0],
             patch_size=cfg.refiner.patch_size,
             reference=lambda x0: reference(params, x0),
+            coarse_lk=cfg.coarse_lk,
         )
         loss, aux = jax.vmap(lambda uu, b: unrolled_loss(uu, b, cfg))(u, batch)
         return loss.mean(), jax.tree.map(jnp.mean, aux)
@@ -356,7 +376,18 @@ def median_scale(model, params, source: SequenceSource, n: int, *, spread: bool 
     """Median predicted scale ``s`` over up to ``n`` training sequences (all their tracks): the
     first ``n``, or with ``spread`` ``n`` evenly spaced over the dataset (a mixed dataset's
     sub-presets in proportion)."""
-    fn = jax.jit(lambda p, b: refine_sequence(lambda *a: model.apply(p, *a), b["frames"], b["flows"], b["gt"][0]))
+    fn = jax.jit(
+        lambda p, b: jax.tree.map(
+            lambda a: a[0],
+            refine_sequences(
+                lambda *a: model.apply(p, *a),
+                b["frames"][None],
+                b["flows"][None],
+                b["gt"][None, 0],
+                coarse_lk=source.cfg.coarse_lk,
+            ),
+        )
+    )
     scales = []
     rng = np.random.default_rng(12345)
     count = min(n, len(source.indices))
@@ -405,7 +436,8 @@ def train_refiner(
     flow_fn, flow_id, flow_sha256 = _flow(cfg, flow_fn, flow_id, flow_sha256)
     source = SequenceSource(cfg, flow_fn, flow_id)
     model, params = init_refiner(jax.random.key(cfg.seed), cfg.model_config)
-    params, init_sha = initial_params(params, cfg.init_weights)
+    # ConfDec_lk is the one head a fine-tune may add to its start (zero-initialised: same outputs).
+    params, init_sha = initial_params(params, cfg.init_weights, ("ConfDec_lk",) if cfg.model_config.conf_lk else ())
     result = fit(
         make_loss_fn(model, cfg),
         params,

@@ -68,8 +68,8 @@ def test_shapes(rng, patches, weights):
     assert isinstance(out, RefinerOutput)
     assert out.offset.shape == (5, 2) and out.raw.shape == (5, 3)
     assert out.W.shape == (5, 2, 2) and out.scale.shape == (5,)
-    assert all(a.dtype == jnp.float32 for a in out)
-    assert all(np.all(np.isfinite(np.asarray(a))) for a in out)
+    assert all(a.dtype == jnp.float32 for a in jax.tree.leaves(out))
+    assert all(np.all(np.isfinite(np.asarray(a))) for a in jax.tree.leaves(out))
 
 
 def test_per_example_call_matches_batched(rng):
@@ -79,7 +79,7 @@ def test_per_example_call_matches_batched(rng):
     out = apply(params, *args)
     one = apply(params, *(a[2] for a in args))
     assert one.offset.shape == (2,) and one.W.shape == (2, 2) and one.scale.shape == ()
-    for a, b in zip(one, out):
+    for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(out)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b[2]), rtol=1e-5, atol=1e-5)
 
 
@@ -111,7 +111,7 @@ def test_two_patch_variant_ignores_x0(rng):
     other_x0 = jnp.asarray(rng.random(x0.shape).astype(np.float32))
     _, params, apply = _model("two", "anisotropic")
     a, b = apply(params, x0, xp, xc, fc, fp), apply(params, other_x0, xp, xc, fc, fp)
-    for u, v in zip(a, b):
+    for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
     _, params, apply = _model("triplet", "anisotropic")
     a, b = apply(params, x0, xp, xc, fc, fp), apply(params, other_x0, xp, xc, fc, fp)
@@ -427,7 +427,7 @@ def test_hessian_weights_have_finite_gradients_where_h_is_isotropic():
     cost = jnp.asarray([0.01, 0.02, 0.01], jnp.float32)
 
     def total(h, c):
-        res = LKResult(jnp.zeros((3, 2)), h, c, jnp.ones(3, bool))
+        res = LKResult(jnp.zeros((3, 2)), h, c, jnp.ones(3, bool), c, jnp.zeros((3, 1, 3, 3)))
         return lk_information(res, 2, 1.0, 5e-3).sum()
 
     for g in jax.grad(total, argnums=(0, 1))(H, cost):
@@ -453,7 +453,7 @@ def test_reference_patch_gives_the_same_outputs_and_gradients(rng, lk):
     (lb, ob), gb = jax.jit(jax.value_and_grad(lambda p: loss(p, True), has_aux=True))(params)
     ref = reference_patch(model, params, args[0])
     assert isinstance(ref, ReferencePatch) and ref.feats.shape[:2] == (2, 3)
-    for a, b in zip(oa, ob):
+    for a, b in zip(jax.tree.leaves(oa), jax.tree.leaves(ob)):
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(lb, la, rtol=1e-6)
     assert float(jnp.abs(ga["params"]["FeatEnc"]["conv1"]["kernel"]).max()) > 0

@@ -182,7 +182,7 @@ def lk_align_batch(
         # A gradient is real where the pixel and its four central-difference neighbours are.
         tm = tm[:, :, c, c] * tm[:, :, c, c_left] * tm[:, :, c, c_right] * tm[:, :, c_left, c] * tm[:, :, c_right, c]
         if patch_mask is not None:
-            tm = tm * shifted_window(jax.lax.stop_gradient(patch_mask), start, window)[:, None]
+            tm = tm * shifted_window(jax.lax.stop_gradient(patch_mask), jax.lax.stop_gradient(start), window)[:, None]
         wg = g[None, None] * tm
         wg = wg / jnp.maximum(jnp.sum(wg, axis=(-2, -1), keepdims=True), jnp.finfo(dtype).tiny)
 

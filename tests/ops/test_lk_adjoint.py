@@ -116,3 +116,22 @@ def test_unknown_adjoint_is_refused():
     t = jnp.zeros((1, 1, R, R))
     with pytest.raises(ValueError, match="adjoint"):
         lk_align_batch(t, t[:, 0], jnp.zeros((1, 2)), adjoint="backprop")
+
+
+@pytest.mark.parametrize("adjoint", ["unrolled", "implicit"])
+def test_masks_carry_no_gradient_to_the_start(rng, adjoint):
+    """Which current pixels are real is a fact of the image, not a function of the start: a patch
+    that is all replicated border, or half of it, gives finite gradients and none through its mask
+    (a 0/1 mask sampled bilinearly at the start made them NaN in training)."""
+    template, patch, offset0, _, _ = _problem(rng, False)
+    template, patch, offset0 = (a.astype(jnp.float32) for a in (template, patch, offset0))
+    pm = np.ones((4, R, R), np.float32)
+    pm[0] = 0.0
+    pm[1, :, :16] = 0.0
+
+    def f(offset0, patch):
+        res = lk_align_batch(template, patch, offset0, iterations=5, patch_mask=jnp.asarray(pm), adjoint=adjoint)
+        return jnp.sum(res.offset) + jnp.sum(res.cost)
+
+    for g in jax.grad(f, argnums=(0, 1))(offset0, patch):
+        assert np.all(np.isfinite(np.asarray(g)))

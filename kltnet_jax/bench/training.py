@@ -10,6 +10,8 @@ frames at 640x480).  Rows:
 - peak memory: XLA's buffer assignment of the compiled step (arguments + outputs + temporaries,
   per device; what the step needs, whatever the backend), and the allocator's peak where the
   backend reports one (GPUs; CPUs do not);
+- the stage-2 float32 step with the LK readout in the loop (``lk_in_loop``), and on the earlier
+  code paths, each as a ratio to the current float32 step, timed in the same rounds;
 - stage 2 through ``fit`` itself (host batch building from the dataset included) with and without
   the background prefetch thread, the prefetch row as a ratio to the one without.
 """
@@ -214,13 +216,37 @@ def run(quick: bool = False) -> list[Row]:
         # (unroll="per_sequence"): the program before any rewrite.  Quick runs (tests, smoke) skip
         # them: two more compilations of the slowest programs.
         earlier = () if quick else (("xla_conv_grad", "xla", "batched"), ("original", "xla", "per_sequence"))
-        for tag, conv_grad, unroll in earlier:
-            cfg = dataclasses.replace(
-                rcfg, unroll=unroll, refiner=dataclasses.replace(rcfg.refiner, conv_grad=conv_grad)
+        variants = {
+            tag: (
+                dataclasses.replace(
+                    rcfg, unroll=unroll, refiner=dataclasses.replace(rcfg.refiner, conv_grad=conv_grad)
+                ),
+                f"{what}, conv_grad={conv_grad}, unroll={unroll}",
             )
+            for tag, conv_grad, unroll in earlier
+        }
+        # The shipped readout in the loop (experiments/campaigns/lk_loop, R6): the half-resolution
+        # LK level, the joint 5-iteration LK after FlowDec, the corrected Hessian W, ConfDec_lk.
+        if not quick:
+            variants["lk_in_loop"] = (
+                dataclasses.replace(
+                    rcfg,
+                    coarse_lk=True,
+                    refiner=dataclasses.replace(
+                        rcfg.refiner,
+                        lk_iterations=5,
+                        lk_template="joint",
+                        lk_weights="corrected_hessian",
+                        lk_weight_gain=0.6037,
+                        conf_lk=True,
+                    ),
+                ),
+                f"{what}, the LK readout in the loop (unrolled, corrected Hessian W, conf_lk, coarse_lk)",
+            )
+        for tag, (cfg, note) in variants.items():
             model, params = init_refiner(jax.random.key(0), cfg.model_config)
             runs[tag], _ = _prepare_step(refiner_loss(model, cfg), params, optim, batch)
-            notes[tag] = f"{what}, conv_grad={conv_grad}, unroll={unroll}"
+            notes[tag] = note
         # Every program compiled first, then timed in rounds: the machine's drift (+-25% within
         # minutes on a shared machine) would otherwise land on one program and not the other.
         times = _rounds(runs, repeats if quick else STAGE2_ROUNDS)
@@ -257,7 +283,7 @@ def run(quick: bool = False) -> list[Row]:
                     notes="XLA buffer assignment of the compiled step, per device",
                 )
             )
-        for tag, _, _ in earlier:
+        for tag in variants:
             t = sec[tag]
             per_round = np.asarray(times[tag]) / np.asarray(times["float32"])
             lo, hi = np.percentile(per_round, [10, 90])

@@ -7,8 +7,9 @@ trajectory.  The metrics compare it with ground truth (ATE after SE(3) or 4-DoF 
 :func:`run_sequence` does it all for a recorded sequence and any front end (track, estimate,
 score; ``kltnet vio`` is it plus :func:`write_sequence_run`).
 
-This layer imports numpy, gtsam, evo, ``kltnet_jax.geometry`` (landmark triangulation) and, for
-the plot only, matplotlib; nothing of the tracker, models or training.
+This layer imports numpy, gtsam, evo, ``kltnet_jax.geometry`` (landmark triangulation), jax and
+jaxlie (``jax_backend``, the differentiable back end in progress) and, for the plot only,
+matplotlib; nothing of the tracker, models or training.
 """
 
 from ._backend import VioFailure as VioFailure

@@ -28,7 +28,21 @@ def preintegration_params(
 
 
 def integrate(pim: gtsam.PreintegratedCombinedMeasurements, imu: ImuData, t0: float, t1: float) -> None:
-    """Add the IMU motion over ``[t0, t1]`` to ``pim``.
+    """Add the IMU motion over ``[t0, t1]`` to ``pim``: the pieces of :func:`integration_pieces` at
+    the preintegration's bias estimate."""
+    bias = pim.biasHat()
+    accel, gyro, dt = integration_pieces(imu, t0, t1, bias.accelerometer(), bias.gyroscope())
+    for a, w, d in zip(accel, gyro, dt):
+        if d > 0:
+            pim.integrateMeasurement(a, w, float(d))
+
+
+def integration_pieces(
+    imu: ImuData, t0: float, t1: float, accel_bias: np.ndarray, gyro_bias: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The measurements ``(accel (n, 3), gyro (n, 3), dt (n,))`` that integrate the IMU motion over
+    ``[t0, t1]`` (none if ``t1 <= t0``), for any preintegration (GTSAM's or
+    ``kltnet_jax.vio.jax_backend``'s) linearised at the given biases.
 
     The interval is cut at every sample time inside it; each piece integrates the linear
     interpolation of the samples at its midpoint, held constant over the piece (GTSAM's model of
@@ -44,7 +58,7 @@ def integrate(pim: gtsam.PreintegratedCombinedMeasurements, imu: ImuData, t0: fl
     makes the increments second order (2 um and 15 um/s in the same test).
     """
     if t1 <= t0:
-        return
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0,))
     i0, i1 = np.searchsorted(imu.t_s, [t0, t1], side="right")
     edges = np.concatenate([[t0], imu.t_s[i0:i1][imu.t_s[i0:i1] < t1], [t1]])
     mid = 0.5 * (edges[:-1] + edges[1:])
@@ -53,13 +67,10 @@ def integrate(pim: gtsam.PreintegratedCombinedMeasurements, imu: ImuData, t0: fl
     ts = imu.t_s[lo:hi]
     gyro = np.stack([np.interp(mid, ts, imu.gyro[lo:hi, k]) for k in range(3)], axis=-1)
     accel = np.stack([np.interp(mid, ts, imu.accel[lo:hi, k]) for k in range(3)], axis=-1)
-    bias = pim.biasHat()
-    w_true = gyro - bias.gyroscope()
-    f_true = accel - bias.accelerometer()
+    w_true = gyro - np.asarray(gyro_bias, np.float64)
+    f_true = accel - np.asarray(accel_bias, np.float64)
     accel = accel + 0.5 * dt[:, None] * np.cross(w_true, f_true)
-    for a, w, d in zip(accel, gyro, dt):
-        if d > 0:
-            pim.integrateMeasurement(a, w, float(d))
+    return accel, gyro, dt
 
 
 def check_imu_covers(imu: ImuData, frame_t_s: np.ndarray, edge_tolerance_s: float) -> None:

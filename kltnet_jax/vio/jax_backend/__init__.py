@@ -1,6 +1,15 @@
 """A JAX back end for the VIO, beside GTSAM (issue #35): differentiable pieces, checked against
 GTSAM in float64.  So far: on-manifold IMU preintegration with bias Jacobians and covariance."""
 
+from ._factors import imu_error as imu_error
+from ._factors import imu_factor_covariance as imu_factor_covariance
+from ._factors import left_jacobian_inverse as left_jacobian_inverse
+from ._factors import mahalanobis_sq as mahalanobis_sq
+from ._factors import navstate_log as navstate_log
+from ._factors import pose_log as pose_log
+from ._factors import pose_prior_error as pose_prior_error
+from ._factors import projection_error as projection_error
+from ._factors import robust_loss as robust_loss
 from ._preintegration import Preintegrated as Preintegrated
 from ._preintegration import PreintegrationNoise as PreintegrationNoise
 from ._preintegration import bias_corrected as bias_corrected

@@ -16,3 +16,9 @@ from ._preintegration import bias_corrected as bias_corrected
 from ._preintegration import predict as predict
 from ._preintegration import preintegrate as preintegrate
 from ._preintegration import right_jacobian_inverse as right_jacobian_inverse
+from ._window import WindowProblem as WindowProblem
+from ._window import WindowSolution as WindowSolution
+from ._window import WindowSolverConfig as WindowSolverConfig
+from ._window import WindowStates as WindowStates
+from ._window import solve_window as solve_window
+from ._window import window_cost as window_cost

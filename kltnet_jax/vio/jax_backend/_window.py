@@ -1,0 +1,283 @@
+"""One sliding window of the visual-inertial estimator, solved in JAX: the GTSAM back end's
+factors (``_factors``) over ``K`` keyframe states and ``L`` landmarks, minimised by
+Levenberg-Marquardt with the landmarks eliminated by the Schur complement.
+
+Static shapes: a window holds ``K`` states, ``K - 1`` IMU factors, up to ``L`` landmarks and ``M``
+observations, each slot with a mask, so one compiled program solves every window of that size
+whatever its content.
+
+The Levenberg-Marquardt loop is written here, not taken from optimistix: optimistix's solvers
+see a flat residual vector, and the structure that makes a window cheap (each landmark couples
+to the states only through its own 3x3 block) is not something its linear solves can use.  The
+reduced system on the states is solved with lineax (Cholesky).  Robust factors enter each
+Gauss-Newton step reweighted (``w = rho'(d) / d``, GTSAM's own treatment), and steps are accepted
+on the robust cost itself, so the optimum is the stationary point of GTSAM's graph error.
+
+State tangent (15 per keyframe): ``(dtheta, dp, dv, db_a, db_g)`` with ``R <- R Exp(dtheta)``,
+``p <- p + R dp``; landmarks move in world coordinates.  The chart does not change the optimum.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import jaxlie
+import lineax as lx
+from jaxtyping import Array, Bool, Float, Int
+
+from ._factors import (
+    Kernel,
+    imu_error,
+    imu_factor_covariance,
+    mahalanobis_sq,
+    pose_prior_error,
+    projection_error,
+    robust_loss,
+)
+from ._preintegration import Preintegrated
+
+
+class WindowStates(NamedTuple):
+    """Keyframe states: world-from-body rotation, position, world velocity, biases ``(b_a, b_g)``."""
+
+    R: Float[Array, "K 3 3"]
+    p: Float[Array, "K 3"]
+    v: Float[Array, "K 3"]
+    b: Float[Array, "K 6"]
+
+
+class WindowProblem(NamedTuple):
+    """A window's factors and initial values (every array has a static shape; masks say which
+    slots are real)."""
+
+    states: WindowStates
+    """Initial values."""
+    landmarks: Float[Array, "L 3"]
+    """Initial landmark positions (world)."""
+    landmark_mask: Bool[Array, " L"]
+    pims: Preintegrated
+    """IMU factor ``k`` joins states ``k`` and ``k + 1`` (fields with a leading ``K - 1`` axis)."""
+    prior_R: Float[Array, "3 3"]
+    prior_p: Float[Array, "3"]
+    prior_pose_information: Float[Array, "6 6"]
+    """Pose prior on state 0, GTSAM's tangent order (rotation, translation)."""
+    prior_v: Float[Array, "3"]
+    prior_v_information: Float[Array, "3 3"]
+    prior_b: Float[Array, "6"]
+    prior_b_information: Float[Array, "6 6"]
+    landmark_prior: Float[Array, "L 3"]
+    landmark_prior_information: Float[Array, "L 3 3"]
+    obs_keyframe: Int[Array, " M"]
+    obs_landmark: Int[Array, " M"]
+    obs_px: Float[Array, "M 2"]
+    obs_information: Float[Array, "M 2 2"]
+    """Each observation's W in pixels (the back end's ``FrameObservations.information``)."""
+    obs_kernel_k: Float[Array, " M"]
+    """The robust kernel's threshold per observation, whitened units."""
+    obs_mask: Bool[Array, " M"]
+    R_body_cam: Float[Array, "3 3"]
+    t_body_cam: Float[Array, "3"]
+    K: Float[Array, "5"]
+    """``(fx, fy, skew, cx, cy)``."""
+    gravity: Float[Array, "3"]
+
+
+@dataclasses.dataclass(frozen=True)
+class WindowSolverConfig:
+    """Levenberg-Marquardt settings (GTSAM's defaults where it has one)."""
+
+    kernel: Kernel = "cauchy"
+    max_iterations: int = 100
+    lambda_initial: float = 1e-5
+    lambda_factor: float = 10.0
+    lambda_max: float = 1e10
+    relative_tolerance: float = 1e-12
+    """Stop when an accepted step lowers the cost by less than this fraction."""
+
+
+class WindowSolution(NamedTuple):
+    states: WindowStates
+    landmarks: Float[Array, "L 3"]
+    cost: Float[Array, ""]
+    """GTSAM's graph error at the answer."""
+    initial_cost: Float[Array, ""]
+    iterations: Int[Array, ""]
+    converged: Bool[Array, ""]
+
+
+def _retract(states: WindowStates, d: Float[Array, "K 15"]) -> WindowStates:
+    R = states.R @ jax.vmap(lambda w: jaxlie.SO3.exp(w).as_matrix())(d[:, :3])
+    p = states.p + jnp.einsum("kij,kj->ki", states.R, d[:, 3:6])
+    return WindowStates(R, p, states.v + d[:, 6:9], states.b + d[:, 9:])
+
+
+def _one(states: WindowStates, k, d: Float[Array, "15"]):
+    """State ``k`` moved by ``d`` (for per-factor Jacobians at ``d = 0``)."""
+    R = states.R[k] @ jaxlie.SO3.exp(d[:3]).as_matrix()
+    return R, states.p[k] + states.R[k] @ d[3:6], states.v[k] + d[6:9], states.b[k] + d[9:]
+
+
+def _imu_infos(problem: WindowProblem) -> Float[Array, "Km1 15 15"]:
+    cov = jax.vmap(imu_factor_covariance)(problem.pims)
+    return jnp.linalg.inv(cov)
+
+
+def _factor_terms(problem: WindowProblem, states: WindowStates, landmarks, kernel: Kernel):
+    """Per-factor errors, Jacobians at the current values, information and robust weights."""
+    K = states.R.shape[0]
+    z15 = jnp.zeros(15, states.p.dtype)
+    z3 = jnp.zeros(3, states.p.dtype)
+    g = problem.gravity
+
+    def imu_res(di, dj, k):
+        pim = jax.tree.map(lambda a: a[k], problem.pims)
+        return imu_error(pim, *_one(states, k, di), *_one(states, k + 1, dj), g)
+
+    ks = jnp.arange(K - 1)
+    e_imu = jax.vmap(lambda k: imu_res(z15, z15, k))(ks)
+    Ji, Jj = jax.vmap(lambda k: jax.jacfwd(imu_res, argnums=(0, 1))(z15, z15, k))(ks)
+
+    def prior_res(d):
+        R, p, v, b = _one(states, 0, d)
+        return jnp.concatenate(
+            [pose_prior_error(R, p, problem.prior_R, problem.prior_p), v - problem.prior_v, b - problem.prior_b]
+        )
+
+    e_prior = prior_res(z15)
+    J_prior = jax.jacfwd(prior_res)(z15)
+
+    def proj_res(ds, dl, k, l, px):
+        R, p, _, _ = _one(states, k, ds)
+        return projection_error(R, p, problem.R_body_cam, problem.t_body_cam, problem.K, landmarks[l] + dl, px)
+
+    args = (problem.obs_keyframe, problem.obs_landmark, problem.obs_px)
+    e_obs = jax.vmap(lambda k, l, px: proj_res(z15, z3, k, l, px))(*args)
+    Js, Jl = jax.vmap(lambda k, l, px: jax.jacfwd(proj_res, argnums=(0, 1))(z15, z3, k, l, px))(*args)
+    d2 = mahalanobis_sq(e_obs, problem.obs_information)
+    return e_imu, Ji, Jj, e_prior, J_prior, e_obs, Js, Jl, d2
+
+
+def _prior_information(problem: WindowProblem) -> Float[Array, "15 15"]:
+    info = jnp.zeros((15, 15), problem.prior_p.dtype)
+    info = info.at[:6, :6].set(problem.prior_pose_information)
+    info = info.at[6:9, 6:9].set(problem.prior_v_information)
+    return info.at[9:, 9:].set(problem.prior_b_information)
+
+
+def window_cost(
+    problem: WindowProblem, states: WindowStates, landmarks: Float[Array, "L 3"], kernel: Kernel
+) -> Float[Array, ""]:
+    """GTSAM's graph error of the window at these values (masked slots excluded)."""
+    e_imu, _, _, e_prior, _, e_obs, _, _, d2 = _factor_terms(problem, states, landmarks, kernel)
+    cost = robust_loss(mahalanobis_sq(e_prior, _prior_information(problem)), "none", 0.0)
+    cost = cost + jnp.sum(robust_loss(mahalanobis_sq(e_imu, _imu_infos(problem)), "none", 0.0))
+    per_obs = jax.vmap(lambda s, k: robust_loss(s, kernel, k))(d2, problem.obs_kernel_k)
+    cost = cost + jnp.sum(jnp.where(problem.obs_mask, per_obs, 0.0))
+    dl = landmarks - problem.landmark_prior
+    lm = robust_loss(mahalanobis_sq(dl, problem.landmark_prior_information), "none", 0.0)
+    return cost + jnp.sum(jnp.where(problem.landmark_mask, lm, 0.0))
+
+
+def _robust_weight(d2, kernel: Kernel, k):
+    """``rho'(d) / d``: the IRLS weight of GTSAM's robust noise models."""
+    if kernel == "none":
+        return jnp.ones_like(d2)
+    if kernel == "huber":
+        d = jnp.sqrt(jnp.where(d2 > 0, d2, 1.0))
+        return jnp.where(d2 <= k * k, 1.0, k / d)
+    return 1.0 / (1.0 + d2 / (k * k))
+
+
+def _normal_equations(problem: WindowProblem, states, landmarks, kernel: Kernel):
+    K, L = states.R.shape[0], landmarks.shape[0]
+    dtype = states.p.dtype
+    e_imu, Ji, Jj, e_prior, J_prior, e_obs, Js, Jl, d2 = _factor_terms(problem, states, landmarks, kernel)
+    Hss = jnp.zeros((K, K, 15, 15), dtype)
+    gs = jnp.zeros((K, 15), dtype)
+    # Prior on state 0.
+    P = _prior_information(problem)
+    Hss = Hss.at[0, 0].add(J_prior.T @ P @ J_prior)
+    gs = gs.at[0].add(J_prior.T @ P @ e_prior)
+    # IMU factors.
+    Li = _imu_infos(problem)
+    i, j = jnp.arange(K - 1), jnp.arange(1, K)
+    t = lambda A, B: jnp.einsum("nri,nrs,nsj->nij", A, Li, B)  # noqa: E731
+    Hss = Hss.at[i, i].add(t(Ji, Ji)).at[i, j].add(t(Ji, Jj)).at[j, i].add(t(Jj, Ji)).at[j, j].add(t(Jj, Jj))
+    gs = (
+        gs.at[i].add(jnp.einsum("nri,nrs,ns->ni", Ji, Li, e_imu)).at[j].add(jnp.einsum("nri,nrs,ns->ni", Jj, Li, e_imu))
+    )
+    # Observations, reweighted by the kernel (and zero where masked).
+    w = jnp.where(problem.obs_mask, _robust_weight(d2, kernel, problem.obs_kernel_k), 0.0)
+    Wo = w[:, None, None] * problem.obs_information
+    k, l = problem.obs_keyframe, problem.obs_landmark
+    Hss = Hss.at[k, k].add(jnp.einsum("mri,mrs,msj->mij", Js, Wo, Js))
+    gs = gs.at[k].add(jnp.einsum("mri,mrs,ms->mi", Js, Wo, e_obs))
+    Hsl = jnp.zeros((K, L, 15, 3), dtype).at[k, l].add(jnp.einsum("mri,mrs,msj->mij", Js, Wo, Jl))
+    Hll = jnp.zeros((L, 3, 3), dtype).at[l].add(jnp.einsum("mri,mrs,msj->mij", Jl, Wo, Jl))
+    gl = jnp.zeros((L, 3), dtype).at[l].add(jnp.einsum("mri,mrs,ms->mi", Jl, Wo, e_obs))
+    # Landmark priors (Jacobian I).
+    lm = problem.landmark_mask[:, None, None]
+    Hll = Hll + jnp.where(lm, problem.landmark_prior_information, 0.0)
+    gl = gl + jnp.where(
+        problem.landmark_mask[:, None],
+        jnp.einsum("lij,lj->li", problem.landmark_prior_information, landmarks - problem.landmark_prior),
+        0.0,
+    )
+    return Hss, gs, Hsl, Hll, gl
+
+
+def _damped_step(Hss, gs, Hsl, Hll, gl, lam, landmark_mask):
+    """The LM step ``(H + lam I) d = -g`` with the landmarks eliminated (Schur complement)."""
+    K, L = Hsl.shape[:2]
+    dtype = Hss.dtype
+    eye3 = jnp.broadcast_to(jnp.eye(3, dtype=dtype), Hll.shape)
+    # Empty landmark slots get an identity block: their step is then exactly zero.
+    Hll = jnp.where(landmark_mask[:, None, None], Hll + lam * eye3, eye3)
+    Hll_inv = jnp.linalg.inv(Hll)
+    S = Hss - jnp.einsum("klab,lbc,mldc->kmad", Hsl, Hll_inv, Hsl)
+    S = jnp.swapaxes(S, 1, 2).reshape(15 * K, 15 * K) + lam * jnp.eye(15 * K, dtype=dtype)
+    rhs = -(gs - jnp.einsum("klab,lbc,lc->ka", Hsl, Hll_inv, gl)).reshape(-1)
+    S = 0.5 * (S + S.T)
+    ds = lx.linear_solve(lx.MatrixLinearOperator(S, lx.positive_semidefinite_tag), rhs, lx.Cholesky()).value
+    ds = ds.reshape(K, 15)
+    dl = -jnp.einsum("lab,lb->la", Hll_inv, gl + jnp.einsum("klab,ka->lb", Hsl, ds))
+    return ds, jnp.where(landmark_mask[:, None], dl, 0.0)
+
+
+def solve_window(problem: WindowProblem, config: WindowSolverConfig = WindowSolverConfig()) -> WindowSolution:
+    """Minimise the window's graph error from its initial values (jit it: shapes are static)."""
+    kernel = config.kernel
+    cost_of = lambda s, x: window_cost(problem, s, x, kernel)  # noqa: E731
+    s0, x0 = problem.states, problem.landmarks
+    c0 = cost_of(s0, x0)
+
+    def cond(carry):
+        _, _, _, lam, it, done = carry
+        return (~done) & (it < config.max_iterations) & (lam < config.lambda_max)
+
+    def body(carry):
+        s, x, c, lam, it, _ = carry
+        Hss, gs, Hsl, Hll, gl = _normal_equations(problem, s, x, kernel)
+        ds, dl = _damped_step(Hss, gs, Hsl, Hll, gl, lam, problem.landmark_mask)
+        s_new, x_new = _retract(s, ds), x + dl
+        c_new = cost_of(s_new, x_new)
+        ok = jnp.isfinite(c_new) & (c_new <= c)
+        small = ok & (c - c_new <= config.relative_tolerance * c)
+        pick = lambda a, b: jnp.where(ok, a, b)  # noqa: E731
+        s = jax.tree.map(pick, s_new, s)
+        return (
+            s,
+            pick(x_new, x),
+            pick(c_new, c),
+            jnp.where(ok, lam / config.lambda_factor, lam * config.lambda_factor),
+            it + 1,
+            small,
+        )
+
+    lam0 = jnp.asarray(config.lambda_initial, c0.dtype)
+    init = (s0, x0, c0, lam0, jnp.asarray(0), jnp.asarray(False))
+    s, x, c, lam, it, done = jax.lax.while_loop(cond, body, init)
+    return WindowSolution(s, x, c, c0, it, done)

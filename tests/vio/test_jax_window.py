@@ -181,3 +181,81 @@ def test_one_window_reaches_gtsams_optimum(x64, rng):
         np.testing.assert_allclose(np.asarray(sol.states.v[k]), ref.atVector(V(k)), atol=1e-3)
     # Both found the truth's neighbourhood, not only each other.
     assert np.max(np.linalg.norm(np.asarray(sol.states.p) - truth[1], axis=1)) < 0.05
+
+
+def _pose_loss(sol, truth_p):
+    return jnp.sum((sol.states.p - truth_p) ** 2) + jnp.sum(sol.states.R[:, :, 0] * jnp.arange(3.0)[None, :])
+
+
+@pytest.fixture(scope="module")
+def window64():
+    with jax.enable_x64(True):
+        return _synthetic(np.random.default_rng(5), K=3, n_landmarks=12)
+
+
+@pytest.mark.parametrize("adjoint", ["implicit", "unrolled"])
+def test_gradients_in_w_and_pixels_equal_finite_differences(x64, window64, adjoint):
+    """The gradient of a pose loss with respect to every observation's W and pixel position,
+    against central differences of the solved window (converged: both adjoints differentiate the
+    optimum here)."""
+    problem, _, _, truth = window64
+    config = WindowSolverConfig(max_iterations=60)
+    truth_p = jnp.asarray(truth[1])
+
+    def loss(info, px, adj):
+        return _pose_loss(solve_window(problem._replace(obs_information=info, obs_px=px), config, adj), truth_p)
+
+    value_and_grad = jax.jit(jax.value_and_grad(lambda i, x: loss(i, x, adjoint), argnums=(0, 1)))
+    f = jax.jit(lambda i, x: loss(i, x, "implicit"))
+    _, (g_info, g_px) = value_and_grad(problem.obs_information, problem.obs_px)
+    assert float(jnp.abs(g_info).max()) > 0 and float(jnp.abs(g_px).max()) > 0
+    rng = np.random.default_rng(0)
+    mask = np.asarray(problem.obs_mask)[:, None]
+    for _ in range(2):
+        d_info = rng.normal(size=g_info.shape)
+        d_info = jnp.asarray(0.5 * (d_info + np.swapaxes(d_info, 1, 2)) * mask[:, :, None])
+        d_px = jnp.asarray(rng.normal(size=g_px.shape) * mask)
+        eps = 1e-4
+        fd = (
+            f(problem.obs_information + eps * d_info, problem.obs_px + eps * d_px)
+            - f(problem.obs_information - eps * d_info, problem.obs_px - eps * d_px)
+        ) / (2 * eps)
+        g = jnp.sum(g_info * d_info) + jnp.sum(g_px * d_px)
+        assert float(g) == pytest.approx(float(fd), rel=1e-4, abs=1e-9)
+
+
+def test_what_each_adjoint_sees_of_a_global_scale(x64, window64):
+    """Scaling every factor's information (and the kernels with it) scales the graph error and
+    moves no optimum: at convergence the implicit adjoint gives it zero gradient, up to how far the
+    solver stopped from the exact optimum.  Three unrolled iterations are not at the optimum, and
+    Levenberg-Marquardt's damping is not scale-invariant: the unrolled adjoint sees the scale there.
+    Scaling only the visual W against the rest moves the optimum, and the implicit adjoint sees it."""
+    problem, _, _, truth = window64
+    truth_p = jnp.asarray(truth[1])
+
+    def scaled(c_vis, c_rest):
+        return problem._replace(
+            obs_information=c_vis * problem.obs_information,
+            obs_kernel_k=jnp.sqrt(c_vis) * problem.obs_kernel_k,
+            pims=problem.pims._replace(cov=problem.pims.cov / c_rest),
+            prior_pose_information=c_rest * problem.prior_pose_information,
+            prior_v_information=c_rest * problem.prior_v_information,
+            prior_b_information=c_rest * problem.prior_b_information,
+            landmark_prior_information=c_rest * problem.landmark_prior_information,
+        )
+
+    def grads(adjoint, iterations):
+        cfg = WindowSolverConfig(max_iterations=iterations)
+        loss = lambda cv, cr: _pose_loss(solve_window(scaled(cv, cr), cfg, adjoint), truth_p)  # noqa: E731
+        return [float(g) for g in jax.jit(jax.grad(loss, argnums=(0, 1)))(1.0, 1.0)]
+
+    vis, rest = grads("implicit", 60)
+    assert abs(vis) > 1e-6
+    assert abs(vis + rest) < 1e-4 * abs(vis)
+    vis3, rest3 = grads("unrolled", 3)
+    assert abs(vis3 + rest3) > 1e-6
+
+
+def test_unknown_adjoint_is_refused(window64):
+    with pytest.raises(ValueError, match="adjoint"):
+        solve_window(window64[0], WindowSolverConfig(), "backprop")

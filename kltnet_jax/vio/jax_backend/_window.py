@@ -20,7 +20,7 @@ State tangent (15 per keyframe): ``(dtheta, dp, dv, db_a, db_g)`` with ``R <- R 
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -247,8 +247,62 @@ def _damped_step(Hss, gs, Hsl, Hll, gl, lam, landmark_mask):
     return ds, jnp.where(landmark_mask[:, None], dl, 0.0)
 
 
-def solve_window(problem: WindowProblem, config: WindowSolverConfig = WindowSolverConfig()) -> WindowSolution:
-    """Minimise the window's graph error from its initial values (jit it: shapes are static)."""
+def solve_window(
+    problem: WindowProblem,
+    config: WindowSolverConfig = WindowSolverConfig(),
+    adjoint: Literal["implicit", "unrolled"] = "implicit",
+) -> WindowSolution:
+    """Minimise the window's graph error from its initial values (jit it: shapes are static).
+
+    Differentiable in every array of ``problem`` (the observations' W and pixels, the IMU, the
+    priors), by ``adjoint``:
+
+    - ``implicit``: the implicit function theorem at the answer, ``dx*/dtheta = -H^-1 d(grad)/dtheta``
+      with the exact Hessian of the graph error in the solver's chart.  The derivative of the
+      optimum itself, exact where the solver converged, at the cost of one dense ``(15 K + 3 L)``
+      Hessian; it knows nothing of the path.  It sees a change of W only through where it moves the
+      optimum: scaling every factor's information together moves nothing and has zero gradient,
+      while scaling the visual W against the IMU (what a learned W does) is seen.
+    - ``unrolled``: reverse mode through ``config.max_iterations`` Levenberg-Marquardt iterations
+      (a scan; steps after convergence or rejection change nothing).  The derivative of the
+      program as run, path and all: for a solver stopped early it also says how W changes where
+      the iterations got to.
+    """
+    if adjoint == "implicit":
+        sol = _solve(jax.lax.stop_gradient(problem), config, unrolled=False)
+        return _implicit_solution(problem, sol, config.kernel)
+    if adjoint == "unrolled":
+        return _solve(problem, config, unrolled=True)
+    raise ValueError(f"solve_window: adjoint must be 'implicit' or 'unrolled', got {adjoint!r}")
+
+
+def _implicit_solution(problem: WindowProblem, sol: WindowSolution, kernel: Kernel) -> WindowSolution:
+    """``sol`` in value, with the implicit-function derivative of the optimum in ``problem``."""
+    s_star = jax.lax.stop_gradient(sol.states)
+    x_star = jax.lax.stop_gradient(sol.landmarks)
+    K, L = s_star.R.shape[0], x_star.shape[0]
+    n = 15 * K + 3 * L
+
+    def cost_at(delta, prob):
+        s = _retract(s_star, delta[: 15 * K].reshape(K, 15))
+        return window_cost(prob, s, x_star + delta[15 * K :].reshape(L, 3), kernel)
+
+    zero = jnp.zeros(n, x_star.dtype)
+    grad = jax.grad(cost_at)
+    H = jax.lax.stop_gradient(jax.hessian(cost_at)(zero, jax.lax.stop_gradient(problem)))
+    # Empty landmark slots have no curvature: pin them.
+    free = jnp.concatenate([jnp.ones(15 * K, bool), jnp.repeat(problem.landmark_mask, 3)])
+    H = jnp.where(free[:, None] & free[None, :], H, jnp.eye(n, dtype=H.dtype))
+    g = grad(zero, problem)
+    g = jnp.where(free, g - jax.lax.stop_gradient(g), 0.0)
+    H = 0.5 * (H + H.T)
+    delta = -lx.linear_solve(lx.MatrixLinearOperator(H, lx.symmetric_tag), g, lx.LU()).value
+    states = _retract(s_star, delta[: 15 * K].reshape(K, 15))
+    landmarks = x_star + delta[15 * K :].reshape(L, 3)
+    return sol._replace(states=states, landmarks=landmarks)
+
+
+def _solve(problem: WindowProblem, config: WindowSolverConfig, unrolled: bool) -> WindowSolution:
     kernel = config.kernel
     cost_of = lambda s, x: window_cost(problem, s, x, kernel)  # noqa: E731
     s0, x0 = problem.states, problem.landmarks
@@ -279,5 +333,14 @@ def solve_window(problem: WindowProblem, config: WindowSolverConfig = WindowSolv
 
     lam0 = jnp.asarray(config.lambda_initial, c0.dtype)
     init = (s0, x0, c0, lam0, jnp.asarray(0), jnp.asarray(False))
-    s, x, c, lam, it, done = jax.lax.while_loop(cond, body, init)
+    if unrolled:
+        # A fixed-length scan (reverse mode needs one); finished iterations leave the carry as is.
+        def scan_body(carry, _):
+            nxt = body(carry)
+            go = cond(carry)
+            return jax.tree.map(lambda a, b: jnp.where(go, a, b), nxt, carry), None
+
+        (s, x, c, lam, it, done), _ = jax.lax.scan(scan_body, init, None, length=config.max_iterations)
+    else:
+        s, x, c, lam, it, done = jax.lax.while_loop(cond, body, init)
     return WindowSolution(s, x, c, c0, it, done)

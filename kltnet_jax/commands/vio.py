@@ -1,5 +1,6 @@
 """`kltnet vio SEQUENCE --out DIR`: run a tracker over a EuRoC-layout sequence and feed its tracks
-and weights to the GTSAM sliding-window VIO (``kltnet_jax.vio``); score the trajectory with evo.
+and weights to the sliding-window VIO (``kltnet_jax.vio``: GTSAM's fixed-lag smoother, or with
+``--backend jax`` the JAX window); score the trajectory with evo.
 
 ``SEQUENCE`` is a folder holding ``mav0/`` (synthetic from ``python -m data_gen --format euroc``,
 or a real EuRoC / TUM-VI sequence with its ``state_groundtruth_estimate0``).  The back end starts
@@ -66,6 +67,9 @@ class VioArgs:
     along the causal estimate of the first run."""
     vio: VioConfig = VioConfig()
     """Back-end settings."""
+    backend: Literal["gtsam", "jax"] | None = None
+    """The back end's solver: GTSAM's fixed-lag smoother or the JAX window
+    (``kltnet_jax.vio.jax_backend``); sets ``--vio.backend``.  Default: ``--vio.backend``'s."""
     pipeline: bool = False
     """Run the back end in a process of its own that takes each frame as the front end makes it
     (``vio.SequenceRunConfig.pipeline``): the real-time factor is then the duration over the wall
@@ -90,8 +94,9 @@ def run_vio_command(args: VioArgs, frontend: Any = None) -> dict[str, Any]:
         from data_gen import resimulate_imu
 
         imus = [vio.ImuInput.from_simulation(resimulate_imu(args.sequence, k), k) for k in args.imu_noise_seeds]
+    vio_config = args.vio if args.backend is None else dataclasses.replace(args.vio, backend=args.backend)
     config = vio.SequenceRunConfig(
-        vio=args.vio,
+        vio=vio_config,
         sigma_px=args.sigma_px,
         frontend_weights=args.tracker != "klt",
         match_trace=args.match_trace,

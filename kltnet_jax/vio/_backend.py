@@ -74,6 +74,8 @@ def _make_smoother(config: VioConfig):
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(config.optimizer_iterations)
         params.setlambdaInitial(config.lambda_initial)
+        params.setRelativeErrorTol(config.error_tolerance)
+        params.setAbsoluteErrorTol(config.error_tolerance)
         if config.factorization == "qr":
             params.setLinearSolverType("MULTIFRONTAL_QR")
         return gtsam.BatchFixedLagSmoother(lag, params)
@@ -498,7 +500,12 @@ class VioStream:
     ):
         _check_types(imu, calib, noise, init_state, config)
         self._imu, self._calib, self._config, self._init = imu, calib, config, init_state
-        self._est = _Estimator(imu, calib, noise, config)
+        if config.backend == "jax":
+            from ._jax_estimator import JaxEstimator  # JAX's window solver, compiled on first use
+
+            self._est: _Estimator = JaxEstimator(imu, calib, noise, config)
+        else:
+            self._est = _Estimator(imu, calib, noise, config)
         self._frame_t: list[float] = []
         self._frame_T: list[np.ndarray] = []
         self._frame_kf: list[bool] = []

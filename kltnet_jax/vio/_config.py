@@ -31,6 +31,11 @@ class VioConfig:
     keyframe in the window) are marginalised into a prior."""
 
     # --- Solver ----------------------------------------------------------------------------
+    backend: Literal["gtsam", "jax"] = "gtsam"
+    """``"gtsam"``: the window in a GTSAM fixed-lag smoother (``smoother``, ``factorization``);
+    ``"jax"``: the same window held as arrays and solved by ``kltnet_jax.vio.jax_backend``
+    (float64, differentiable; ``kltnet_jax.vio._jax_estimator`` says what it does differently).
+    ``smoother`` and ``factorization`` do not apply to it."""
     smoother: Literal["batch", "incremental"] = "batch"
     """``"batch"``: ``gtsam.BatchFixedLagSmoother`` (Levenberg-Marquardt over the window at every
     keyframe, marginalisation by Schur complement); ``"incremental"``:
@@ -52,6 +57,10 @@ class VioConfig:
     tolerances may stop it earlier).  Incremental: iSAM2 updates per keyframe (each relinearises
     and re-solves the affected part of the tree once).  Starting from the IMU prediction, 3 reach
     the ATE of 6 on the synthetic benchmark at 1.5x the speed."""
+    error_tolerance: float = 1e-5
+    """Batch and JAX: Levenberg-Marquardt stops once a step lowers the graph error by less than this,
+    absolutely or relative to the error (GTSAM's ``relativeErrorTol`` and ``absoluteErrorTol``,
+    whose default this is)."""
     lambda_initial: float = dataclasses.field(default=0.1, metadata={UNRECORDED: 1e-5})
     """Batch: Levenberg-Marquardt's initial damping (GTSAM's default is 1e-5).  Larger damping makes
     each window's linear system better conditioned, so GTSAM's Cholesky declares fewer false
@@ -182,6 +191,8 @@ class VioConfig:
                 f"VioConfig.landmark_min_observations ({self.landmark_min_observations}) cannot exceed "
                 f"window_keyframes ({self.window_keyframes})"
             )
+        if self.backend not in ("gtsam", "jax"):
+            raise ValueError(f"VioConfig.backend must be 'gtsam' or 'jax', got {self.backend!r}")
         if self.smoother not in ("batch", "incremental"):
             raise ValueError(f"VioConfig.smoother must be 'batch' or 'incremental', got {self.smoother!r}")
         if self.factorization not in ("qr", "cholesky"):
@@ -191,6 +202,7 @@ class VioConfig:
         positive = (
             "robust_threshold_px",
             "outlier_threshold_px",
+            "error_tolerance",
             "landmark_min_depth_m",
             "landmark_max_depth_m",
             "landmark_prior_sigma_m",

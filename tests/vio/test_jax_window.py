@@ -259,3 +259,19 @@ def test_what_each_adjoint_sees_of_a_global_scale(x64, window64):
 def test_unknown_adjoint_is_refused(window64):
     with pytest.raises(ValueError, match="adjoint"):
         solve_window(window64[0], WindowSolverConfig(), "backprop")
+
+
+def test_one_program_for_windows_of_different_content(x64):
+    """Two windows of the same capacity but different motion, landmarks and numbers of real
+    observations: one compilation solves both."""
+    a = _synthetic(np.random.default_rng(11), K=3, n_landmarks=12, M=80)[0]
+    b = _synthetic(np.random.default_rng(12), K=3, n_landmarks=12, M=80)[0]
+    b = b._replace(obs_mask=b.obs_mask.at[:5].set(False))  # five observations fewer
+    solve = jax.jit(solve_window, static_argnums=(1, 2))
+    config = WindowSolverConfig(max_iterations=60)
+    sa = solve(a, config, None)
+    compiled = solve._cache_size()  # jit wrappers of one function share their cache
+    sb = solve(b, config, None)
+    assert solve._cache_size() == compiled
+    assert float(jnp.abs(sa.states.p - sb.states.p).max()) > 1e-3
+    assert bool(sa.converged) and bool(sb.converged)

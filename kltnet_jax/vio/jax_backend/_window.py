@@ -20,6 +20,7 @@ State tangent (15 per keyframe): ``(dtheta, dp, dv, db_a, db_g)`` with ``R <- R 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Literal, NamedTuple
 
 import jax
@@ -83,6 +84,26 @@ class WindowProblem(NamedTuple):
     K: Float[Array, "5"]
     """``(fx, fy, skew, cx, cy)``."""
     gravity: Float[Array, "3"]
+    state_mask: Bool[Array, " K"] | None = None
+    """Which state slots are real (None: all).  An empty slot is pinned: a window that is not yet
+    full is solved by the same program as a full one."""
+    imu_mask: Bool[Array, " Km1"] | None = None
+    """Which IMU factors are real (None: all)."""
+    prior_coupling: Float[Array, "15 15"] | None = None
+    """Off-diagonal information of the prior on state 0, added to the three diagonal blocks
+    above; None: none."""
+    marginal: LinearPrior | None = None
+    """What earlier windows left of the states and landmarks they marginalised (None: nothing)."""
+
+
+class LinearPrior(NamedTuple):
+    """A Gaussian on the window's states, linearised at ``at``: the cost
+    ``0.5 dx^T information dx + gradient^T dx`` with ``dx`` each state's tangent from ``at`` (the
+    solver's chart), as GTSAM's ``LinearContainerFactor`` holds a marginal."""
+
+    at: WindowStates
+    information: Float[Array, "15K 15K"]
+    gradient: Float[Array, " 15K"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,6 +117,14 @@ class WindowSolverConfig:
     lambda_max: float = 1e10
     relative_tolerance: float = 1e-12
     """Stop when an accepted step lowers the cost by less than this fraction."""
+    absolute_tolerance: float = 0.0
+    """... or by less than this much (GTSAM's ``absoluteErrorTol``)."""
+
+    def max_trials(self) -> int:
+        """Steps tried at most, accepted or not: each rejection multiplies lambda by the factor,
+        each acceptance divides it, and lambda stays below ``lambda_max``."""
+        span = math.log(self.lambda_max / self.lambda_initial) / math.log(self.lambda_factor)
+        return 2 * self.max_iterations + max(int(math.ceil(span)), 0) + 1
 
 
 class WindowSolution(NamedTuple):
@@ -105,6 +134,7 @@ class WindowSolution(NamedTuple):
     """GTSAM's graph error at the answer."""
     initial_cost: Float[Array, ""]
     iterations: Int[Array, ""]
+    """Accepted steps (GTSAM's count: a rejected step is part of the iteration that follows)."""
     converged: Bool[Array, ""]
 
 
@@ -112,6 +142,35 @@ def _retract(states: WindowStates, d: Float[Array, "K 15"]) -> WindowStates:
     R = states.R @ jax.vmap(lambda w: jaxlie.SO3.exp(w).as_matrix())(d[:, :3])
     p = states.p + jnp.einsum("kij,kj->ki", states.R, d[:, 3:6])
     return WindowStates(R, p, states.v + d[:, 6:9], states.b + d[:, 9:])
+
+
+def _local(states: WindowStates, at: WindowStates) -> Float[Array, "K 15"]:
+    """The tangent that :func:`_retract` takes ``at`` to ``states`` along (per state)."""
+    dR = jnp.einsum("kji,kjl->kil", at.R, states.R)
+    dtheta = jax.vmap(lambda r: jaxlie.SO3.from_matrix(r).log())(dR)
+    dp = jnp.einsum("kji,kj->ki", at.R, states.p - at.p)
+    return jnp.concatenate([dtheta, dp, states.v - at.v, states.b - at.b], axis=1)
+
+
+def _marginal_terms(marginal: LinearPrior, states: WindowStates):
+    """The linear prior's cost, and its gradient and Gauss-Newton Hessian in the chart at ``states``."""
+    K = states.p.shape[0]
+    dx = _local(states, marginal.at)
+    J = jax.vmap(lambda k: jax.jacfwd(lambda d: _local_one(states, marginal.at, k, d))(jnp.zeros(15, dx.dtype)))(
+        jnp.arange(K)
+    )
+    flat = dx.reshape(-1)
+    cost = 0.5 * flat @ marginal.information @ flat + marginal.gradient @ flat
+    Hb = marginal.information.reshape(K, 15, K, 15)
+    H = jnp.einsum("kai,kamb,mbj->kmij", J, Hb, J)
+    g = jnp.einsum("kai,ka->ki", J, (marginal.information @ flat + marginal.gradient).reshape(K, 15))
+    return cost, H, g
+
+
+def _local_one(states: WindowStates, at: WindowStates, k, d):
+    R, p, v, b = _one(states, k, d)
+    dR = at.R[k].T @ R
+    return jnp.concatenate([jaxlie.SO3.from_matrix(dR).log(), at.R[k].T @ (p - at.p[k]), v - at.v[k], b - at.b[k]])
 
 
 def _one(states: WindowStates, k, d: Float[Array, "15"]):
@@ -164,7 +223,18 @@ def _prior_information(problem: WindowProblem) -> Float[Array, "15 15"]:
     info = jnp.zeros((15, 15), problem.prior_p.dtype)
     info = info.at[:6, :6].set(problem.prior_pose_information)
     info = info.at[6:9, 6:9].set(problem.prior_v_information)
-    return info.at[9:, 9:].set(problem.prior_b_information)
+    info = info.at[9:, 9:].set(problem.prior_b_information)
+    return info if problem.prior_coupling is None else info + problem.prior_coupling
+
+
+def _imu_mask(problem: WindowProblem) -> Bool[Array, " Km1"]:
+    n = problem.pims.dt.shape[0]
+    return jnp.ones(n, bool) if problem.imu_mask is None else problem.imu_mask
+
+
+def _state_mask(problem: WindowProblem) -> Bool[Array, " K"]:
+    n = problem.states.p.shape[0]
+    return jnp.ones(n, bool) if problem.state_mask is None else problem.state_mask
 
 
 def window_cost(
@@ -173,12 +243,16 @@ def window_cost(
     """GTSAM's graph error of the window at these values (masked slots excluded)."""
     e_imu, _, _, e_prior, _, e_obs, _, _, d2 = _factor_terms(problem, states, landmarks, kernel)
     cost = robust_loss(mahalanobis_sq(e_prior, _prior_information(problem)), "none", 0.0)
-    cost = cost + jnp.sum(robust_loss(mahalanobis_sq(e_imu, _imu_infos(problem)), "none", 0.0))
+    imu = robust_loss(mahalanobis_sq(e_imu, _imu_infos(problem)), "none", 0.0)
+    cost = cost + jnp.sum(jnp.where(_imu_mask(problem), imu, 0.0))
     per_obs = jax.vmap(lambda s, k: robust_loss(s, kernel, k))(d2, problem.obs_kernel_k)
     cost = cost + jnp.sum(jnp.where(problem.obs_mask, per_obs, 0.0))
     dl = landmarks - problem.landmark_prior
     lm = robust_loss(mahalanobis_sq(dl, problem.landmark_prior_information), "none", 0.0)
-    return cost + jnp.sum(jnp.where(problem.landmark_mask, lm, 0.0))
+    cost = cost + jnp.sum(jnp.where(problem.landmark_mask, lm, 0.0))
+    if problem.marginal is not None:
+        cost = cost + _marginal_terms(problem.marginal, states)[0]
+    return cost
 
 
 def _robust_weight(d2, kernel: Kernel, k):
@@ -202,7 +276,7 @@ def _normal_equations(problem: WindowProblem, states, landmarks, kernel: Kernel)
     Hss = Hss.at[0, 0].add(J_prior.T @ P @ J_prior)
     gs = gs.at[0].add(J_prior.T @ P @ e_prior)
     # IMU factors.
-    Li = _imu_infos(problem)
+    Li = jnp.where(_imu_mask(problem)[:, None, None], _imu_infos(problem), 0.0)
     i, j = jnp.arange(K - 1), jnp.arange(1, K)
     t = lambda A, B: jnp.einsum("nri,nrs,nsj->nij", A, Li, B)  # noqa: E731
     Hss = Hss.at[i, i].add(t(Ji, Ji)).at[i, j].add(t(Ji, Jj)).at[j, i].add(t(Jj, Ji)).at[j, j].add(t(Jj, Jj))
@@ -226,6 +300,17 @@ def _normal_equations(problem: WindowProblem, states, landmarks, kernel: Kernel)
         jnp.einsum("lij,lj->li", problem.landmark_prior_information, landmarks - problem.landmark_prior),
         0.0,
     )
+    if problem.marginal is not None:
+        _, Hm, gm = _marginal_terms(problem.marginal, states)
+        Hss, gs = Hss + Hm, gs + gm
+    # Empty state slots: an identity block and no gradient, so their step is exactly zero.
+    sm = _state_mask(problem)
+    pair = sm[:, None] & sm[None, :]
+    eye = jnp.broadcast_to(jnp.eye(15, dtype=dtype), (K, 15, 15))
+    Hss = jnp.where(pair[:, :, None, None], Hss, 0.0)
+    Hss = Hss.at[jnp.arange(K), jnp.arange(K)].set(jnp.where(sm[:, None, None], Hss[jnp.arange(K), jnp.arange(K)], eye))
+    gs = jnp.where(sm[:, None], gs, 0.0)
+    Hsl = jnp.where(sm[:, None, None, None], Hsl, 0.0)
     return Hss, gs, Hsl, Hll, gl
 
 
@@ -250,7 +335,7 @@ def _damped_step(Hss, gs, Hsl, Hll, gl, lam, landmark_mask):
 def solve_window(
     problem: WindowProblem,
     config: WindowSolverConfig = WindowSolverConfig(),
-    adjoint: Literal["implicit", "unrolled"] = "implicit",
+    adjoint: Literal["implicit", "unrolled"] | None = "implicit",
 ) -> WindowSolution:
     """Minimise the window's graph error from its initial values (jit it: shapes are static).
 
@@ -263,11 +348,15 @@ def solve_window(
       Hessian; it knows nothing of the path.  It sees a change of W only through where it moves the
       optimum: scaling every factor's information together moves nothing and has zero gradient,
       while scaling the visual W against the IMU (what a learned W does) is seen.
-    - ``unrolled``: reverse mode through ``config.max_iterations`` Levenberg-Marquardt iterations
-      (a scan; steps after convergence or rejection change nothing).  The derivative of the
+    - ``unrolled``: reverse mode through the Levenberg-Marquardt iterations (a scan of
+      ``config.max_trials()`` steps; those after convergence change nothing).  The derivative of the
       program as run, path and all: for a solver stopped early it also says how W changes where
       the iterations got to.
+    - ``None``: no derivative (a ``while_loop``, not reverse-differentiable): the estimator's
+      per-keyframe solve, which skips the implicit adjoint's dense Hessian.
     """
+    if adjoint is None:
+        return _solve(problem, config, unrolled=False)
     if adjoint == "implicit":
         sol = _solve(jax.lax.stop_gradient(problem), config, unrolled=False)
         return _implicit_solution(problem, sol, config.kernel)
@@ -290,8 +379,8 @@ def _implicit_solution(problem: WindowProblem, sol: WindowSolution, kernel: Kern
     zero = jnp.zeros(n, x_star.dtype)
     grad = jax.grad(cost_at)
     H = jax.lax.stop_gradient(jax.hessian(cost_at)(zero, jax.lax.stop_gradient(problem)))
-    # Empty landmark slots have no curvature: pin them.
-    free = jnp.concatenate([jnp.ones(15 * K, bool), jnp.repeat(problem.landmark_mask, 3)])
+    # Empty landmark and state slots have no curvature: pin them.
+    free = jnp.concatenate([jnp.repeat(_state_mask(problem), 15), jnp.repeat(problem.landmark_mask, 3)])
     H = jnp.where(free[:, None] & free[None, :], H, jnp.eye(n, dtype=H.dtype))
     g = grad(zero, problem)
     g = jnp.where(free, g - jax.lax.stop_gradient(g), 0.0)
@@ -319,7 +408,7 @@ def _solve(problem: WindowProblem, config: WindowSolverConfig, unrolled: bool) -
         s_new, x_new = _retract(s, ds), x + dl
         c_new = cost_of(s_new, x_new)
         ok = jnp.isfinite(c_new) & (c_new <= c)
-        small = ok & (c - c_new <= config.relative_tolerance * c)
+        small = ok & ((c - c_new <= config.relative_tolerance * c) | (c - c_new < config.absolute_tolerance))
         pick = lambda a, b: jnp.where(ok, a, b)  # noqa: E731
         s = jax.tree.map(pick, s_new, s)
         return (
@@ -327,7 +416,7 @@ def _solve(problem: WindowProblem, config: WindowSolverConfig, unrolled: bool) -
             pick(x_new, x),
             pick(c_new, c),
             jnp.where(ok, lam / config.lambda_factor, lam * config.lambda_factor),
-            it + 1,
+            it + ok.astype(it.dtype),
             small,
         )
 
@@ -340,7 +429,56 @@ def _solve(problem: WindowProblem, config: WindowSolverConfig, unrolled: bool) -
             go = cond(carry)
             return jax.tree.map(lambda a, b: jnp.where(go, a, b), nxt, carry), None
 
-        (s, x, c, lam, it, done), _ = jax.lax.scan(scan_body, init, None, length=config.max_iterations)
+        (s, x, c, lam, it, done), _ = jax.lax.scan(scan_body, init, None, length=config.max_trials())
     else:
         s, x, c, lam, it, done = jax.lax.while_loop(cond, body, init)
     return WindowSolution(s, x, c, c0, it, done)
+
+
+class Marginalised(NamedTuple):
+    """What the window keeps when its oldest state leaves (:func:`marginalise_oldest`)."""
+
+    marginal: LinearPrior
+    """The new prior on the states, already shifted: slot ``k`` holds what was slot ``k + 1``;
+    the last slot is empty."""
+    landmarks_out: Bool[Array, " L"]
+    """The landmarks that left with the state (every landmark it saw)."""
+
+
+def marginalise_oldest(
+    problem: WindowProblem, states: WindowStates, landmarks: Float[Array, "L 3"], kernel: Kernel
+) -> Marginalised:
+    """Eliminate state 0, and every landmark it observes, from the window linearised at
+    ``(states, landmarks)``: the factors that touch them (the priors on state 0, the marginal
+    prior, the IMU factor to state 1, every observation and prior of those landmarks) become one
+    Gaussian on the remaining states by the Schur complement, VINS-Mono's marginalisation of the
+    oldest keyframe.  Nothing is dropped and nothing is counted twice: a track whose landmark
+    left starts a new landmark from its later views."""
+    K, L = states.p.shape[0], landmarks.shape[0]
+    dtype = states.p.dtype
+    seen0 = problem.obs_mask & (problem.obs_keyframe == 0)
+    out = problem.landmark_mask & (jnp.zeros(L, bool).at[problem.obs_landmark].max(seen0))
+    n_imu = problem.pims.dt.shape[0]
+    sub = problem._replace(
+        obs_mask=problem.obs_mask & out[problem.obs_landmark],
+        landmark_mask=out,
+        imu_mask=_imu_mask(problem) & (jnp.arange(n_imu) == 0),
+    )
+    Hss, gs, Hsl, Hll, gl = _normal_equations(sub, states, landmarks, kernel)
+    eye3 = jnp.broadcast_to(jnp.eye(3, dtype=dtype), Hll.shape)
+    Hll_inv = jnp.linalg.inv(jnp.where(out[:, None, None], Hll, eye3))
+    S = Hss - jnp.einsum("klab,lbc,mldc->kmad", Hsl, Hll_inv, Hsl)
+    S = jnp.swapaxes(S, 1, 2).reshape(15 * K, 15 * K)
+    r = (gs - jnp.einsum("klab,lbc,lc->ka", Hsl, Hll_inv, gl)).reshape(-1)
+    # Empty slots were pinned with an identity block: no information.
+    real = jnp.repeat(_state_mask(problem), 15)
+    S = jnp.where(real[:, None] & real[None, :], S, 0.0)
+    r = jnp.where(real, r, 0.0)
+    X = jnp.linalg.solve(S[:15, :15], jnp.concatenate([S[:15, 15:], r[:15, None]], axis=1))
+    Hm = S[15:, 15:] - S[15:, :15] @ X[:, :-1]
+    gm = r[15:] - S[15:, :15] @ X[:, -1]
+    info = jnp.zeros((15 * K, 15 * K), dtype).at[: 15 * (K - 1), : 15 * (K - 1)].set(0.5 * (Hm + Hm.T))
+    grad = jnp.zeros(15 * K, dtype).at[: 15 * (K - 1)].set(gm)
+    shift = lambda a: jnp.concatenate([a[1:], a[-1:]], axis=0)  # noqa: E731
+    at = jax.tree.map(shift, states)
+    return Marginalised(LinearPrior(at, info, grad), out)

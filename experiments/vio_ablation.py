@@ -271,6 +271,12 @@ def main(argv: list[str] | None = None) -> int:
         help="the back end's initial Levenberg-Marquardt damping (VioConfig.lambda_initial)",
     )
     ap.add_argument(
+        "--backend",
+        choices=["gtsam", "jax"],
+        default=VioConfig().backend,
+        help="the back end's solver (VioConfig.backend): GTSAM's fixed-lag smoother or the JAX window",
+    )
+    ap.add_argument(
         "--runner-out", type=Path, help=f"run directory of experiments.run --preset cpu with rows {list(RUNNER_ROWS)}"
     )
     ap.add_argument(
@@ -302,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
         except FileNotFoundError as e:
             raise SystemExit(f"python -m experiments.vio_ablation: {e}") from None
     seeds = tuple(dict.fromkeys(a.seeds))
-    vio = VioConfig(lambda_initial=a.lambda_initial)
+    vio = VioConfig(lambda_initial=a.lambda_initial, backend=a.backend)
     results: dict[str, dict[str, dict]] = {}
     names = sequence_labels(a.data)
     # Row by row over every sequence, so a stopped run has whole rows.

@@ -84,6 +84,8 @@ def run_vio_command(args: VioArgs, frontend: Any = None) -> dict[str, Any]:
 
     if args.max_features < 1 or not np.isfinite(args.sigma_px) or args.sigma_px <= 0:
         raise ValueError(f"--max-features must be >= 1 and --sigma-px > 0, got {args.max_features}, {args.sigma_px}")
+    if args.backend is not None:  # recorded where the back end reads it
+        args = dataclasses.replace(args, vio=dataclasses.replace(args.vio, backend=args.backend))
     seq = read_euroc(args.sequence, args.groundtruth)
     if len(seq.gt_t_ns) == 0:
         raise ValueError(
@@ -94,9 +96,8 @@ def run_vio_command(args: VioArgs, frontend: Any = None) -> dict[str, Any]:
         from data_gen import resimulate_imu
 
         imus = [vio.ImuInput.from_simulation(resimulate_imu(args.sequence, k), k) for k in args.imu_noise_seeds]
-    vio_config = args.vio if args.backend is None else dataclasses.replace(args.vio, backend=args.backend)
     config = vio.SequenceRunConfig(
-        vio=vio_config,
+        vio=args.vio,
         sigma_px=args.sigma_px,
         frontend_weights=args.tracker != "klt",
         match_trace=args.match_trace,

@@ -65,6 +65,22 @@ def test_command_writes_every_output(sequence, tmp_path, tracker):
     assert (out / "top_view.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_backend_flag_runs_the_jax_back_end(sequence, tmp_path):
+    """``--backend jax`` reaches the estimator, is recorded, and on the same KLT tracks lands
+    where GTSAM does (a 2 s run: the window never fills, so both solve the same problem)."""
+    runs = {}
+    for backend in ("gtsam", "jax"):
+        out = tmp_path / backend
+        main(
+            ["vio", str(sequence), "--out", str(out), "--tracker", "klt", "--min-distance", "12", "--backend", backend]
+        )
+        runs[backend] = json.loads((out / "metrics.json").read_text())
+    assert runs["jax"]["args"]["vio"]["backend"] == "jax" and runs["gtsam"]["args"]["vio"]["backend"] == "gtsam"
+    a, b = (runs[k]["keyframes"]["ate_se3_rmse_m"] for k in ("jax", "gtsam"))
+    assert runs["jax"]["projection_factors"] > 0
+    assert abs(a - b) <= max(0.05 * b, 1e-3), (a, b)
+
+
 def test_pipelined_run_equals_one_end_after_the_other(sequence, tmp_path):
     """``pipeline``: the back end, in a process of its own, takes each frame while the front end makes the
     next; the estimate is the same as running the front end first (the default: same frames,

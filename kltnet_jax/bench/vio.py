@@ -14,6 +14,9 @@ ratio to KLT's.  The back end's notes say how many observations it rejected and 
 it had to re-solve with QR after a Cholesky failure (one costs about 25 normal updates here;
 ``VioConfig.lambda_initial``): both depend on the tracks, so the back-end time is partly the
 front end's doing.  The goal of the VIO issue is a real-time factor >= 1 with 150 tracks.
+
+``klt_*_jax``: the JAX back end (``VioConfig(backend="jax")``) on KLT's tracks, one end after
+the other, as a ratio to GTSAM's row of the same run (warm: a first run compiles its programs).
 """
 
 from __future__ import annotations
@@ -104,6 +107,44 @@ def run(quick: bool = False) -> list[Row]:
                     f"{p['frontend_ms_per_frame']:.1f} ms/frame there)",
                 ),
             ]
+            if base:
+                rows += _jax_rows(seq, make_frontend, slots, min_dist, m)
         return rows
     finally:
         shutil.rmtree(root, ignore_errors=True)
+
+
+def _jax_rows(seq: Path, make_frontend, slots: int, min_dist: int, gtsam: dict) -> list[Row]:
+    """The JAX back end on KLT's tracks, one end after the other, beside GTSAM's row of the same
+    run.  Run twice: the first compiles the window's programs (or loads them from the disk
+    cache), the second is timed."""
+    from data_gen.euroc import read_euroc
+    from kltnet_jax import vio
+
+    config = vio.SequenceRunConfig(vio=vio.VioConfig(backend="jax"), frontend_weights=False, pipeline=False)
+    m = [
+        vio.run_sequence(
+            read_euroc(seq), make_frontend("klt", max_features=slots, min_distance=min_dist), config, label="klt"
+        ).metrics[0]
+        for _ in range(2)
+    ][-1]
+    return [
+        Row(
+            SECTION,
+            "klt_backend_ms_per_frame_jax",
+            m["backend_ms_per_frame"],
+            "ms",
+            ratio_to="klt_backend_ms_per_frame",
+            notes="the JAX back end (float64 window, LM + Schur complement) on the same KLT tracks, warm; "
+            f"ATE SE(3) {100 * m['keyframes']['ate_se3_rmse_m']:.2f} cm vs GTSAM's "
+            f"{100 * gtsam['keyframes']['ate_se3_rmse_m']:.2f} cm",
+        ),
+        Row(
+            SECTION,
+            "klt_realtime_factor_serial_jax",
+            m["realtime_factor_serial"],
+            "x real time",
+            ratio_to="klt_realtime_factor_serial",
+            notes="one end after the other, JAX back end",
+        ),
+    ]

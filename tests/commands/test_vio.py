@@ -208,6 +208,9 @@ def test_bench_vio_quick_compares_kltnet_with_klt(tmp_path, capsys):
             "backend_ms_per_frame_pipelined",
         ):
             assert rows[f"{tracker}_{q}"]["value"] > 0, (tracker, q)
+    for q in ("backend_ms_per_frame", "realtime_factor_serial"):
+        r = rows[f"klt_{q}_jax"]
+        assert r["value"] > 0 and r["ratio_to"] == f"klt_{q}"
     r = rows["kltnet_realtime_factor"]
     assert r["ratio_to"] == "klt_realtime_factor"
     assert r["ratio"] == pytest.approx(r["value"] / rows["klt_realtime_factor"]["value"])

@@ -15,6 +15,7 @@ matplotlib; nothing of the tracker, models or training.
 from ._backend import VioFailure as VioFailure
 from ._backend import VioResult as VioResult
 from ._backend import VioStream as VioStream
+from ._backend import WindowView as WindowView
 from ._backend import run_vio as run_vio
 from ._config import VioConfig as VioConfig
 from ._metrics import AteResult as AteResult
@@ -39,6 +40,7 @@ from ._sequence import SequenceRun as SequenceRun
 from ._sequence import SequenceRunConfig as SequenceRunConfig
 from ._sequence import differenced_velocity as differenced_velocity
 from ._sequence import metrics_table as metrics_table
+from ._sequence import replay_backend as replay_backend
 from ._sequence import run_sequence as run_sequence
 from ._sequence import summarise_runs as summarise_runs
 from ._sequence import summary_table as summary_table

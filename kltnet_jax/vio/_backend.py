@@ -42,6 +42,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Sequence
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -484,6 +485,21 @@ def run_vio(
     return stream.result()
 
 
+@dataclasses.dataclass(frozen=True)
+class WindowView:
+    """:meth:`VioStream.window`: the window's arrays and what each slot is.
+
+    - ``problem``: the JAX back end's ``WindowProblem`` (float64, masked slots);
+    - ``state_frame (K,)``: the frame index of each state slot (-1: empty);
+    - ``obs_frame (M,)``, ``obs_track (M,)``: frame and track id of each observation slot (-1: empty
+      slot; a track id of -1 in a real slot: its landmark was cut loose as an outlier)."""
+
+    problem: Any
+    state_frame: np.ndarray
+    obs_frame: np.ndarray
+    obs_track: np.ndarray
+
+
 class VioStream:
     """:func:`run_vio` one frame at a time, for a front end that produces frames while the back
     end runs (a live camera, or a tracker in another thread): ``push`` each frame's
@@ -524,6 +540,25 @@ class VioStream:
         warm_up_triangulation(
             c.window_keyframes, self._calib.K, iterations=c.triangulation_iterations, damping=c.triangulation_damping
         )
+
+    def window(self) -> WindowView:
+        """The JAX back end's window as it stands (``VioConfig(backend="jax")``): the
+        :class:`~kltnet_jax.vio.jax_backend.WindowProblem` its last solve started from, with the
+        frame, track and pixel behind each slot, to differentiate or inspect it
+        (``solve_window(view.problem, ..., adjoint=...)``)."""
+        from ._jax_estimator import JaxEstimator
+
+        if not isinstance(self._est, JaxEstimator):
+            raise ValueError("VioStream.window: only the JAX back end holds its window as arrays (VioConfig(backend='jax'))")
+        problem, kfs, obs = self._est.window_problem()
+        lm_track = {lm: t for t, lm in self._est.track_landmark.items()}
+        M = problem.obs_mask.shape[0]
+        state_frame = np.full(problem.states.p.shape[0], -1, np.int64)
+        state_frame[: len(kfs)] = [self._kf_frames[k] for k in kfs]
+        obs_frame, obs_track = np.full(M, -1, np.int64), np.full(M, -1, np.int64)
+        obs_frame[: len(obs)] = [self._kf_frames[o.kf] for o in obs]
+        obs_track[: len(obs)] = [lm_track.get(o.lm, -1) for o in obs]
+        return WindowView(problem, state_frame, obs_frame, obs_track)
 
     @property
     def frames(self) -> int:

@@ -214,6 +214,14 @@ class JaxEstimator(_Estimator):
         at = WindowStates(*map(jnp.asarray, (R, p, v, b)))
         return LinearPrior(at, jnp.zeros((n, n), at.p.dtype), jnp.zeros(n, at.p.dtype))
 
+    def window_problem(self) -> tuple[WindowProblem, list[int], list[_Projection]]:
+        """The current window as the solver sees it at the next solve, with its keyframe ids (state
+        slots) and the projection behind each real observation slot, in order."""
+        with jax.enable_x64(True):
+            problem, _ = self._problem()
+        obs = [p for p in self.projections if p.lm in self.points and p.kf in self.alive_kfs]
+        return problem, list(self.window), obs
+
     def _dummy_pim(self) -> Preintegrated:
         with jax.enable_x64(True):
             return jax.tree.map(

@@ -305,6 +305,20 @@ class MedianTrace:
         return W / m
 
 
+def replay_backend(
+    sequence: Any, run: SequenceRun, config: SequenceRunConfig = SequenceRunConfig(), *, frames: int | None = None
+) -> VioStream:
+    """A fresh back end fed ``run``'s observations again (its first IMU input), up to ``frames``
+    frames (all by default): the estimator as it stood there, e.g. to take its window with
+    :meth:`VioStream.window` under ``config.vio.backend == "jax"``."""
+    period_ns = int(np.median(np.diff(sequence.cam_t_ns))) if len(sequence.cam_t_ns) > 1 else 1
+    _, gt_row = first_frame_with_groundtruth(sequence.cam_t_ns, sequence.gt_t_ns, max(period_ns // 4, 1))
+    stream = VioStream(*_backend_inputs(config, sequence, list(run.frames), gt_row, run.t0_ns, run.imus[0]))
+    for o in run.observations[: len(run.observations) if frames is None else frames]:
+        stream.push(o)
+    return stream
+
+
 def _backend_inputs(
     config: SequenceRunConfig, sequence: Any, frames: list[int], gt_row: int, t0_ns: int, imu: ImuInput
 ) -> tuple[ImuData, Calibration, ImuNoise, VioState, VioConfig]:

@@ -115,3 +115,31 @@ def test_non_finite_solution_is_flagged_and_survived(scene, monkeypatch):
 def test_config_names_the_backend():
     with pytest.raises(ValueError, match="backend"):
         VioConfig(backend="ceres")
+
+
+def test_window_view_names_every_slot(scene):
+    """``VioStream.window``: each real observation slot is a frame's observation of a track, at
+    that observation's pixel and W; state slots are the window's keyframes in order."""
+    from kltnet_jax.vio import VioStream
+
+    obs = scene.observations()
+    stream = VioStream(scene.imu, scene.calib, scene.noise, scene.init, JAX)
+    for o in obs[:45]:
+        stream.push(o)
+    view = stream.window()
+    p = view.problem
+    real = np.asarray(p.obs_mask)
+    assert real.sum() > 100
+    frames = view.state_frame[view.state_frame >= 0]
+    assert len(frames) == VioConfig().window_keyframes and np.all(np.diff(frames) > 0)
+    kf = stream.result().frame_index
+    assert set(frames) <= set(kf.tolist())
+    for m in np.flatnonzero(real):
+        f, t = view.obs_frame[m], view.obs_track[m]
+        o = obs[f]
+        i = int(np.flatnonzero(o.track_ids == t)[0])
+        np.testing.assert_array_equal(np.asarray(p.obs_px[m]), o.uv[i])
+        np.testing.assert_array_equal(np.asarray(p.obs_information[m]), o.W[i])
+        assert frames[int(p.obs_keyframe[m])] == f
+    with pytest.raises(ValueError, match="JAX back end"):
+        VioStream(scene.imu, scene.calib, scene.noise, scene.init).window()

@@ -549,7 +549,9 @@ class VioStream:
         from ._jax_estimator import JaxEstimator
 
         if not isinstance(self._est, JaxEstimator):
-            raise ValueError("VioStream.window: only the JAX back end holds its window as arrays (VioConfig(backend='jax'))")
+            raise ValueError(
+                "VioStream.window: only the JAX back end holds its window as arrays (VioConfig(backend='jax'))"
+            )
         problem, kfs, obs = self._est.window_problem()
         lm_track = {lm: t for t, lm in self._est.track_landmark.items()}
         M = problem.obs_mask.shape[0]

@@ -14,10 +14,11 @@ outlier gating); what differs is what holds the factors and what solves them:
   Levenberg-Marquardt settings (``optimizer_iterations`` accepted steps from ``lambda_initial``,
   lambda bounded by 1e5, ``error_tolerance``).  One compiled program serves every window of a
   capacity.
-- When the window is full, the oldest state leaves by :func:`marginalise_oldest`: its prior and
-  IMU factor become a Gaussian prior on the next state, its observations become part of their
-  landmarks' priors (the coupling of those views to the old pose is dropped, where GTSAM keeps it
-  in a dense marginal factor).
+- When the window is full, the oldest state leaves by :func:`marginalise_oldest`, together with
+  every landmark it saw: their factors become one dense Gaussian prior on the remaining states
+  (VINS-Mono's marginalisation; GTSAM keeps those landmarks, in a dense marginal on them).  A
+  track whose landmark left goes on as a new landmark at the old one's position, with the weak
+  landmark prior and only its later views, so nothing is counted twice.
 - A solve that leaves a non-finite state (an ill-posed window) is recorded in
   :attr:`VioResult.failures` with ``recovery="restart"``, and the estimator restarts from the IMU
   prediction at that keyframe, as the GTSAM back end does after an exception.
@@ -261,14 +262,26 @@ class JaxEstimator(_Estimator):
         self.prior = (R0, p0, v0, b0, np.zeros_like(info))  # folded into the marginal
         self.alive_kfs = set(self.window)
         gone = {lm for i, lm in enumerate(lms) if mg.landmarks_out[i]}
+        self.projections = [p for p in self.projections if p.kf != old and p.lm not in gone]
+        # Continued landmarks whose track was lost before it saw them again.
+        viewed = {p.lm for p in self.projections}
+        for lm in [lm for lm in self.points if lm not in viewed and lm not in gone]:
+            del self.points[lm]
+            self.lm_prior.pop(lm, None)
+        # A track whose landmark left goes on as a new landmark, where the old one was, with the
+        # weak landmark prior and no views yet: its later views must not meet the views already
+        # inside the marginal again, and need not wait to be triangulated afresh either.
+        prior = np.eye(3) / self.config.landmark_prior_sigma_m**2
+        for tid in [t for t, lm in self.track_landmark.items() if lm in gone]:
+            lm = self.next_landmark
+            self.next_landmark += 1
+            point = self.points[self.track_landmark[tid]].copy()
+            self.points[lm], self.lm_prior[lm] = point, (point.copy(), prior)
+            self.track_landmark[tid] = lm
+            self.counts["continued"] = self.counts.get("continued", 0) + 1
         for lm in gone:
             del self.points[lm]
             self.lm_prior.pop(lm, None)
-        self.projections = [p for p in self.projections if p.kf != old and p.lm not in gone]
-        # A track whose landmark left starts afresh: its later views must not meet the views
-        # already inside the marginal again.
-        for tid in [t for t, lm in self.track_landmark.items() if lm in gone]:
-            del self.track_landmark[tid]
 
     def _update(self, graph=None, values=None, stamps=None, remove_outliers: bool = False) -> None:
         raise NotImplementedError("JaxEstimator solves its window in _solve_window")

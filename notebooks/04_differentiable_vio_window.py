@@ -27,8 +27,7 @@
 # 1. runs the VIO on a short rendered sequence with noisy ground-truth tracks, on the JAX back end;
 # 2. takes the last window, spoils a few observations, and differentiates the window's position
 #    error against ground truth with respect to every observation's W (its log-scale);
-# 3. draws that gradient on the newest keyframe's image: observations whose weight should go down
-#    are the spoilt ones;
+# 3. draws that gradient on the newest keyframe's image;
 # 4. checks the two adjoints against each other;
 # 5. takes a few gradient steps on the per-observation scales: what supervising W through the
 #    estimator does on one window, and why it needs a network and many windows.
@@ -56,15 +55,15 @@ jax.config.update("jax_enable_x64", True)  # the window is solved in float64, as
 # %% [markdown]
 # ## 1. A short sequence on the JAX back end
 #
-# 60 frames (3 s) of the `vio` preset at 320x240, tracked by `data_gen`'s oracle (exact
+# 40 frames (2 s) of the `vio` preset at 200x160, tracked by `data_gen`'s oracle (exact
 # projections of the scene points, VINS-Mono's refill) with 0.5 px of pixel noise.
 
 # %%
 root = Path(tempfile.mkdtemp(prefix="kltnet-nb04-")) / "seq"
-write_euroc_sequence(root, dg.preset("vio", sequences=1, frames=60, width=320, height=240), 0)
+write_euroc_sequence(root, dg.preset("vio", sequences=1, frames=40, width=200, height=160), 0)
 sequence = read_euroc(root)
 scene, _ = dg.load_euroc_extras(sequence)
-frontend = dg.GroundTruthFrontEnd(scene, capacity=80, cfg=dg.TrackConfig(min_distance=15), noise_px=0.5)
+frontend = dg.GroundTruthFrontEnd(scene, capacity=60, cfg=dg.TrackConfig(min_distance=12), noise_px=0.5)
 config = vio.SequenceRunConfig(vio=vio.VioConfig(backend="jax"))
 run = vio.run_sequence(sequence, frontend, config, label="oracle + 0.5 px")
 m = run.metrics[0]
@@ -78,10 +77,11 @@ print(
 #
 # `vio.replay_backend` feeds the same observations to a fresh back end; `VioStream.window()`
 # returns the window its last solve started from, with the frame and track behind each slot.
-# We move eight observations of the newest keyframe by 4 px (an outlier the robust kernel only
-# partly absorbs), solve, and take the derivative of the squared position error of the window's
-# keyframes with respect to each observation's log-scale ``s`` (``W -> exp(s) W``, the kernel's
-# threshold scaled with it so that it stays in pixels).
+# We move ten observations of the newest keyframe 2.5 px to the right, all the same way (features
+# on something that moves; within the robust kernel's reach, so they pull), solve, and take the
+# derivative of the window's position error (each keyframe's position relative to the oldest,
+# against the truth's) with respect to each observation's log-scale ``s`` (``W -> exp(s) W``,
+# the kernel's threshold scaled with it so that it stays in pixels).
 
 # %%
 stream = vio.replay_backend(sequence, run, config)
@@ -91,10 +91,9 @@ real = np.flatnonzero(np.asarray(problem.obs_mask))
 newest = int(view.state_frame[view.state_frame >= 0].max())
 in_newest = real[view.obs_frame[real] == newest]
 rng = np.random.default_rng(0)
-spoilt = rng.choice(in_newest, size=min(8, len(in_newest)), replace=False)
-angle = rng.uniform(0, 2 * np.pi, len(spoilt))
+spoilt = rng.choice(in_newest, size=min(10, len(in_newest)), replace=False)
 px = np.asarray(problem.obs_px).copy()
-px[spoilt] += 4.0 * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+px[spoilt] += np.array([2.5, 0.0])  # one coherent shift: features on something that moves
 problem = problem._replace(obs_px=jnp.asarray(px))
 
 t_frames = sequence.cam_t_ns[view.state_frame[view.state_frame >= 0]]
@@ -102,7 +101,7 @@ gt_rows = np.searchsorted(sequence.gt_t_ns, t_frames)
 truth = np.zeros(problem.states.p.shape)
 truth[: len(gt_rows)] = sequence.gt_T_world_imu[gt_rows, :3, 3]
 state_mask = view.state_frame >= 0
-solver = WindowSolverConfig(max_iterations=50, relative_tolerance=1e-12)
+solver = WindowSolverConfig(max_iterations=30, relative_tolerance=1e-12)
 
 
 def position_error(log_scale, adjoint="implicit", config=solver):
@@ -112,24 +111,32 @@ def position_error(log_scale, adjoint="implicit", config=solver):
         obs_kernel_k=jnp.sqrt(scale) * problem.obs_kernel_k,
     )
     sol = solve_window(p, config, adjoint)
-    err = jnp.sum((sol.states.p - truth) ** 2, axis=1)
+    # Positions relative to the window's oldest state: what this window's observations decide
+    # (the drift before it sits in the marginal prior).
+    err = jnp.sum(((sol.states.p - sol.states.p[0]) - (truth - truth[0])) ** 2, axis=1)
     return jnp.sum(jnp.where(state_mask, err, 0.0))
 
 
 s0 = jnp.zeros(problem.obs_mask.shape[0])
-value, grad = jax.jit(jax.value_and_grad(position_error))(s0)
+value_and_grad = jax.jit(jax.value_and_grad(position_error))
+value, grad = value_and_grad(s0)
 grad = np.asarray(grad)
 print(
     f"window: {int(state_mask.sum())} keyframes, {len(real)} observations; position error {1e3 * np.sqrt(value):.2f} mm"
 )
 others = real[~np.isin(real, spoilt)]
-print(f"d error / d log W, mean: spoilt {grad[spoilt].mean():+.2e}, others {grad[others].mean():+.2e}")
+neighbours = in_newest[~np.isin(in_newest, spoilt)]
+print(
+    f"d error / d log W, mean: spoilt {grad[spoilt].mean():+.2e}, the newest keyframe's others "
+    f"{grad[neighbours].mean():+.2e}, older keyframes' {grad[others[~np.isin(others, in_newest)]].mean():+.2e}"
+)
 
 # %% [markdown]
 # ## 3. The gradient on the image
 #
-# Each observation of the newest keyframe, coloured by ``d error / d log W``: red means that
-# trusting it more would make the window's trajectory worse. The spoilt ones are circled.
+# Each observation of the newest keyframe, coloured by ``d error / d log W``: red, trusting it
+# more makes the window's trajectory worse; blue, better. The spoilt ones are circled; the
+# printout above compares them with their neighbours in the same keyframe.
 
 # %%
 frame_index = int(newest)
@@ -149,34 +156,30 @@ plt.show()
 # ## 4. Implicit against unrolled
 #
 # At a converged solve the unrolled derivative of the iterations approaches the implicit
-# derivative of the optimum; after three iterations (what the back end runs per keyframe) it is
-# the derivative of where the solver got to, which is another quantity.
+# derivative of the optimum. (After three iterations, what the back end runs per keyframe, the
+# unrolled derivative is that of where the solver got to, another quantity:
+# `tests/vio/test_jax_window.py` shows what each adjoint sees of a global scale of W.)
 
 # %%
 unrolled = np.asarray(jax.jit(jax.grad(lambda s: position_error(s, "unrolled")))(s0))
-three = WindowSolverConfig(max_iterations=3, relative_tolerance=1e-12)
-unrolled3 = np.asarray(jax.jit(jax.grad(lambda s: position_error(s, "unrolled", three)))(s0))
 rel = np.linalg.norm(unrolled[real] - grad[real]) / np.linalg.norm(grad[real])
-rel3 = np.linalg.norm(unrolled3[real] - grad[real]) / np.linalg.norm(grad[real])
-print(f"unrolled (50 iterations) vs implicit: relative difference {rel:.1e}; unrolled, 3 iterations: {rel3:.1e}")
+print(f"unrolled (30 iterations) against implicit: relative difference {rel:.1e}")
 
 # %% [markdown]
 # ## 5. Supervising W through the window
 #
 # Gradient descent on the per-observation log-scales, the window's position error as the loss.
-# The error falls fast, and not mainly by taking weight off the spoilt observations, although
-# their gradient is the largest: with one free scale per observation, the window fits its
-# trajectory to the truth through all of them. A per-observation scale fitted on one window is
-# overfitting, not learning; this is why R10 predicts W with a network from the image patches and
-# supervises it over many windows.
+# The printout says how much weight the spoilt observations lose against the others. With one
+# free scale per observation, the window can fit its trajectory to the truth through any of them:
+# a per-observation scale fitted on one window is overfitting, not learning. This is why R10
+# predicts W with a network from the image patches and supervises it over many windows.
 
 # %%
-step = jax.jit(jax.value_and_grad(position_error))
 s = s0
 lr = 0.5 / float(np.abs(grad).max())
 history = []
-for _ in range(15):
-    v, g = step(s)
+for _ in range(10):
+    v, g = value_and_grad(s)
     history.append(float(v))
     s = s - lr * g
 s = np.asarray(s)

@@ -206,7 +206,7 @@ def test_gradients_in_w_and_pixels_equal_finite_differences(x64, window64, adjoi
         return _pose_loss(solve_window(problem._replace(obs_information=info, obs_px=px), config, adj), truth_p)
 
     value_and_grad = jax.jit(jax.value_and_grad(lambda i, x: loss(i, x, adjoint), argnums=(0, 1)))
-    f = jax.jit(lambda i, x: loss(i, x, "implicit"))
+    f = jax.jit(lambda i, x: loss(i, x, None))  # the converged solution itself, no adjoint
     _, (g_info, g_px) = value_and_grad(problem.obs_information, problem.obs_px)
     assert float(jnp.abs(g_info).max()) > 0 and float(jnp.abs(g_px).max()) > 0
     rng = np.random.default_rng(0)

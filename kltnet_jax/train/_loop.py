@@ -197,11 +197,13 @@ def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation, schedule:
     return train_step
 
 
-@functools.lru_cache(maxsize=4)
+@functools.lru_cache(maxsize=6)
 def compiled_train_step(loss_fn: LossFn, optim: OptimConfig, donate: bool, mesh: jax.sharding.Mesh):
     """The jitted step and its trace counter, cached so that fitting again in one process (a
     resume, a sweep, the tests) reuses the compiled executable instead of recompiling. Small,
-    because each entry keeps ``loss_fn`` (and whatever it closes over) alive.
+    because each entry keeps ``loss_fn`` (and whatever it closes over) alive; six, because
+    ``kltnet bench training`` holds that many steps (two dtypes, three earlier or LK variants)
+    and then times ``fit`` on the first one.
 
     The state and the metrics come out replicated over ``mesh``; the batch comes in split along
     its leading axis, so the gradient of the batch-mean loss is an all-reduce across devices."""

@@ -48,7 +48,7 @@ import data_gen as dg
 from data_gen.euroc import read_euroc
 from data_gen.euroc_write import write_euroc_sequence
 from kltnet_jax import vio
-from kltnet_jax.vio.jax_backend import WindowSolverConfig, solve_window
+from kltnet_jax.vio.jax_backend import WindowSolverConfig, compact, solve_window
 
 jax.config.update("jax_enable_x64", True)  # the window is solved in float64, as the back end does
 
@@ -76,7 +76,8 @@ print(
 # ## 2. The last window, a few spoilt observations, and the gradient of its error
 #
 # `vio.replay_backend` feeds the same observations to a fresh back end; `VioStream.window()`
-# returns the window its last solve started from, with the frame and track behind each slot.
+# returns the window its last solve started from, with the frame and track behind each slot;
+# `jax_backend.compact` drops its empty slots.
 # We move ten observations of the newest keyframe 2.5 px to the right, all the same way (features
 # on something that moves; within the robust kernel's reach, so they pull), solve, and take the
 # derivative of the window's position error (each keyframe's position relative to the oldest,
@@ -86,7 +87,9 @@ print(
 # %%
 stream = vio.replay_backend(sequence, run, config)
 view = stream.window()
-problem = view.problem
+# Without the empty landmark and observation slots of the estimator's fixed capacity: the
+# implicit adjoint's Hessian then spans the real unknowns only.
+problem = compact(view.problem)
 real = np.flatnonzero(np.asarray(problem.obs_mask))
 newest = int(view.state_frame[view.state_frame >= 0].max())
 in_newest = real[view.obs_frame[real] == newest]

@@ -275,3 +275,26 @@ def test_one_program_for_windows_of_different_content(x64):
     assert solve._cache_size() == compiled
     assert float(jnp.abs(sa.states.p - sb.states.p).max()) > 1e-3
     assert bool(sa.converged) and bool(sb.converged)
+
+
+def test_compact_drops_empty_slots_and_keeps_the_optimum(x64, window64):
+    """Seven spare observation slots at the end go; the graph error, and so the optimum, is the
+    same."""
+    from kltnet_jax.vio.jax_backend import compact
+
+    problem = window64[0]
+    small = compact(problem)
+    n = int(problem.obs_mask.sum())
+    assert small.obs_px.shape[0] == n < problem.obs_px.shape[0]
+    assert small.landmarks.shape == problem.landmarks.shape  # every landmark slot is real here
+    cost = jax.jit(window_cost, static_argnums=3)
+    for p in (problem, small):
+        assert float(cost(p, p.states, p.landmarks, "cauchy")) > 0
+    np.testing.assert_allclose(
+        float(cost(small, small.states, small.landmarks, "cauchy")),
+        float(cost(problem, problem.states, problem.landmarks, "cauchy")),
+        rtol=1e-13,
+    )
+    holes = problem._replace(obs_mask=problem.obs_mask.at[0].set(False))
+    with pytest.raises(ValueError, match="must come first"):
+        compact(holes)

@@ -25,6 +25,7 @@ from ._window import WindowProblem as WindowProblem
 from ._window import WindowSolution as WindowSolution
 from ._window import WindowSolverConfig as WindowSolverConfig
 from ._window import WindowStates as WindowStates
+from ._window import compact as compact
 from ._window import marginalise_oldest as marginalise_oldest
 from ._window import solve_window as solve_window
 from ._window import window_cost as window_cost

@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import jaxlie
 import lineax as lx
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._factors import (
@@ -482,3 +483,22 @@ def marginalise_oldest(
     shift = lambda a: jnp.concatenate([a[1:], a[-1:]], axis=0)  # noqa: E731
     at = jax.tree.map(shift, states)
     return Marginalised(LinearPrior(at, info, grad), out)
+
+
+_LANDMARK_FIELDS = ("landmarks", "landmark_mask", "landmark_prior", "landmark_prior_information")
+_OBSERVATION_FIELDS = ("obs_keyframe", "obs_landmark", "obs_px", "obs_information", "obs_kernel_k", "obs_mask")
+
+
+def compact(problem: WindowProblem) -> WindowProblem:
+    """The window without its empty landmark and observation slots (host side: the counts become
+    the new static shapes).  The same optimum; the implicit adjoint's Hessian then spans the real
+    unknowns only, which is what makes differentiating a window from the estimator cheap.  Real
+    slots must come first, as the estimator writes them; ValueError otherwise."""
+    out = {}
+    for fields, mask in ((_LANDMARK_FIELDS, problem.landmark_mask), (_OBSERVATION_FIELDS, problem.obs_mask)):
+        m = np.asarray(mask, bool)
+        n = int(m.sum())
+        if not m[:n].all():
+            raise ValueError(f"compact: the real slots of {fields[0]} must come first, before the empty ones")
+        out.update({f: getattr(problem, f)[:n] for f in fields})
+    return problem._replace(**out)

@@ -17,20 +17,12 @@ import jax.numpy as jnp
 import jaxlie
 from jaxtyping import Array, ArrayLike, Float
 
-from ._preintegration import Preintegrated, bias_corrected, skew
+from ._preintegration import Preintegrated, bias_corrected, right_jacobian_inverse
 
 
 def left_jacobian_inverse(omega: Float[ArrayLike, "3"]) -> Float[Array, "3 3"]:
-    """``Jl(omega)^-1 = I - [omega]x / 2 + (1 / |omega|^2 - (1 + cos|omega|) / (2 |omega| sin|omega|)) [omega]x^2``,
-    the ``V^-1`` of the SE(3) logarithm, by its Taylor series near zero."""
-    omega = jnp.asarray(omega)
-    t2 = jnp.sum(omega * omega)
-    small = t2 < 1e-8
-    t2s = jnp.where(small, 1.0, t2)
-    t = jnp.sqrt(t2s)
-    c = jnp.where(small, 1.0 / 12.0 + t2 / 720.0, 1.0 / t2s - (1.0 + jnp.cos(t)) / (2.0 * t * jnp.sin(t)))
-    K = skew(omega)
-    return jnp.eye(3, dtype=omega.dtype) - 0.5 * K + c * (K @ K)
+    """``Jl(omega)^-1``, the ``V^-1`` of the SE(3) logarithm: ``Jl(omega) = Jr(-omega)``."""
+    return right_jacobian_inverse(-jnp.asarray(omega))
 
 
 def so3_log(R: Float[ArrayLike, "3 3"]) -> Float[Array, "3"]:
